@@ -1,0 +1,82 @@
+"""Unicycle kinematics and line-of-sight geometry (plain functions, no state).
+
+Unicycle: x' = v cos(theta), y' = v sin(theta), theta' = omega.
+"""
+
+from __future__ import annotations
+
+import math
+
+from tracker.state import Pose2D, Twist2D, wrap_angle
+
+_SMALL_TURN_RAD = 1e-9
+
+
+def integrate_unicycle(pose_world: Pose2D, twist_body: Twist2D, duration_s: float) -> Pose2D:
+    """Advance a pose under a constant body twist, exactly (along the arc).
+
+    Args:
+      pose_world: x, y in metres (world, REP-103), yaw in radians CCW from +x.
+      twist_body: forward speed (m/s) and yaw rate (rad/s).
+      duration_s: step length, > 0.
+
+    Raises:
+      ValueError: if duration_s <= 0.
+    """
+    if duration_s <= 0.0:
+        raise ValueError(f"duration_s must be > 0, got {duration_s}")
+    v, w = twist_body.v_mps, twist_body.omega_radps
+    th = pose_world.theta_rad
+    dth = w * duration_s
+    if abs(dth) < _SMALL_TURN_RAD:
+        # Straight line; the chord formula below is 0/0 here.
+        ds = v * duration_s
+        thm = th + 0.5 * dth
+        return Pose2D(pose_world.x_m + ds * math.cos(thm), pose_world.y_m + ds * math.sin(thm),
+                      wrap_angle(th + dth))
+    radius = v / w
+    return Pose2D(
+        pose_world.x_m + radius * (math.sin(th + dth) - math.sin(th)),
+        pose_world.y_m - radius * (math.cos(th + dth) - math.cos(th)),
+        wrap_angle(th + dth),
+    )
+
+
+def integrate_seed(pose_world: Pose2D, twist_body: Twist2D, duration_s: float) -> Pose2D:
+    """The seed thesis's update: turn first, then move v*h along the new heading.
+
+    With omega = (theta_cmd - theta)/h this sets the heading instantly to theta_cmd
+    and moves the robot v*h along it, as the seed's MATLAB loop does.
+    """
+    th = pose_world.theta_rad + twist_body.omega_radps * duration_s
+    ds = twist_body.v_mps * duration_s
+    return Pose2D(pose_world.x_m + ds * math.cos(th), pose_world.y_m + ds * math.sin(th),
+                  wrap_angle(th))
+
+
+def integrate_euler(pose_world: Pose2D, twist_body: Twist2D, duration_s: float) -> Pose2D:
+    """Explicit Euler: move along the old heading, then turn (the seed's goal update)."""
+    th = pose_world.theta_rad
+    ds = twist_body.v_mps * duration_s
+    return Pose2D(pose_world.x_m + ds * math.cos(th), pose_world.y_m + ds * math.sin(th),
+                  wrap_angle(th + twist_body.omega_radps * duration_s))
+
+
+def line_of_sight(robot: Pose2D, target: Pose2D) -> tuple[float, float]:
+    """Range (m) and world-frame line-of-sight angle psi (rad) from robot to target."""
+    dx = target.x_m - robot.x_m
+    dy = target.y_m - robot.y_m
+    return math.hypot(dx, dy), math.atan2(dy, dx)
+
+
+def los_rate(range_m: float, psi_rad: float, robot_vel: tuple[float, float],
+             target_vel: tuple[float, float]) -> float:
+    """d(psi)/dt (rad/s) from the relative velocity (world-frame velocity vectors, m/s).
+
+    r psi' = (vT - vR) . (-sin psi, cos psi).
+    """
+    if range_m <= 0.0:
+        return 0.0
+    rvx = target_vel[0] - robot_vel[0]
+    rvy = target_vel[1] - robot_vel[1]
+    return (-rvx * math.sin(psi_rad) + rvy * math.cos(psi_rad)) / range_m
