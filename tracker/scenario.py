@@ -96,8 +96,8 @@ class SensorConfig:
 @dataclass(frozen=True, slots=True, kw_only=True)
 class OdometryConfig:
     ticks_per_rev: int = _f(2048, gt=0, integer=True)
-    k_left_m: float = _f(1e-4, "variance per metre of left-wheel travel (m^2/m)", ge=0.0)
-    k_right_m: float = _f(1e-4, "variance per metre of right-wheel travel (m^2/m)", ge=0.0)
+    k_left_m: float = _f(1e-5, "variance per metre of left-wheel travel (m^2/m)", ge=0.0)
+    k_right_m: float = _f(1e-5, "variance per metre of right-wheel travel (m^2/m)", ge=0.0)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -137,6 +137,19 @@ class PhysicsConfig:
     floor_friction: float = _f(1.0, gt=0.0)
     motor_torque_limit_Nm: float = _f(0.6, gt=0.0)
     patches: tuple[PatchConfig, ...] = _f(())
+    noslip_iterations: int = _f(0, "MuJoCo noslip solver passes (stops soft-contact creep)",
+                                ge=0, integer=True)
+    wheel_pi_bandwidth_radps: float = _f(30.0, "wheel-speed PI closed-loop natural frequency",
+                                         gt=0.0)
+    wheel_pi_damping_ratio: float = _f(0.9, "wheel-speed PI closed-loop damping ratio", gt=0.0)
+    left_wheel_radius_error: float = _f(
+        0.0, "robot's true left wheel radius relative to robot.wheel_radius_m (0.01 = 1 % "
+        "larger); odometry still believes the nominal radius", gt=-0.5, lt=0.5)
+    right_wheel_radius_error: float = _f(
+        0.0, "as left_wheel_radius_error, right wheel", gt=-0.5, lt=0.5)
+    wheelbase_error: float = _f(
+        0.0, "robot's true wheelbase relative to robot.wheelbase_m; odometry believes the "
+        "nominal", gt=-0.5, lt=0.5)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -1,0 +1,164 @@
+"""Command line: tracker run | compare | sweep | reproduce | validate | list.
+
+Exit codes: 0 done; 2 bad input (one message naming the file, key, value and what
+is allowed; nothing written); 1 a run that failed (its files are kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from tracker import scenario as scenario_mod
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+class BadInput(Exception):
+    """Raised for anything the user must fix; becomes one message and exit 2."""
+
+
+def resolve_scenario_path(text: str) -> Path:
+    """A path, or the name of a bundled scenario (``tracker list`` shows them)."""
+    path = Path(text)
+    if path.exists():
+        return path
+    bundled = SCENARIO_DIR / f"{text.removesuffix('.toml')}.toml"
+    if bundled.exists():
+        return bundled
+    names = ", ".join(p.stem for p in bundled_scenarios())
+    raise BadInput(f"{text}: no such file, nor a bundled scenario (bundled: {names})")
+
+
+def bundled_scenarios() -> list[Path]:
+    return sorted(SCENARIO_DIR.glob("*.toml")) if SCENARIO_DIR.is_dir() else []
+
+
+def summary_line(path: Path) -> str:
+    """The scenario's description, or its first comment line."""
+    try:
+        sc = scenario_mod.load(path)
+        if sc.description:
+            return sc.description.splitlines()[0]
+    except scenario_mod.ScenarioError as exc:
+        return f"(invalid: {exc})"
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.startswith("#"):
+            return line.lstrip("# ").strip()
+    return ""
+
+
+def load_scenario(text: str, overrides: dict | None = None) -> scenario_mod.Scenario:
+    path = resolve_scenario_path(text)
+    sc = scenario_mod.load(path)
+    if overrides:
+        sc = scenario_mod.with_overrides(sc, overrides, source=f"{path} (command line)")
+    return sc
+
+
+def check_out_dir(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"--out {out}: exists and is not a directory")
+
+
+# ---- commands -------------------------------------------------------------------
+
+
+def cmd_validate(args) -> int:
+    for text in args.scenarios:
+        sc = load_scenario(text)
+        print(f"{text}: ok ({sc.name}, {sc.n_control_steps} control steps of "
+              f"{sc.sim.control_dt_s} s)")
+    return EXIT_OK
+
+
+def cmd_list(args) -> int:
+    paths = bundled_scenarios()
+    width = max((len(p.stem) for p in paths), default=0)
+    for p in paths:
+        print(f"{p.stem:<{width}}  {summary_line(p)}")
+    return EXIT_OK
+
+
+def _overrides(args) -> dict:
+    out = {}
+    if getattr(args, "seed", None) is not None:
+        out["seed"] = args.seed
+    if getattr(args, "duration", None) is not None:
+        out["duration_s"] = args.duration
+    return out
+
+
+def cmd_run(args) -> int:
+    sc = load_scenario(args.scenario, _overrides(args))
+    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-{args.backend}"
+    check_out_dir(out)
+    from tracker import outputs, runner
+
+    result = runner.run(sc, args.backend)
+    outputs.write_run(result, out)
+    m = result.metrics
+    cap = f"captured at {m['capture_time_s']:.2f} s" if m["captured"] else "not captured"
+    print(f"{sc.name} [{result.backend}]: {cap}; min range {m['min_range_m']:.2f} m; "
+          f"robot RMSE {m['robot_pos_rmse_m']:.3f} m; {m['realtime_factor']:.0f}x real time")
+    print(f"wrote {out}/ (trajectory.csv, metrics.json, scenario.toml, report.html, plots/)")
+    if result.failure:
+        print(f"error: run failed: {result.failure} (files keep every step up to it)",
+              file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+def cmd_reproduce(args) -> int:
+    out = Path(args.out)
+    check_out_dir(out)
+    from tracker.reproduce import reproduce
+
+    reproduce(out)
+    print(f"wrote {out}/report.html and the seed's figures 6-14")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tracker", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser("run", help="one headless run in one world")
+    s.add_argument("scenario", help="scenario file, or a bundled scenario's name")
+    s.add_argument("--out", help="output directory (default runs/NAME-BACKEND)")
+    s.add_argument("--backend", choices=("ideal", "physics"), default="ideal")
+    s.add_argument("--seed", type=int, help="override the scenario's seed")
+    s.add_argument("--duration", type=float, help="override duration_s")
+    s.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("reproduce", help="regenerate the seed thesis's figures 6-14")
+    s.add_argument("--out", default="runs/reproduce")
+    s.set_defaults(func=cmd_reproduce)
+
+    s = sub.add_parser("validate", help="check scenario files")
+    s.add_argument("scenarios", nargs="+")
+    s.set_defaults(func=cmd_validate)
+
+    s = sub.add_parser("list", help="the bundled scenarios, a line each")
+    s.set_defaults(func=cmd_list)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (BadInput, scenario_mod.ScenarioError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,359 @@
+"""Joint EKF over the robot pose and the target state, with gating and consistency.
+
+State (one vector, so the robot-target cross-covariance is kept):
+  robot  [x_R, y_R, theta_R]                     (m, m, rad)
+  target cv:   [x_T, y_T, vx_T, vy_T]             (m, m, m/s, m/s)
+         ctrv: [x_T, y_T, theta_T, v_T, omega_T]  (m, m, rad, m/s, rad/s)
+
+Predict (seed ch. 4): x = f(x, u), P = F P F^T + Q. The robot block is driven by
+wheel odometry (u = wheel travels), with the Chong-Kleeman noise Fd diag(kR|dsR|,
+kL|dsL|) Fd^T; the target block is its motion model with white-acceleration noise.
+
+Update: innovation y = z - h(x) with the bearing wrapped, S = H P H^T + R; the
+observation is accepted only if y^T S^-1 y is inside the chi-square gate
+(predict-match-update, seed ch. 3); then filterpy's Joseph-form update. NEES and NIS
+are computed here with angles wrapped (filterpy's do not wrap).
+
+Only this module imports filterpy.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+from tracker import odometry
+from tracker.scenario import Scenario
+from tracker.sensing import Observation
+from tracker.state import Pose2D, wrap_angle
+
+ROBOT = slice(0, 3)
+TARGET_POS = slice(3, 5)
+_CTRV_SMALL_TURN = 1e-6
+
+
+def ellipse_scale(probability: float) -> float:
+    """k such that the k-sigma ellipse holds ``probability`` of a 2-D Gaussian."""
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f"probability must be in (0, 1), got {probability}")
+    return math.sqrt(-2.0 * math.log(1.0 - probability))
+
+
+def error_ellipse(cov_2x2, probability: float) -> tuple[float, float, float]:
+    """Semi-axes and orientation of the ``probability`` error ellipse (seed ch. 8).
+
+    Semi-axes are k sqrt(lambda_1), k sqrt(lambda_2) for the eigenvalues of the 2x2
+    position covariance, k = sqrt(-2 ln(1 - p)); the major axis makes the angle
+    (1/2) atan2(2 s_xy, s_xx - s_yy) with +x (the seed squares the variances here:
+    that is a bug).
+
+    Args:
+      cov_2x2: (2, 2) symmetric positive semi-definite covariance (m^2).
+      probability: in (0, 1); 0.394 -> k = 1, 0.865 -> 2, 0.95 -> 2.447, 0.989 -> 3.
+
+    Returns:
+      (semi_major_m, semi_minor_m, angle_rad), angle in (-pi/2, pi/2].
+
+    Raises:
+      ValueError: bad probability, or a covariance that is not 2x2 symmetric PSD.
+    """
+    k = ellipse_scale(probability)
+    c = np.asarray(cov_2x2, dtype=float)
+    if c.shape != (2, 2) or not np.all(np.isfinite(c)):
+        raise ValueError(f"cov_2x2 must be a finite 2x2 matrix, got shape {c.shape}")
+    sxx, sxy, syy = c[0, 0], 0.5 * (c[0, 1] + c[1, 0]), c[1, 1]
+    if abs(c[0, 1] - c[1, 0]) > 1e-9 * max(1.0, abs(sxx) + abs(syy)):
+        raise ValueError("cov_2x2 must be symmetric")
+    mean = 0.5 * (sxx + syy)
+    half_diff = math.hypot(0.5 * (sxx - syy), sxy)
+    lam1, lam2 = mean + half_diff, mean - half_diff
+    if lam2 < -1e-12 * max(1.0, lam1):
+        raise ValueError(f"cov_2x2 must be positive semi-definite (eigenvalue {lam2:g})")
+    angle = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    return k * math.sqrt(lam1), k * math.sqrt(max(lam2, 0.0)), angle
+
+
+def nees(error: np.ndarray, cov: np.ndarray) -> float:
+    """Normalised estimation error squared e^T P^-1 e (angles already wrapped in e)."""
+    return float(error @ np.linalg.solve(cov, error))
+
+
+# ---- target motion models: f and its Jacobian beside it ---------------------------
+
+
+def cv_transition(dt_s: float) -> np.ndarray:
+    """Constant velocity: F for [x, y, vx, vy]."""
+    f = np.eye(4)
+    f[0, 2] = f[1, 3] = dt_s
+    return f
+
+
+def cv_process_noise(dt_s: float, accel_sigma_mps2: float) -> np.ndarray:
+    """Discrete white-noise acceleration, per axis sigma^2 [[dt^4/4, dt^3/2], [dt^3/2, dt^2]]."""
+    q = np.zeros((4, 4))
+    a, b, c = dt_s**4 / 4.0, dt_s**3 / 2.0, dt_s**2
+    for i in (0, 1):
+        q[i, i], q[i, i + 2], q[i + 2, i], q[i + 2, i + 2] = a, b, b, c
+    return q * accel_sigma_mps2**2
+
+
+def ctrv_step(x: np.ndarray, dt_s: float) -> np.ndarray:
+    """Constant turn rate and velocity, exact along the arc: [x, y, theta, v, omega]."""
+    px, py, th, v, w = x
+    if abs(w) > _CTRV_SMALL_TURN:
+        th1 = th + w * dt_s
+        px += v / w * (math.sin(th1) - math.sin(th))
+        py += v / w * (math.cos(th) - math.cos(th1))
+    else:
+        px += v * dt_s * math.cos(th) - 0.5 * v * w * dt_s**2 * math.sin(th)
+        py += v * dt_s * math.sin(th) + 0.5 * v * w * dt_s**2 * math.cos(th)
+    return np.array([px, py, wrap_angle(th + w * dt_s), v, w])
+
+
+def ctrv_jacobian(x: np.ndarray, dt_s: float) -> np.ndarray:
+    """d ctrv_step / d x, (5, 5)."""
+    _, _, th, v, w = x
+    f = np.eye(5)
+    f[2, 4] = dt_s
+    if abs(w) > _CTRV_SMALL_TURN:
+        th1 = th + w * dt_s
+        s0, c0, s1, c1 = math.sin(th), math.cos(th), math.sin(th1), math.cos(th1)
+        f[0, 2] = v / w * (c1 - c0)
+        f[0, 3] = (s1 - s0) / w
+        f[0, 4] = v / w**2 * (s0 - s1) + v * dt_s * c1 / w
+        f[1, 2] = v / w * (s1 - s0)
+        f[1, 3] = (c0 - c1) / w
+        f[1, 4] = v / w**2 * (c1 - c0) + v * dt_s * s1 / w
+    else:
+        s0, c0 = math.sin(th), math.cos(th)
+        f[0, 2] = -v * dt_s * s0
+        f[0, 3] = dt_s * c0
+        f[0, 4] = -0.5 * v * dt_s**2 * s0
+        f[1, 2] = v * dt_s * c0
+        f[1, 3] = dt_s * s0
+        f[1, 4] = 0.5 * v * dt_s**2 * c0
+    return f
+
+
+def ctrv_process_noise(x: np.ndarray, dt_s: float, accel_sigma_mps2: float,
+                       yaw_accel_sigma_radps2: float) -> np.ndarray:
+    """White longitudinal and yaw acceleration mapped through G = d x'/d(a, alpha)."""
+    th = x[2]
+    g = np.array([
+        [0.5 * dt_s**2 * math.cos(th), 0.0],
+        [0.5 * dt_s**2 * math.sin(th), 0.0],
+        [0.0, 0.5 * dt_s**2],
+        [dt_s, 0.0],
+        [0.0, dt_s],
+    ])
+    return g @ np.diag([accel_sigma_mps2**2, yaw_accel_sigma_radps2**2]) @ g.T
+
+
+# ---- measurement model ----------------------------------------------------------
+
+
+def range_bearing(x: np.ndarray, point_xy: tuple[float, float] | None,
+                  robot_frame: bool) -> tuple[np.ndarray, np.ndarray]:
+    """h(x) = [range, bearing] to the target (point_xy None) or a fixed point, and H.
+
+    Bearing is psi - theta_R in the robot frame, psi in the world frame.
+    Returns (h (2,), H (2, n)).
+    """
+    n = x.shape[0]
+    if point_xy is None:
+        dx, dy = x[3] - x[0], x[4] - x[1]
+    else:
+        dx, dy = point_xy[0] - x[0], point_xy[1] - x[1]
+    r2 = dx * dx + dy * dy
+    r = math.sqrt(r2)
+    psi = math.atan2(dy, dx)
+    h = np.array([r, wrap_angle(psi - x[2]) if robot_frame else psi])
+    jac = np.zeros((2, n))
+    jac[0, 0], jac[0, 1] = -dx / r, -dy / r
+    jac[1, 0], jac[1, 1] = dy / r2, -dx / r2
+    if robot_frame:
+        jac[1, 2] = -1.0
+    if point_xy is None:
+        jac[0, 3], jac[0, 4] = dx / r, dy / r
+        jac[1, 3], jac[1, 4] = -dy / r2, dx / r2
+    return h, jac
+
+
+def _residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
+    y = z - hx
+    y[1] = wrap_angle(y[1])
+    return y
+
+
+class _JointEKF(ExtendedKalmanFilter):
+    """filterpy's EKF with the nonlinear prediction of this module."""
+
+    def __init__(self, dim_x: int, step):
+        super().__init__(dim_x=dim_x, dim_z=2)
+        self._step = step
+
+    def predict_x(self, u=0):
+        self.x = self._step(self.x, u)
+
+
+class JointEstimator:
+    """Robot pose and target state in one EKF, built once from the scenario.
+
+    Args:
+      scenario: the resolved scenario (estimation, odometry, sensor, robot blocks).
+      robot0, target0: true initial poses; the initial estimate is drawn from them
+        with the configured initial sigmas (so the prior is honest).
+      target_speed0_mps: the target's true initial speed (for the prior's mean).
+      rng: the estimator's own random stream (initial-estimate draw only).
+    """
+
+    def __init__(self, scenario: Scenario, robot0: Pose2D, target0: Pose2D,
+                 target_speed0_mps: float, rng: np.random.Generator):
+        est = scenario.estimation
+        self._dt = scenario.sim.control_dt_s
+        self._b = scenario.robot.wheelbase_m
+        self._k = (scenario.odometry.k_left_m, scenario.odometry.k_right_m)
+        self._robot_frame = scenario.sensor.bearing_frame == "robot"
+        self._landmarks = tuple((lm.x_m, lm.y_m) for lm in est.landmarks)
+        sr, sb = scenario.sensor.range_sigma_m, scenario.sensor.bearing_sigma_rad
+        # A zero sigma is allowed in a scenario but would make S singular: floor it.
+        self._R = np.diag([max(sr, 1e-6) ** 2, max(sb, 1e-6) ** 2])
+        self.gate = float(chi2.ppf(est.gate_probability, 2))
+        self.ctrv = est.target_model == "ctrv"
+        n = 8 if self.ctrv else 7
+        self.dim_x = n
+
+        ps, ts = est.init_target_pos_sigma_m, est.init_target_vel_sigma_mps
+        robot_sig = [est.init_robot_pos_sigma_m] * 2 + [est.init_robot_theta_sigma_rad]
+        vx, vy = (target_speed0_mps * math.cos(target0.theta_rad),
+                  target_speed0_mps * math.sin(target0.theta_rad))
+        if self.ctrv:
+            truth = [target0.x_m, target0.y_m, target0.theta_rad, target_speed0_mps, 0.0]
+            speed = max(target_speed0_mps, 0.1)
+            target_sig = [ps, ps, min(ts / speed, math.pi / 2), ts, 0.3]
+        else:
+            truth = [target0.x_m, target0.y_m, vx, vy]
+            target_sig = [ps, ps, ts, ts]
+        sig = np.array(robot_sig + target_sig)
+        x0 = np.array([robot0.x_m, robot0.y_m, robot0.theta_rad, *truth])
+        x0 = x0 + sig * rng.standard_normal(n)
+        x0[2] = wrap_angle(x0[2])
+        if self.ctrv:
+            x0[5] = wrap_angle(x0[5])
+
+        self._accel = est.target_accel_sigma_mps2
+        self._yaw_accel = est.target_turn_accel_sigma_radps2
+        self._F = np.eye(n)
+        self._Q = np.zeros((n, n))
+        if not self.ctrv:
+            self._F[3:, 3:] = cv_transition(self._dt)
+            self._Q[3:, 3:] = cv_process_noise(self._dt, self._accel)
+        self._ekf = _JointEKF(n, self._step)
+        self._ekf.x = x0
+        self._ekf.P = np.diag(sig**2)
+        self.n_accepted = 0
+        self.n_rejected = 0
+        self.n_landmark_accepted = 0
+        self.n_landmark_rejected = 0
+
+    # -- state access ----------------------------------------------------------------
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._ekf.x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._ekf.P
+
+    def target_velocity(self) -> tuple[float, float]:
+        x = self._ekf.x
+        if self.ctrv:
+            return x[6] * math.cos(x[5]), x[6] * math.sin(x[5])
+        return x[5], x[6]
+
+    def target_truth_vector(self, target: Pose2D, speed_mps: float,
+                            turn_rate_radps: float) -> np.ndarray:
+        """The true target state laid out as this filter's target block."""
+        if self.ctrv:
+            return np.array([target.x_m, target.y_m, target.theta_rad, speed_mps,
+                             turn_rate_radps])
+        return np.array([target.x_m, target.y_m, speed_mps * math.cos(target.theta_rad),
+                         speed_mps * math.sin(target.theta_rad)])
+
+    def errors(self, robot: Pose2D, target_truth: np.ndarray) -> np.ndarray:
+        """True minus estimated state, angles wrapped, (n,)."""
+        x = self._ekf.x
+        e = np.empty(self.dim_x)
+        e[0], e[1] = robot.x_m - x[0], robot.y_m - x[1]
+        e[2] = wrap_angle(robot.theta_rad - x[2])
+        e[3:] = target_truth - x[3:]
+        if self.ctrv:
+            e[5] = wrap_angle(e[5])
+        return e
+
+    # -- predict ------------------------------------------------------------------
+
+    def _step(self, x: np.ndarray, u) -> np.ndarray:
+        d_left, d_right = u
+        out = np.empty_like(x)
+        out[:3] = odometry.step_pose(x[:3], d_left, d_right, self._b)
+        if self.ctrv:
+            out[3:] = ctrv_step(x[3:], self._dt)
+        else:
+            dt = self._dt
+            out[3], out[4] = x[3] + dt * x[5], x[4] + dt * x[6]
+            out[5], out[6] = x[5], x[6]
+        return out
+
+    def predict(self, d_left_m: float, d_right_m: float,
+                k_scale: float = 1.0) -> None:
+        """Propagate with one step of wheel travel; ``k_scale`` inflates the wheel noise."""
+        x = self._ekf.x
+        fp, fd = odometry.jacobians(float(x[2]), d_left_m, d_right_m, self._b)
+        self._F[:3, :3] = fp
+        self._Q[:3, :3] = fd @ odometry.wheel_noise(
+            d_left_m, d_right_m, self._k[0] * k_scale, self._k[1] * k_scale) @ fd.T
+        if self.ctrv:
+            self._F[3:, 3:] = ctrv_jacobian(x[3:], self._dt)
+            self._Q[3:, 3:] = ctrv_process_noise(x[3:], self._dt, self._accel, self._yaw_accel)
+        self._ekf.F = self._F
+        self._ekf.Q = self._Q
+        self._ekf.predict(u=(d_left_m, d_right_m))
+
+    # -- update -------------------------------------------------------------------
+
+    def _update(self, z: np.ndarray, point_xy) -> tuple[bool, float]:
+        ekf = self._ekf
+        hx, jac = range_bearing(ekf.x, point_xy, self._robot_frame)
+        y = _residual(z, hx)
+        s = jac @ ekf.P @ jac.T + self._R
+        nis = float(y @ np.linalg.solve(s, y))
+        if nis > self.gate:
+            return False, nis
+        ekf.update(z, HJacobian=lambda _x: jac, Hx=lambda _x: hx, R=self._R,
+                   residual=_residual)
+        ekf.x[2] = wrap_angle(ekf.x[2])
+        if self.ctrv:
+            ekf.x[5] = wrap_angle(ekf.x[5])
+        return True, nis
+
+    def update(self, obs: Observation) -> tuple[bool, float]:
+        """Gate and apply one observation; returns (accepted, NIS before the update)."""
+        z = np.array([obs.range_m, obs.bearing_rad])
+        if obs.landmark is None:
+            ok, nis = self._update(z, None)
+            if ok:
+                self.n_accepted += 1
+            else:
+                self.n_rejected += 1
+        else:
+            ok, nis = self._update(z, self._landmarks[obs.landmark])
+            if ok:
+                self.n_landmark_accepted += 1
+            else:
+                self.n_landmark_rejected += 1
+        return ok, nis
