@@ -1,0 +1,84 @@
+<!-- A two-wheeled differential-drive robot, reused for the robot and the target.
+
+     tracker.world attaches this model twice (prefixes "robot_" and "target_"),
+     sizes the wheels from the scenario (robot.wheel_radius_m, robot.wheelbase_m),
+     sets the torque limits and recolours the target. The sizes written here are the
+     defaults of tracker/scenario.py; code reads geometry and inertia back from the
+     compiled model, never from this file.
+
+     Body frame (REP-103): x forward, y left, z up; the chassis origin is on the
+     wheel axle, so it sits one wheel radius above the floor. Each wheel turns about
+     +y: a positive wheel speed rolls the robot forward. Collision bits: robot geoms
+     have contype 2 / conaffinity 1, so they touch the floor (contype 1 /
+     conaffinity 2) but never each other, or the other robot. -->
+<mujoco model="robot">
+  <compiler angle="radian" autolimits="true"/>
+
+  <default>
+    <default class="robot">
+      <geom contype="2" conaffinity="1"/>
+      <default class="wheel">
+        <!-- Wheel friction is tiny on purpose: a contact takes the larger friction of
+             its two geoms, so the floor or patch under the wheel decides. -->
+        <geom type="cylinder" quat="0.70710678 0.70710678 0 0" friction="1e-6 1e-6 1e-7"
+              material="tyre_rubber"/>
+        <!-- damping: motor back-EMF and bearing losses; armature: the motor rotor
+             seen through its gearbox. Both enter the wheel-speed PI design. -->
+        <joint type="hinge" axis="0 1 0" damping="0.005" armature="0.0005"/>
+      </default>
+      <default class="caster">
+        <!-- Frictionless whatever the floor: condim 1 and a higher priority. -->
+        <geom type="sphere" size="0.02" condim="1" priority="1" friction="0 0 0" mass="0.05"
+              material="caster_steel"/>
+      </default>
+      <default class="motor">
+        <motor gear="1" ctrlrange="-0.6 0.6" forcerange="-0.6 0.6"/>
+      </default>
+    </default>
+  </default>
+
+  <asset>
+    <material name="body_paint" rgba="0.15 0.35 0.85 1"/>
+    <material name="tyre_rubber" rgba="0.08 0.08 0.08 1"/>
+    <material name="caster_steel" rgba="0.7 0.7 0.72 1"/>
+    <material name="heading_mark" rgba="0.95 0.95 0.95 1"/>
+  </asset>
+
+  <worldbody>
+    <body name="chassis" pos="0 0 0.05" childclass="robot">
+      <freejoint name="root"/>
+      <geom name="chassis_box" type="box" size="0.15 0.12 0.025" pos="0 0 0.01" mass="2.0"
+            material="body_paint"/>
+      <geom name="heading_arrow" type="box" size="0.05 0.01 0.002" pos="0.08 0 0.037"
+            contype="0" conaffinity="0" mass="0.001" material="heading_mark"/>
+      <geom name="front_caster" class="caster" pos="0.12 0 -0.03"/>
+      <geom name="back_caster" class="caster" pos="-0.12 0 -0.03"/>
+      <site name="imu" pos="0 0 0"/>
+      <site name="left_hub" pos="0 0.15 0"/>
+      <site name="right_hub" pos="0 -0.15 0"/>
+      <body name="left_wheel" pos="0 0.15 0">
+        <joint name="left_wheel_joint" class="wheel"/>
+        <geom name="left_tyre" class="wheel" size="0.05 0.0125" mass="0.2"/>
+      </body>
+      <body name="right_wheel" pos="0 -0.15 0">
+        <joint name="right_wheel_joint" class="wheel"/>
+        <geom name="right_tyre" class="wheel" size="0.05 0.0125" mass="0.2"/>
+      </body>
+    </body>
+  </worldbody>
+
+  <actuator>
+    <motor name="left_motor" class="motor" joint="left_wheel_joint"/>
+    <motor name="right_motor" class="motor" joint="right_wheel_joint"/>
+  </actuator>
+
+  <sensor>
+    <jointpos name="left_encoder" joint="left_wheel_joint"/>
+    <jointpos name="right_encoder" joint="right_wheel_joint"/>
+    <jointvel name="left_wheel_speed" joint="left_wheel_joint"/>
+    <jointvel name="right_wheel_speed" joint="right_wheel_joint"/>
+    <gyro name="gyro" site="imu"/>
+    <velocimeter name="left_hub_velocity" site="left_hub"/>
+    <velocimeter name="right_hub_velocity" site="right_hub"/>
+  </sensor>
+</mujoco>

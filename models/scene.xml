@@ -1,0 +1,37 @@
+<!-- The world the robot and the target drive in: floor, lights, a top-down camera.
+
+     tracker.world.compile_model loads this file, sets the physics options and the
+     floor friction from the scenario, adds [[physics.patches]] as thin boxes of
+     other friction ("ice" below the floor's friction, "carpet" above), attaches
+     models/robot.xml twice (robot_, target_) and moves the camera over the scene.
+     The offscreen buffer is sized for 1280x960 video (and up to 1920x1440). -->
+<mujoco model="tracker_scene">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
+
+  <visual>
+    <global offwidth="1920" offheight="1440"/>
+    <quality shadowsize="4096"/>
+    <map znear="0.01" zfar="500"/>
+  </visual>
+
+  <asset>
+    <texture name="sky_gradient" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.9"
+             rgb2="0.1 0.12 0.15" width="256" height="256"/>
+    <texture name="floor_grid" type="2d" builtin="checker" rgb1="0.82 0.82 0.8"
+             rgb2="0.74 0.74 0.72" mark="edge" markrgb="0.55 0.55 0.55" width="512" height="512"/>
+    <material name="floor_tiles" texture="floor_grid" texrepeat="1 1" texuniform="true"
+              reflectance="0.05"/>
+    <material name="ice_sheet" rgba="0.65 0.85 1.0 0.85" reflectance="0.2"/>
+    <material name="carpet_pile" rgba="0.55 0.3 0.2 1"/>
+  </asset>
+
+  <worldbody>
+    <light name="sun" directional="true" pos="0 0 30" dir="0.2 0.3 -1" castshadow="true"/>
+    <light name="fill" directional="true" pos="0 0 30" dir="-0.3 -0.2 -1" castshadow="false"
+           diffuse="0.3 0.3 0.3"/>
+    <geom name="floor" type="plane" size="0 0 0.05" material="floor_tiles" contype="1"
+          conaffinity="2" friction="1 0.005 0.0001"/>
+    <camera name="top_down" pos="5 5 25" xyaxes="1 0 0 0 1 0" fovy="45"/>
+  </worldbody>
+</mujoco>
