@@ -92,9 +92,15 @@ def cv_transition(dt_s: float) -> np.ndarray:
 
 
 def cv_process_noise(dt_s: float, accel_sigma_mps2: float) -> np.ndarray:
-    """Discrete white-noise acceleration, per axis sigma^2 [[dt^4/4, dt^3/2], [dt^3/2, dt^2]]."""
+    """Continuous white-noise acceleration, integrated over one step.
+
+    The acceleration is white with intensity q = sigma^2 * 1 s (m^2/s^3), so that
+    sigma is the standard deviation of the velocity change over one second whatever
+    the control step: per axis Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]] for (position,
+    velocity). (A per-step discrete sigma would make the noise depend on dt.)
+    """
     q = np.zeros((4, 4))
-    a, b, c = dt_s**4 / 4.0, dt_s**3 / 2.0, dt_s**2
+    a, b, c = dt_s**3 / 3.0, dt_s**2 / 2.0, dt_s
     for i in (0, 1):
         q[i, i], q[i, i + 2], q[i + 2, i], q[i + 2, i + 2] = a, b, b, c
     return q * accel_sigma_mps2**2
@@ -140,7 +146,12 @@ def ctrv_jacobian(x: np.ndarray, dt_s: float) -> np.ndarray:
 
 def ctrv_process_noise(x: np.ndarray, dt_s: float, accel_sigma_mps2: float,
                        yaw_accel_sigma_radps2: float) -> np.ndarray:
-    """White longitudinal and yaw acceleration mapped through G = d x'/d(a, alpha)."""
+    """White longitudinal and yaw acceleration, intensities sigma^2 * 1 s, mapped
+    through G = d x'/d(a, alpha) for an acceleration held over the step.
+
+    The speed and turn-rate variances grow by sigma^2 dt per step, as in
+    :func:`cv_process_noise`, whatever the control step.
+    """
     th = x[2]
     g = np.array([
         [0.5 * dt_s**2 * math.cos(th), 0.0],
@@ -149,7 +160,7 @@ def ctrv_process_noise(x: np.ndarray, dt_s: float, accel_sigma_mps2: float,
         [dt_s, 0.0],
         [0.0, dt_s],
     ])
-    return g @ np.diag([accel_sigma_mps2**2, yaw_accel_sigma_radps2**2]) @ g.T
+    return g @ np.diag([accel_sigma_mps2**2 / dt_s, yaw_accel_sigma_radps2**2 / dt_s]) @ g.T
 
 
 # ---- measurement model ----------------------------------------------------------

@@ -112,13 +112,16 @@ class EstimationConfig:
     guidance_uses_estimate: bool = _f(False)
     target_model: str = _f("cv", "constant velocity or constant turn rate and velocity",
                            choices=("cv", "ctrv"))
-    target_accel_sigma_mps2: float = _f(0.3, "target process noise (white acceleration)", ge=0.0)
-    target_turn_accel_sigma_radps2: float = _f(0.2, "ctrv: white yaw acceleration", ge=0.0)
+    target_accel_sigma_mps2: float = _f(
+        0.3, "target process noise: white acceleration, std of the velocity change over 1 s",
+        ge=0.0)
+    target_turn_accel_sigma_radps2: float = _f(
+        0.1, "ctrv: white yaw acceleration, std of the turn-rate change over 1 s", ge=0.0)
     gate_probability: float = _f(0.999, "chi-square gate probability", gt=0.0, lt=1.0)
     init_robot_pos_sigma_m: float = _f(0.02, gt=0.0)
     init_robot_theta_sigma_rad: float = _f(0.01, gt=0.0)
     init_target_pos_sigma_m: float = _f(1.0, gt=0.0)
-    init_target_vel_sigma_mps: float = _f(0.5, gt=0.0)
+    init_target_vel_sigma_mps: float = _f(0.2, gt=0.0)
     landmarks: tuple[LandmarkConfig, ...] = _f((), "known beacons the robot ranges to")
 
 
