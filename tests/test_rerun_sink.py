@@ -1,0 +1,110 @@
+"""The rerun sink: a recording reads back through rerun's own reader, and never changes a run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tracker import runner, scenario
+from tracker.cli import SCENARIO_DIR
+
+rerun_sink = pytest.importorskip("tracker.rerun_sink")
+from rerun.chunk import RrdReader  # noqa: E402
+
+SIGNALS = ("signals/range/true", "signals/range/measured", "signals/nees_robot/value",
+           "signals/nees_robot/lower_95", "signals/nees_robot/upper_95",
+           "signals/nis/value", "signals/nis/upper_95", "signals/wheel_speed/left_radps")
+
+
+def _short(seed: int = 1, duration_s: float = 3.0) -> scenario.Scenario:
+    sc = scenario.load(SCENARIO_DIR / "pn_straight_target.toml")
+    return scenario.with_overrides(sc, {"duration_s": duration_s, "seed": seed}, source="test")
+
+
+@pytest.fixture(scope="module")
+def result() -> runner.RunResult:
+    return runner.run(_short())
+
+
+def _read(path: Path) -> tuple[list[str], list[str], dict]:
+    """(index names, entity paths, {entity: [chunks]}) of the file's first recording."""
+    reader = RrdReader(path)
+    schema = reader.store().schema()
+    chunks: dict[str, list] = {}
+    for ch in reader.stream():
+        chunks.setdefault(ch.entity_path, []).append(ch)
+    return [c.name for c in schema.index_columns()], schema.entity_paths(), chunks
+
+
+def _column(chunks: list, name: str) -> np.ndarray:
+    """A temporal component as one flat float array, ordered by step."""
+    steps, values = [], []
+    for ch in chunks:
+        if ch.is_static:
+            continue
+        rb = ch.to_record_batch()
+        steps.append(np.asarray(rb.column("step").to_pylist()))
+        values.append(np.asarray([v[0] for v in rb.column(name).to_pylist()]))
+    steps, values = np.concatenate(steps), np.concatenate(values)
+    order = np.argsort(steps, kind="stable")
+    return steps[order], values[order]
+
+
+def test_recording_reads_back_with_entities_and_timelines(result, tmp_path):
+    path = rerun_sink.write_run_recording(result, tmp_path / "run.rrd")
+    assert path.exists() and not (tmp_path / "run.rrd.tmp").exists()
+    indexes, entities, chunks = _read(path)
+    assert sorted(indexes) == ["sim_time", "step"]
+    expected = [f"/ideal/world/{e}" for e in rerun_sink.WORLD_ENTITIES]
+    expected += [f"/ideal/{s}" for s in SIGNALS] + ["/ideal/scenario", "/ideal/metrics"]
+    missing = sorted(set(expected) - set(entities))
+    assert not missing, f"missing entities: {missing}"
+    # physics-only signals are absent from an ideal run
+    assert not any("/slip/" in e or "/torque/" in e for e in entities)
+    # the logged range is the table's, bit for bit, on both timelines
+    steps, rng = _column(chunks["/ideal/signals/range/true"], "Scalars:scalars")
+    n = result.table["t_s"].size
+    np.testing.assert_array_equal(steps, np.arange(n))
+    np.testing.assert_array_equal(rng, result.table["range_m"])
+    # measurements only where the sensor fired
+    steps, _ = _column(chunks["/ideal/signals/range/measured"], "Scalars:scalars")
+    np.testing.assert_array_equal(steps, np.flatnonzero(np.isfinite(result.table["meas_range_m"])))
+    # a default layout is saved with the data
+    assert RrdReader(path).blueprints()
+
+
+def test_compare_logs_each_world_under_its_own_root(result, tmp_path):
+    other = runner.run(_short(seed=2))
+    path = rerun_sink.write_recording({"ideal": result, "physics": other}, tmp_path / "c.rrd")
+    reader = RrdReader(path)
+    assert len(reader.recordings()) == 1
+    entities = reader.store().schema().entity_paths()
+    for root in ("ideal", "physics"):
+        assert f"/{root}/world/robot" in entities
+        assert f"/{root}/signals/nees_robot/value" in entities
+
+
+def test_nees_bounds_bracket_the_mean():
+    lo, hi = rerun_sink.nees_bounds(3)
+    assert lo < 3.0 < hi
+    assert lo == pytest.approx(0.2158, abs=1e-4) and hi == pytest.approx(9.3484, abs=1e-4)
+
+
+@pytest.mark.parametrize("root", ["", "a/b", " x"])
+def test_bad_root_is_refused(result, tmp_path, root):
+    with pytest.raises(ValueError, match="simple entity name"):
+        rerun_sink.write_recording({root: result}, tmp_path / "x.rrd")
+    assert not list(tmp_path.iterdir())
+
+
+def test_recording_never_changes_the_run(tmp_path):
+    plain = runner.run(_short())
+    recorded = runner.run(_short())
+    before = {k: v.copy() for k, v in recorded.table.items()}
+    rerun_sink.write_run_recording(recorded, tmp_path / "run.rrd")
+    assert recorded.table.keys() == plain.table.keys()
+    for k in plain.table:
+        np.testing.assert_array_equal(recorded.table[k], plain.table[k], err_msg=k)
+        np.testing.assert_array_equal(recorded.table[k], before[k], err_msg=k)
