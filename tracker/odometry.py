@@ -56,7 +56,8 @@ def jacobians(theta_rad: float, d_left_m: float, d_right_m: float,
 def wheel_noise(d_left_m: float, d_right_m: float, k_left_m: float,
                 k_right_m: float) -> np.ndarray:
     """diag(kR |dsR|, kL |dsL|): the wheel-travel covariance, ordered (right, left)."""
-    return np.diag([k_right_m * abs(d_right_m), k_left_m * abs(d_left_m)])
+    # (np.array rather than np.diag: the same matrix, a third of the cost in the loop)
+    return np.array([[k_right_m * abs(d_right_m), 0.0], [0.0, k_left_m * abs(d_left_m)]])
 
 
 def propagate(pose, cov, d_left_m: float, d_right_m: float, *, wheelbase_m: float,
@@ -76,5 +77,8 @@ def propagate(pose, cov, d_left_m: float, d_right_m: float, *, wheelbase_m: floa
     pose = np.asarray(pose, dtype=float)
     cov = np.asarray(cov, dtype=float)
     fp, fd = jacobians(float(pose[2]), d_left_m, d_right_m, wheelbase_m)
-    new_cov = fp @ cov @ fp.T + fd @ wheel_noise(d_left_m, d_right_m, k_left_m, k_right_m) @ fd.T
+    # np.dot gives the same bits as @ on these small matrices and costs less per call.
+    dot = np.dot
+    new_cov = (dot(dot(fp, cov), fp.T)
+               + dot(dot(fd, wheel_noise(d_left_m, d_right_m, k_left_m, k_right_m)), fd.T))
     return step_pose(pose, d_left_m, d_right_m, wheelbase_m), new_cov

@@ -156,6 +156,13 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
     step = s0
     last_ticks = (0, 0)
 
+    # NEES is solved for all rows at once after the loop (a batched solve gives the
+    # same bits as one solve per row, at a fraction of the per-call cost).
+    if estimator is not None:
+        err_rows = np.empty((n_steps + 1, estimator.dim_x))
+        p_robot_rows = np.empty((n_steps + 1, 3, 3))
+        p_target_rows = np.empty((n_steps + 1, estimator.dim_x - 3, estimator.dim_x - 3))
+
     def record(i: int, s: BackendStep, target_twist_now) -> None:
         c = cols
         r, g = s.robot, s.target
@@ -188,9 +195,9 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
             c["est_target_cov_yy_m2"][i] = p[4, 4]
             truth = estimator.target_truth_vector(g, target_twist_now.v_mps,
                                                   target_twist_now.omega_radps)
-            e = estimator.errors(r, truth)
-            c["nees_robot"][i] = float(e[:3] @ np.linalg.solve(p[:3, :3], e[:3]))
-            c["nees_target"][i] = float(e[3:] @ np.linalg.solve(p[3:, 3:], e[3:]))
+            err_rows[i] = estimator.errors(r, truth)
+            p_robot_rows[i] = p[:3, :3]
+            p_target_rows[i] = p[3:, 3:]
         else:
             c["est_robot_x_m"][i], c["est_robot_y_m"][i], c["est_robot_theta_rad"][i] = odo_pose
             c["est_robot_cov_xx_m2"][i], c["est_robot_cov_xy_m2"][i] = odo_cov[0, 0], odo_cov[0, 1]
@@ -269,7 +276,7 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
             if k_scale_fn is not None:
                 scale = k_scale_fn(step, (d_right - d_left) / base / dt)
             estimator.predict(d_left, d_right, scale)
-            if not np.all(np.isfinite(estimator.P)):
+            if not np.isfinite(estimator.P).all():
                 failure = f"t = {i * dt:.3f} s: the filter's covariance is no longer finite"
         observe(i, step)
         record(i, step, target_twist)
@@ -283,6 +290,10 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
             if scenario.sim.stop_on_capture:
                 break
 
+    if estimator is not None:
+        n = tab.n
+        cols["nees_robot"][:n] = _batched_nees(err_rows[:n, :3], p_robot_rows[:n])
+        cols["nees_target"][:n] = _batched_nees(err_rows[:n, 3:], p_target_rows[:n])
     wall = time.perf_counter() - t_wall0
     table = tab.trimmed()
     extras = {}
@@ -300,6 +311,12 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
     qpos = np.array(qpos_rows) if qpos_rows else None
     return RunResult(scenario=scenario, backend=world.name, table=table, metrics=metrics,
                      failure=failure, qpos=qpos, extras=extras)
+
+
+def _batched_nees(errors: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """e^T P^-1 e per row: errors (n, d), covs (n, d, d) -> (n,)."""
+    sol = np.linalg.solve(covs, errors[:, :, None])
+    return (errors[:, None, :] @ sol)[:, 0, 0]
 
 
 def _nanmean_or_none(values: np.ndarray) -> float | None:
