@@ -289,6 +289,9 @@ def navlaw_summary(table: dict[str, np.ndarray], N: float, c_rad: float) -> dict
     within = np.flatnonzero(rng <= step_m)
     seg = np.hypot(np.diff(table["robot_x_m"]), np.diff(table["robot_y_m"]))
     first = int(within[0]) if within.size else None
+    # The first closest approach: the first step after which the range grows again.
+    grows = np.flatnonzero(np.diff(rng) > 0)
+    closest = int(grows[0]) if grows.size else rng.size - 1
     return {
         "N": N, "c_rad": c_rad,
         "n_rows": int(t.size),
@@ -296,6 +299,8 @@ def navlaw_summary(table: dict[str, np.ndarray], N: float, c_rad: float) -> dict
         "min_range_m": float(rng.min()), "t_min_range_s": float(t[int(np.argmin(rng))]),
         "final_range_m": float(rng[-1]),
         "first_within_one_step_s": None if first is None else float(t[first]),
+        "first_closest_approach_s": float(t[closest]),
+        "first_closest_approach_m": float(rng[closest]),
         "path_length_to_first_within_one_step_m":
             None if first is None else float(seg[:first].sum()),
         "roundoff_horizon_s": roundoff_horizon_s(N, c_rad),
@@ -591,25 +596,34 @@ def plot_positions(samples: dict[str, np.ndarray], numbers: dict[str, Any], path
 
 
 def plot_navlaw(tables: dict[tuple[int, int], dict[str, np.ndarray]],
-                runs: tuple[tuple[int, int], ...], title: str, path: Path) -> None:
+                runs: tuple[tuple[int, int], ...], title: str, path: Path,
+                after_capture_s: float = 10.0) -> None:
+    """Paths up to the first approach within one step (dots, as the seed), then
+    ``after_capture_s`` of the post-capture motion (faint line)."""
     plt = _plt()
-    fig, axes = plt.subplots(1, len(runs), figsize=(4.6 * len(runs), 4.8), layout="constrained")
+    fig, axes = plt.subplots(1, len(runs), figsize=(4.6 * len(runs), 5.4), layout="constrained")
     for ax, (N, c) in zip(np.atleast_1d(axes), runs, strict=True):
         t = tables[(N, c)]
         rng = np.hypot(t["target_x_m"] - t["robot_x_m"], t["target_y_m"] - t["robot_y_m"])
         within = np.flatnonzero(rng <= NAVLAW_ROBOT_SPEED_MPS * NAVLAW_DT_S)
         end = int(within[0]) + 1 if within.size else rng.size
+        tail = min(rng.size, end + int(round(after_capture_s / NAVLAW_DT_S)))
         ax.plot(t["target_x_m"][:end], t["target_y_m"][:end], "b.", ms=3, label="goal")
         ax.plot(t["robot_x_m"][:end], t["robot_y_m"][:end], "r.", ms=3, label="robot")
-        ax.plot(t["robot_x_m"][end - 1:], t["robot_y_m"][end - 1:], color="r", lw=0.4,
-                alpha=0.5, label="robot after capture")
+        if tail > end:
+            ax.plot(t["robot_x_m"][end - 1:tail], t["robot_y_m"][end - 1:tail], color="r",
+                    lw=0.5, alpha=0.6, label=f"robot, next {after_capture_s:g} s")
+            ax.plot(t["target_x_m"][end - 1:tail], t["target_y_m"][end - 1:tail], color="b",
+                    lw=0.5, alpha=0.6)
         ax.plot(t["robot_x_m"][0], t["robot_y_m"][0], "ko", mfc="none")
         ax.plot(t["target_x_m"][0], t["target_y_m"][0], "ko", mfc="none")
         if within.size:
             ax.plot(t["robot_x_m"][end - 1], t["robot_y_m"][end - 1], "k*", ms=9,
                     label=f"within 1 m at t = {t['t_s'][end - 1]:.2f} s")
-        ax.set_xlim(-12, 27)
-        ax.set_ylim(-12, 52)
+        xs = np.concatenate([t["robot_x_m"][:end], t["target_x_m"][:end]])
+        ys = np.concatenate([t["robot_y_m"][:end], t["target_y_m"][:end]])
+        ax.set_xlim(xs.min() - 3, xs.max() + 3)
+        ax.set_ylim(ys.min() - 3, ys.max() + 5)
         ax.set_aspect("equal")
         ax.grid(alpha=0.3)
         ax.set_xlabel("x (m)")
@@ -622,7 +636,8 @@ def plot_navlaw(tables: dict[tuple[int, int], dict[str, np.ndarray]],
 
 def plot_kf(cols: dict[str, np.ndarray], kf: dict[str, np.ndarray], path: Path) -> None:
     plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), layout="constrained")
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), layout="constrained",
+                             gridspec_kw={"width_ratios": [1.6, 1.0]})
     ax = axes[0]
     steps = range(1, 6)  # steps 2-6 as the seed's zoom (x1 from 6 to 22)
     for j, k in enumerate(steps):
@@ -652,7 +667,8 @@ def plot_kf(cols: dict[str, np.ndarray], kf: dict[str, np.ndarray], path: Path) 
     ax.plot(s, np.degrees(cols["angle_rad"]), "k", label="½·atan2(2σxy, σx² − σy²) (correct)")
     ax.plot(s, np.degrees(seed[:, 2]), color="C3", ls="--",
             label="seed: ½·atan2(2σxy, (σx²)² − (σy²)²)")
-    ax.plot(s, np.degrees(seed[:, 2] + math.pi / 2), color="C1", ls=":",
+    drawn = np.mod(seed[:, 2] + math.pi / 2 + math.pi / 2, math.pi) - math.pi / 2
+    ax.plot(s, np.degrees(drawn), color="C1", ls=":",
             label="seed's drawn major axis (minor along φ)")
     ax.set_xlabel("step")
     ax.set_ylabel("major-axis angle (deg)")
@@ -753,7 +769,7 @@ def plot_step_ellipses(path_data: dict[str, Any], path: Path) -> None:
         ax.set_aspect("equal")
         ax.grid(alpha=0.3)
         ax.set_title(f"literal port, step {k}: diag of X_C / X_CD")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="lower right")
         ax = axes[1, col]
         for body, color, name in (("robot", "r", "robot"), ("dest", "g", "destination")):
             e = path_data[body]
@@ -862,6 +878,7 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
     add(_img(plots["fig10"]))
     add("<table><tr><th>N</th><th>c (rad)</th><th>first within one step (1 m), s</th>"
         "<th>path to it (m)</th><th>min range (m)</th><th>at t (s)</th>"
+        "<th>first closest approach (m at s)</th>"
         "<th>final range (m)</th><th>rounding horizon (s)</th></tr>")
     for v in nav.values():
         if not isinstance(v, dict):
@@ -870,12 +887,14 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
             f"<td>{_fmt(v['first_within_one_step_s'])}</td>"
             f"<td>{_fmt(v['path_length_to_first_within_one_step_m'])}</td>"
             f"<td>{_fmt(v['min_range_m'], 3)}</td><td>{_fmt(v['t_min_range_s'])}</td>"
+            f"<td>{v['first_closest_approach_m']:.3f} at {v['first_closest_approach_s']:g}</td>"
             f"<td>{_fmt(v['final_range_m'], 3)}</td><td>{_fmt(v['roundoff_horizon_s'])}</td>"
             "</tr>")
     add("</table>")
     add(f"<p>Closed-form pure-pursuit capture time for this geometry: "
-        f"{nav['pure_pursuit_capture_time_s']:.3f} s (the N = 1 run with h = 0.25 s first "
-        "comes within one step at the time in the table).</p>")
+        f"{nav['pure_pursuit_capture_time_s']:.3f} s; the N = 1 run (explicit Euler, "
+        f"h = 0.25 s) makes its first closest approach at "
+        f"{nav['N1_c0']['first_closest_approach_s']:g} s.</p>")
     add("<div class='wrong'>" + html.escape(errors["navlaw_typo"]) + " The seed's loop has no "
         "capture test and no turn limit: after capture the robot keeps moving 1 m per step "
         "and circles the goal at a range below one step, where the heading Nψ + c amplifies "
