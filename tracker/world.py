@@ -290,6 +290,11 @@ class MujocoBackend:
     with the scenario's Chong-Kleeman noise, quantised), true chassis poses, the
     gyro, per-wheel slip, torques and wheel speeds.
 
+    Slip, per wheel: (rim speed - hub speed) / max(|rim|, |hub|) along the chassis'
+    forward axis, clipped to [-1, 1]: 0 rolling, 1 spinning in place, -1 locked and
+    sliding (0 when both speeds are below 1 cm/s). It is longitudinal slip only: a
+    tyre skidding sideways in a turn shows as gyro against encoder yaw rate instead.
+
     Attributes:
       model, data: the compiled model and its state (the renderer reads them).
       wheel_radius_m, wheelbase_m: the geometry the robot believes (odometry's).
@@ -398,7 +403,8 @@ class MujocoBackend:
             rim = speeds[k] * self.true_wheel_radii_m[k]
             hub = float(sensors[ids.hub_velocity[k]])  # forward (body x) hub speed
             scale = max(abs(rim), abs(hub))
-            slips.append(0.0 if scale < SLIP_SPEED_FLOOR_MPS else (rim - hub) / scale)
+            slip = 0.0 if scale < SLIP_SPEED_FLOOR_MPS else (rim - hub) / scale
+            slips.append(min(1.0, max(-1.0, slip)))
         force = d.actuator_force
         return BackendStep(
             robot=self._pose(ids), target=self._pose(self._target),
