@@ -45,6 +45,7 @@ COLUMNS = (
     "cmd_wheel_left_radps", "cmd_wheel_right_radps",
     "wheel_speed_left_radps", "wheel_speed_right_radps", "gyro_z_radps",
     "encoder_left_ticks", "encoder_right_ticks",
+    "odo_k_scale",  # the wheel-noise multiplier the EKF used at this step (k_scale_fn)
 )
 PHYSICS_COLUMNS = ("slip_left", "slip_right", "torque_left_Nm", "torque_right_Nm")
 
@@ -132,6 +133,11 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
     sensor = RangeBearingSensor(scenario.sensor, scenario.sensor_every_n_steps,
                                 streams["sensor"])
     landmarks = [(lm.x_m, lm.y_m) for lm in est_cfg.landmarks]
+    if k_scale_fn is None and scenario.odometry.slip_aware:
+        from tracker import slip_aware  # odometry.slip_aware = true: the built-in hook
+
+        k_scale_fn = slip_aware.build(scenario, wheel_radius_m=r_w, wheelbase_m=base)
+    nis_fn = getattr(k_scale_fn, "observe_nis", None)  # a hook may also watch target NIS
 
     t_wall0 = time.perf_counter()
     s0 = world.reset()
@@ -213,6 +219,8 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
             if estimator is not None:
                 ok, nis = estimator.update(obs)
                 cols["nis"][i] = nis
+                if nis_fn is not None:
+                    nis_fn(nis)
                 cols["gate_accepted"][i] = 1.0 if ok else 0.0
         for j, (lx, ly) in enumerate(landmarks):
             lobs = sensor.measure(s.robot, lx, ly, landmark=j)
@@ -275,6 +283,7 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
             scale = 1.0
             if k_scale_fn is not None:
                 scale = k_scale_fn(step, (d_right - d_left) / base / dt)
+            cols["odo_k_scale"][k + 1] = scale
             estimator.predict(d_left, d_right, scale)
             if not np.isfinite(estimator.P).all():
                 failure = f"t = {i * dt:.3f} s: the filter's covariance is no longer finite"
@@ -302,6 +311,9 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
                       n_target_rejected=estimator.n_rejected,
                       n_landmark_accepted=estimator.n_landmark_accepted,
                       n_landmark_rejected=estimator.n_landmark_rejected)
+        if hasattr(k_scale_fn, "n_gyro_steps"):
+            extras.update(slip_aware_gyro_steps=k_scale_fn.n_gyro_steps,
+                          slip_aware_innovation_steps=k_scale_fn.n_innovation_steps)
     metrics = compute_metrics(scenario, table, captured_at=captured_at, wall_time_s=wall,
                               n_physics_steps=n_physics, chi2_95=chi2_95, extras=extras,
                               has_estimate=estimator is not None)

@@ -98,6 +98,27 @@ class OdometryConfig:
     ticks_per_rev: int = _f(2048, gt=0, integer=True)
     k_left_m: float = _f(1e-5, "variance per metre of left-wheel travel (m^2/m)", ge=0.0)
     k_right_m: float = _f(1e-5, "variance per metre of right-wheel travel (m^2/m)", ge=0.0)
+    # Slip-aware odometry (tracker.slip_aware): inflate k for the steps where the
+    # wheels slip. Off by default: the nominal Chong-Kleeman model.
+    slip_aware: bool = _f(False, "inflate the EKF's wheel noise while encoders and gyro "
+                          "disagree, or after a target innovation fails its test")
+    slip_gyro_gate_probability: float = _f(
+        0.99, "chi-square (1 dof) test of the encoder-vs-gyro yaw-rate discrepancy against "
+        "the encoders' modelled noise", gt=0.0, lt=1.0)
+    slip_gyro_sigma_radps: float = _f(0.005, "gyro yaw-rate noise assumed by that test",
+                                      ge=0.0)
+    slip_error_sigmas: float = _f(
+        1.0, "the heading error accumulated in a slip episode is covered at this many sigmas",
+        gt=0.0)
+    slip_episode_end_s: float = _f(0.5, "a slip episode ends after this long without a "
+                                   "disagreement", gt=0.0)
+    slip_innovation_probability: float = _f(
+        0.99, "a target observation whose NIS exceeds this chi-square (2 dof) quantile starts "
+        "an inflation hold (straight-line wheelspin, which the gyro cannot see)",
+        gt=0.0, lt=1.0)
+    slip_innovation_k_scale: float = _f(25.0, "k multiplier during an innovation hold",
+                                        ge=1.0)
+    slip_innovation_hold_s: float = _f(1.0, "length of an innovation hold", ge=0.0)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
