@@ -122,6 +122,49 @@ def cmd_reproduce(args) -> int:
     return EXIT_OK
 
 
+def cmd_sweep(args) -> int:
+    """Monte Carlo campaign (tracker.sweep): one row per trial, summary, report."""
+    import os
+
+    from tracker import sweep
+
+    if args.trials < 1:
+        raise BadInput(f"--trials {args.trials}: must be >= 1")
+    if args.workers is not None and args.workers < 1:
+        raise BadInput(f"--workers {args.workers}: must be >= 1")
+    if args.scheduler is not None and args.workers is not None:
+        raise BadInput("--workers and --scheduler: give one (the cluster has its own workers)")
+    base = load_scenario(args.scenario)
+    try:
+        axes = sweep.parse_vary(args.vary or [], base)
+        campaign = sweep.Campaign(base=base, axes=axes, trials=args.trials,
+                                  backends=sweep.backends_of(args.backend))
+        campaign.plan()  # validates every cell before anything is written
+        out = Path(args.out) if args.out else Path("runs") / f"sweep-{base.name}"
+        sweep.check_out_dir(out, campaign)
+        if args.scheduler is not None and not args.scheduler.startswith(("tcp://", "tls://")):
+            raise sweep.SweepInputError(f"--scheduler {args.scheduler!r}: expected tcp://HOST:PORT")
+        outcome = sweep.run_campaign(campaign, out, workers=args.workers or os.cpu_count(),
+                                     scheduler=args.scheduler, progress=not args.quiet)
+    except sweep.SweepInputError as exc:
+        raise BadInput(str(exc)) from None
+    ran = (f"ran {outcome.n_run} trials in {outcome.wall_time_s:.1f} s "
+           f"({outcome.trials_per_s:.2f} trials/s)" if outcome.n_run else "nothing to run")
+    print(f"{base.name}: {outcome.n_done} of {outcome.n_planned} trials done "
+          f"({outcome.n_done_before} before); {ran}")
+    if outcome.summary is not None:
+        print(f"wrote {out}/ (results.parquet, summary.json, report.html, plots/)")
+    if outcome.interrupted:
+        print(f"interrupted: {outcome.n_done} finished trials are kept in {out}/results.parquet; "
+              "run the same command again to resume", file=sys.stderr)
+        return 130
+    if outcome.n_failed:
+        print(f"error: {outcome.n_failed} of {outcome.n_done} trials failed (see the failure "
+              f"column of {out}/results.parquet)", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tracker", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -137,6 +180,21 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("reproduce", help="regenerate the seed thesis's figures 6-14")
     s.add_argument("--out", default="runs/reproduce")
     s.set_defaults(func=cmd_reproduce)
+
+    s = sub.add_parser("sweep", help="Monte Carlo campaign over scenario keys (local or Dask)")
+    s.add_argument("scenario", help="scenario file, or a bundled scenario's name")
+    s.add_argument("--vary", action="append", metavar="KEY=V1,V2,...",
+                   help="a scenario key and its values; items may be ranges start:stop:count "
+                        "(repeat for more keys; the grid is every combination)")
+    s.add_argument("--trials", type=int, default=20, help="seeded trials per cell (default 20)")
+    s.add_argument("--backend", choices=("ideal", "physics", "both"), default="ideal")
+    s.add_argument("--out", help="output directory (default runs/sweep-NAME); the same "
+                                 "command again resumes")
+    s.add_argument("--workers", type=int, help="local processes (default: the machine's cores)")
+    s.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run on a Dask distributed cluster (pip install 'tracker[cluster]')")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_sweep)
 
     s = sub.add_parser("validate", help="check scenario files")
     s.add_argument("scenarios", nargs="+")

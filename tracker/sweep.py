@@ -1,0 +1,637 @@
+"""Monte Carlo campaigns: a grid of scenario variants, many seeded trials each.
+
+A campaign is a base scenario, axes (``--vary KEY=V1,V2`` or ``KEY=start:stop:count``,
+any scalar scenario key), a trial count and one or two backends. Every trial is a
+cell of the grid (one value per axis), a backend and a trial index; its seed is
+
+    SeedSequence([scenario seed, sha256(cell text), trial index]) -> 63-bit integer
+
+where the cell text is the canonical ``key=value;...`` of the varied values (keys
+sorted, values as validated, JSON-spelt). The seed does not depend on the backend,
+so ideal and physics trials of one cell are paired (same target manoeuvre, same
+sensor noise draws); nor on the order, the worker or the machine that runs it.
+
+Files in the output directory:
+
+- ``results.parquet``: one row per finished trial — ``trial_id``, ``cell``, the varied
+  values (a column per key, named by the dotted key), ``backend``, ``trial``, ``seed``,
+  every key of the run's metrics, and for the statistics ``nees_dt_s``,
+  ``nees_robot_dof``, ``nees_target_dof`` and the NEES time series
+  ``nees_robot_series``, ``nees_target_series`` (list<float32>). The series are the
+  trajectory table's ``nees_robot``/``nees_target`` columns decimated (every
+  ``stride``-th control step, not averaged) to a grid of ``NEES_GRID_DT_S`` so each
+  stored value is still the NEES of one time step; element ``j`` is at
+  ``t = j * nees_dt_s``. Rows are sorted by grid position, backend and trial.
+- ``.journal/``: every finished trial is first written there as its own small
+  parquet file (temp file + rename), so a crash or Ctrl-C loses at most the trials
+  in flight; ``results.parquet`` is rewritten atomically from memory every few
+  seconds and at the end, after which the journal files it holds are removed.
+- ``sweep.json`` (the campaign), ``scenario.toml`` (the resolved base scenario),
+  ``summary.json`` (:mod:`tracker.sweep_stats`), ``report.html`` and ``plots/``
+  (:mod:`tracker.sweep_report`).
+
+Running the same command again loads what is there and runs only what is missing;
+growing the grid or the trial count works the same way. A different base scenario
+in the same directory is refused.
+
+Trials run in this process (``workers=1``), on a pool of local processes, or on a
+Dask distributed cluster (``scheduler="tcp://host:port"``; ``distributed`` is
+imported only then).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tracker import scenario as scenario_mod
+from tracker.scenario import Scenario, ScenarioError
+
+BACKEND_CHOICES = ("ideal", "physics", "both")
+#: Spacing of the stored NEES series (s); the control step if that is longer.
+NEES_GRID_DT_S = 0.1
+#: Columns that measure the machine, not the trial: excluded from equality checks.
+WALL_CLOCK_COLUMNS = ("loop_wall_time_s", "realtime_factor")
+SERIES_COLUMNS = ("nees_robot_series", "nees_target_series")
+#: Identity columns every row starts with.
+ID_COLUMNS = ("trial_id", "cell", "backend", "trial", "seed")
+RESULTS_FILE = "results.parquet"
+JOURNAL_DIR = ".journal"
+CAMPAIGN_FILE = "sweep.json"
+FLUSH_EVERY_S = 5.0
+INSTALL_CLUSTER = "pip install 'tracker[cluster]'  (or: pip install 'dask[distributed]')"
+
+
+class SweepInputError(ValueError):
+    """A sweep request the user must fix (bad --vary syntax, bad option, wrong directory)."""
+
+
+# ---- axes -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Axis:
+    """One varied scenario key and its values (validated, in the order given)."""
+
+    key: str
+    values: tuple
+
+
+def parse_value(text: str) -> Any:
+    """A command-line value as TOML would read it: bool, int, float, else string."""
+    t = text.strip()
+    if t in ("true", "false"):
+        return t == "true"
+    try:
+        return int(t)
+    except ValueError:
+        pass
+    try:
+        return float(t)
+    except ValueError:
+        return t
+
+
+def _parse_range(key: str, item: str) -> list:
+    parts = item.split(":")
+    try:
+        start, stop = float(parts[0]), float(parts[1])
+        count = int(parts[2])
+    except ValueError:
+        raise SweepInputError(f"--vary {key}: {item!r}: a range is start:stop:count "
+                              "(two numbers and a whole count)") from None
+    if count < 1:
+        raise SweepInputError(f"--vary {key}: {item!r}: count must be >= 1")
+    values = np.linspace(start, stop, count) if count > 1 else np.array([start])
+    ints = all(p.strip().lstrip("+-").isdigit() for p in parts[:2])
+    if ints and np.all(values == np.round(values)):
+        return [int(v) for v in np.round(values)]
+    return [float(v) for v in values]
+
+
+def get_key(scenario: Scenario, dotted: str) -> Any:
+    """The value at a dotted key path (``guidance.N``) of a scenario."""
+    node: Any = scenario
+    for part in dotted.split("."):
+        node = getattr(node, part)
+    return node
+
+
+def parse_vary(texts: Sequence[str], base: Scenario) -> tuple[Axis, ...]:
+    """Axes from ``KEY=V1,V2,...`` texts; items may be ranges ``start:stop:count``.
+
+    Each value is validated by applying it to ``base`` with
+    :func:`tracker.scenario.with_overrides` and stored as the scenario holds it
+    (``N=3`` becomes ``3.0``).
+
+    Raises:
+      SweepInputError: bad syntax, a key given twice, a repeated value, ``seed``.
+      ScenarioError: an unknown key or a value the scenario does not allow (the
+        message names the key).
+    """
+    axes: list[Axis] = []
+    seen: set[str] = set()
+    for text in texts:
+        key, sep, rest = text.partition("=")
+        key = key.strip()
+        if not sep or not key or not rest.strip():
+            raise SweepInputError(f"--vary {text!r}: expected KEY=V1,V2,... or KEY=start:stop:count")
+        if key in seen:
+            raise SweepInputError(f"--vary {key}: given twice; put all its values in one --vary")
+        if key == "seed":
+            raise SweepInputError("--vary seed: every trial gets its own seed; use --trials")
+        seen.add(key)
+        raw: list = []
+        for item in rest.split(","):
+            item = item.strip()
+            if not item:
+                raise SweepInputError(f"--vary {text!r}: empty value")
+            raw.extend(_parse_range(key, item) if item.count(":") == 2 else [parse_value(item)])
+        values = []
+        for v in raw:
+            sc = scenario_mod.with_overrides(base, {key: v}, source=f"--vary {key}")
+            got = get_key(sc, key)
+            if dataclasses.is_dataclass(got) or isinstance(got, tuple):
+                raise SweepInputError(f"--vary {key}: a table, not a value")
+            if got in values:
+                raise SweepInputError(f"--vary {key}: value {got!r} given twice")
+            values.append(got)
+        axes.append(Axis(key=key, values=tuple(values)))
+    return tuple(axes)
+
+
+def grid(axes: Sequence[Axis]) -> list[dict]:
+    """The cells: every combination of axis values, first axis slowest."""
+    keys = [a.key for a in axes]
+    return [dict(zip(keys, combo, strict=True))
+            for combo in itertools.product(*(a.values for a in axes))]
+
+
+def cell_text(values: dict) -> str:
+    """Canonical text of a cell: ``key=value`` sorted by key, values JSON-spelt."""
+    return ";".join(f"{k}={json.dumps(values[k])}" for k in sorted(values))
+
+
+def trial_seed(base_seed: int, values: dict, trial: int) -> int:
+    """The trial's scenario seed, from the base seed, the cell and the trial index."""
+    digest = hashlib.sha256(cell_text(values).encode("utf-8")).digest()
+    ss = np.random.SeedSequence([int(base_seed), int.from_bytes(digest[:16], "little"),
+                                 int(trial)])
+    return int(ss.generate_state(1, np.uint64)[0]) >> 1
+
+
+def backends_of(choice: str) -> tuple[str, ...]:
+    if choice not in BACKEND_CHOICES:
+        raise SweepInputError(f"--backend {choice!r}: must be one of {', '.join(BACKEND_CHOICES)}")
+    return ("ideal", "physics") if choice == "both" else (choice,)
+
+
+# ---- plan -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Trial:
+    """One run to do: picklable, self-contained (Dask and process pools send it as is)."""
+
+    trial_id: str
+    cell: str
+    values: dict
+    backend: str
+    trial: int
+    seed: int
+    scenario: Scenario
+    order: int  # position in the campaign (grid, backend, trial)
+
+
+def trial_id(cell: str, backend: str, trial: int) -> str:
+    return f"{cell}|{backend}|{trial}"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Campaign:
+    base: Scenario
+    axes: tuple[Axis, ...]
+    trials: int
+    backends: tuple[str, ...]
+
+    def plan(self) -> list[Trial]:
+        """Every trial of the campaign, validated (raises ScenarioError on a bad cell)."""
+        out = []
+        for values in grid(self.axes):
+            cell = cell_text(values)
+            try:
+                sc_cell = scenario_mod.with_overrides(self.base, values, source="--vary")
+            except ScenarioError as exc:
+                raise ScenarioError(f"cell {cell}: {exc}") from None
+            for backend in self.backends:
+                for i in range(self.trials):
+                    seed = trial_seed(self.base.seed, values, i)
+                    out.append(Trial(trial_id=trial_id(cell, backend, i), cell=cell,
+                                     values=values, backend=backend, trial=i, seed=seed,
+                                     scenario=dataclasses.replace(sc_cell, seed=seed),
+                                     order=len(out)))
+        return out
+
+    def to_json(self) -> dict:
+        return {
+            "scenario_name": self.base.name,
+            "scenario_sha256": scenario_hash(self.base),
+            "vary": {a.key: list(a.values) for a in self.axes},
+            "trials": self.trials,
+            "backends": list(self.backends),
+            "n_trials_planned": len(grid(self.axes)) * len(self.backends) * self.trials,
+            "seed_rule": "SeedSequence([scenario seed, sha256(cell text) low 128 bits, trial]) "
+                         "-> uint64 >> 1; cell text = sorted key=json(value) joined by ';'",
+        }
+
+
+def scenario_hash(sc: Scenario) -> str:
+    return hashlib.sha256(scenario_mod.dumps(sc).encode("utf-8")).hexdigest()
+
+
+# ---- one trial ------------------------------------------------------------------
+
+
+def nees_stride(control_dt_s: float) -> int:
+    return max(1, int(round(NEES_GRID_DT_S / control_dt_s)))
+
+
+def run_trial(trial: Trial) -> dict:
+    """Run one trial and return its results row (plain values and float32 arrays).
+
+    An exception inside the run becomes a failed row (``failed`` true, ``failure``
+    says what was raised) so one broken trial does not stop a campaign.
+    """
+    from tracker import runner  # the pool's workers import it once
+
+    row: dict[str, Any] = {"trial_id": trial.trial_id, "cell": trial.cell, **trial.values,
+                           "backend": trial.backend, "trial": trial.trial, "seed": trial.seed}
+    sc = trial.scenario
+    stride = nees_stride(sc.sim.control_dt_s)
+    row_extra = {
+        "nees_dt_s": stride * sc.sim.control_dt_s,
+        "nees_robot_dof": 3,
+        "nees_target_dof": 5 if sc.estimation.target_model == "ctrv" else 4,
+    }
+    try:
+        result = runner.run(sc, trial.backend)
+    except Exception as exc:  # noqa: BLE001 - recorded, the campaign goes on
+        row.update(failed=True, failure=f"{type(exc).__name__}: {exc}", **row_extra)
+        row["nees_robot_series"] = np.zeros(0, np.float32)
+        row["nees_target_series"] = np.zeros(0, np.float32)
+        return row
+    for k, v in result.metrics.items():
+        if k not in row:
+            row[k] = v.item() if isinstance(v, np.generic) else v
+    row.update(row_extra)
+    row["nees_robot_series"] = np.asarray(result.table["nees_robot"][::stride], np.float32)
+    row["nees_target_series"] = np.asarray(result.table["nees_target"][::stride], np.float32)
+    return row
+
+
+# ---- storage --------------------------------------------------------------------
+
+
+def rows_to_table(rows: Sequence[dict]):
+    """A pyarrow table from rows (union of keys, first-seen order; missing = null)."""
+    import pyarrow as pa
+
+    names: list[str] = []
+    seen: set[str] = set()
+    for r in rows:
+        for k in r:
+            if k not in seen:
+                seen.add(k)
+                names.append(k)
+    arrays = []
+    for n in names:
+        col = [r.get(n) for r in rows]
+        if n in SERIES_COLUMNS:
+            arrays.append(pa.array([None if v is None else np.asarray(v, np.float32) for v in col],
+                                   type=pa.list_(pa.float32())))
+        else:
+            arrays.append(pa.array(col))
+    return pa.table(arrays, names=names)
+
+
+def table_to_rows(table) -> list[dict]:
+    rows = table.to_pylist()
+    for r in rows:
+        for n in SERIES_COLUMNS:
+            if r.get(n) is not None:
+                r[n] = np.asarray(r[n], np.float32)
+    return rows
+
+
+def read_results(path: str | Path) -> list[dict]:
+    """The rows of a results.parquet (series as float32 arrays)."""
+    import pyarrow.parquet as pq
+
+    return table_to_rows(pq.read_table(path))
+
+
+def _write_parquet_atomic(table, path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+
+
+class ResultStore:
+    """Finished rows: in memory, journalled per trial, consolidated into results.parquet."""
+
+    def __init__(self, out_dir: Path):
+        self.out_dir = Path(out_dir)
+        self.path = self.out_dir / RESULTS_FILE
+        self.journal = self.out_dir / JOURNAL_DIR
+        self.rows: dict[str, dict] = {}
+        self._journalled: dict[str, Path] = {}
+        self._dirty = False
+        self._last_flush = time.monotonic()
+
+    def load(self) -> int:
+        """Read results.parquet and any journal left by an interrupted run; rows found."""
+        if self.path.exists():
+            for r in read_results(self.path):
+                self.rows[r["trial_id"]] = r
+        if self.journal.is_dir():
+            for p in sorted(self.journal.glob("*.parquet")):
+                try:
+                    got = read_results(p)
+                except Exception:  # noqa: BLE001 - a torn file from a hard kill: rerun it
+                    p.unlink(missing_ok=True)
+                    continue
+                for r in got:
+                    self.rows[r["trial_id"]] = r
+                    self._journalled[r["trial_id"]] = p
+                self._dirty = True
+        return len(self.rows)
+
+    def add(self, row: dict) -> None:
+        self.journal.mkdir(parents=True, exist_ok=True)
+        name = hashlib.sha1(row["trial_id"].encode("utf-8")).hexdigest()[:24] + ".parquet"
+        path = self.journal / name
+        _write_parquet_atomic(rows_to_table([row]), path)
+        self.rows[row["trial_id"]] = row
+        self._journalled[row["trial_id"]] = path
+        self._dirty = True
+
+    def flush(self, order: dict[str, int], *, force: bool = False) -> None:
+        """Rewrite results.parquet (sorted by ``order``, unknown ids last) if due."""
+        if not self._dirty or (not force and time.monotonic() - self._last_flush < FLUSH_EVERY_S):
+            return
+        rows = sorted(self.rows.values(),
+                      key=lambda r: (order.get(r["trial_id"], len(order)), r["trial_id"]))
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        _write_parquet_atomic(rows_to_table(rows), self.path)
+        for p in self._journalled.values():
+            p.unlink(missing_ok=True)
+        self._journalled.clear()
+        if self.journal.is_dir() and not any(self.journal.iterdir()):
+            self.journal.rmdir()
+        self._dirty = False
+        self._last_flush = time.monotonic()
+
+
+# ---- executing ------------------------------------------------------------------
+
+
+def _ignore_sigint() -> None:
+    """Pool workers leave Ctrl-C to the parent, which stops the campaign cleanly."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _run_serial(todo: Sequence[Trial], on_row: Callable[[dict], None]) -> None:
+    for t in todo:
+        on_row(run_trial(t))
+
+
+def _run_pool(todo: Sequence[Trial], workers: int, on_row: Callable[[dict], None]) -> None:
+    ctx = multiprocessing.get_context("fork" if sys.platform == "linux" else "spawn")
+    pending = iter(todo)
+    in_flight: set[cf.Future] = set()
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_ignore_sigint)
+    try:
+        for t in itertools.islice(pending, 2 * workers):
+            in_flight.add(pool.submit(run_trial, t))
+        while in_flight:
+            done, in_flight = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
+            for f in done:
+                on_row(f.result())
+                nxt = next(pending, None)
+                if nxt is not None:
+                    in_flight.add(pool.submit(run_trial, nxt))
+    except KeyboardInterrupt:
+        for f in in_flight:
+            f.cancel()
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def connect(scheduler: str):
+    """A Dask client for ``tcp://host:port`` (imports distributed only here)."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise SweepInputError(f"--scheduler needs dask.distributed: {INSTALL_CLUSTER}") from None
+    try:
+        return Client(scheduler, timeout="10s")
+    except (OSError, TimeoutError) as exc:
+        raise SweepInputError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
+
+
+def _run_dask(todo: Sequence[Trial], client, on_row: Callable[[dict], None]) -> None:
+    from distributed import as_completed
+
+    n_workers = max(1, sum(w.get("nthreads", 1)
+                           for w in client.scheduler_info().get("workers", {}).values()))
+    pending = iter(todo)
+    first = [client.submit(run_trial, t, key=f"trial-{t.seed}-{t.backend}-{t.order}", pure=False)
+             for t in itertools.islice(pending, 2 * n_workers)]
+    ac = as_completed(first)
+    try:
+        for f in ac:
+            on_row(f.result())
+            f.release()
+            nxt = next(pending, None)
+            if nxt is not None:
+                ac.add(client.submit(run_trial, nxt, key=f"trial-{nxt.seed}-{nxt.backend}-{nxt.order}",
+                                     pure=False))
+    except KeyboardInterrupt:
+        client.cancel(list(ac.futures))
+        raise
+
+
+# ---- the campaign ---------------------------------------------------------------
+
+
+@dataclass(slots=True, kw_only=True)
+class SweepOutcome:
+    out_dir: Path
+    n_planned: int
+    n_done_before: int
+    n_run: int
+    n_done: int
+    n_failed: int
+    interrupted: bool
+    wall_time_s: float
+    summary: dict | None = None
+
+    @property
+    def trials_per_s(self) -> float:
+        return self.n_run / self.wall_time_s if self.wall_time_s > 0 else math.nan
+
+
+def check_out_dir(out_dir: Path, campaign: Campaign) -> None:
+    """Refuse a directory that holds a sweep of another base scenario (nothing written)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise SweepInputError(f"--out {out_dir}: exists and is not a directory")
+    record = out_dir / CAMPAIGN_FILE
+    if record.exists():
+        try:
+            old = json.loads(record.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise SweepInputError(f"{record}: unreadable ({exc}); use another --out") from None
+        if old.get("scenario_sha256") != scenario_hash(campaign.base):
+            raise SweepInputError(
+                f"--out {out_dir}: holds a sweep of another scenario "
+                f"({old.get('scenario_name')!r}, or the same name with other values); "
+                "use another --out, or delete the directory")
+    elif (out_dir / RESULTS_FILE).exists():
+        raise SweepInputError(f"--out {out_dir}: has {RESULTS_FILE} but no {CAMPAIGN_FILE}; "
+                              "use another --out")
+
+
+def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None = None,
+                 scheduler: str | None = None, client=None, progress: bool = True,
+                 report: bool = True, stream=None) -> SweepOutcome:
+    """Run what is missing of a campaign into ``out_dir``; write summary and report.
+
+    Args:
+      campaign: base scenario, axes, trials per cell, backends.
+      out_dir: results directory (created; resumed if it holds this campaign).
+      workers: local processes; 1 runs in this process. Default: ``os.cpu_count()``.
+      scheduler: ``tcp://host:port`` of a Dask scheduler (instead of local workers).
+      client: an existing ``distributed.Client`` (instead of ``scheduler``).
+      progress: show a tqdm bar with ETA on ``stream`` (stderr).
+      report: write summary.json, plots/ and report.html at the end.
+
+    Returns:
+      What ran. On Ctrl-C the finished trials are kept, ``interrupted`` is true and
+      the summary covers what is done.
+
+    Raises:
+      ScenarioError: a cell that is not a valid scenario (nothing written).
+      SweepInputError: a directory holding another campaign (nothing written).
+    """
+    out_dir = Path(out_dir)
+    stream = stream if stream is not None else sys.stderr
+    plan = campaign.plan()
+    check_out_dir(out_dir, campaign)
+    order = {t.trial_id: t.order for t in plan}
+    store = ResultStore(out_dir)
+    n_before = store.load()
+    todo = [t for t in plan if t.trial_id not in store.rows]
+    n_done_before = len(plan) - len(todo)
+
+    own_client = None
+    if client is None and scheduler is not None:
+        client = own_client = connect(scheduler)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    from tracker import outputs
+
+    outputs.write_json(out_dir / CAMPAIGN_FILE, campaign.to_json())
+    scenario_mod.dump(campaign.base, out_dir / "scenario.toml")
+    if n_before:
+        store.flush(order, force=True)
+
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(plan), initial=n_done_before, unit="trial", file=stream,
+                   desc=campaign.base.name, smoothing=0.1, dynamic_ncols=True, mininterval=0.5)
+    n_failed_new = 0
+
+    def on_row(row: dict) -> None:
+        nonlocal n_failed_new
+        store.add(row)
+        n_failed_new += bool(row.get("failed"))
+        if bar is not None:
+            bar.update(1)
+            if n_failed_new:
+                bar.set_postfix(failed=n_failed_new, refresh=False)
+        store.flush(order)
+
+    workers = workers or os.cpu_count() or 1
+    interrupted = False
+    t0 = time.perf_counter()
+    n_start = len(store.rows)
+    try:
+        if client is not None:
+            _run_dask(todo, client, on_row)
+        elif workers == 1 or len(todo) <= 1:
+            _run_serial(todo, on_row)
+        else:
+            _run_pool(todo, min(workers, len(todo)), on_row)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        wall = time.perf_counter() - t0
+        if bar is not None:
+            bar.close()
+        store.flush(order, force=True)
+        if own_client is not None:
+            own_client.close()
+
+    done_ids = [t.trial_id for t in plan if t.trial_id in store.rows]
+    rows = [store.rows[i] for i in done_ids]
+    outcome = SweepOutcome(out_dir=out_dir, n_planned=len(plan), n_done_before=n_done_before,
+                           n_run=len(store.rows) - n_start, n_done=len(rows),
+                           n_failed=sum(bool(r.get("failed")) for r in rows),
+                           interrupted=interrupted, wall_time_s=wall)
+    if report and rows:
+        from tracker import sweep_report, sweep_stats
+
+        summary = sweep_stats.summarize(rows, campaign, complete=len(rows) == len(plan))
+        summary["run"] = {"wall_time_s": wall, "trials_run": outcome.n_run,
+                          "trials_per_s": outcome.trials_per_s,
+                          "executor": (f"dask {scheduler or 'client'}" if client is not None
+                                       else f"{workers} local process(es)")}
+        outputs.write_json(out_dir / "summary.json", summary)
+        sweep_report.write_sweep_report(summary, out_dir)
+        outcome.summary = summary
+    return outcome
+
+
+def _nan_to_none(v: Any) -> Any:
+    return None if isinstance(v, float) and math.isnan(v) else v
+
+
+def comparable(rows: Iterable[dict]) -> list[dict]:
+    """Rows without the wall-clock columns, NaN as None, series as lists: for ``==``."""
+    out = []
+    for r in rows:
+        c = {k: _nan_to_none(v) for k, v in r.items() if k not in WALL_CLOCK_COLUMNS}
+        for n in SERIES_COLUMNS:
+            if isinstance(c.get(n), np.ndarray):
+                c[n] = [_nan_to_none(float(x)) for x in c[n]]
+        out.append(c)
+    return out

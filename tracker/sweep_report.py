@@ -1,0 +1,350 @@
+"""Plots and the self-contained report.html of a campaign, from its summary.json.
+
+Maps (heatmaps) of capture probability and mean capture time over the first two
+varied keys that have more than one value — one map per backend and per
+combination of any further keys — or curves with Wilson error bars when only one
+key varies; capture-time box plots; Bar-Shalom NEES band plots for robot and target.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import itertools
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+MAX_FACETS = 8
+MAX_NEES_PANELS = 12
+PAGE_CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
+            "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 6px;"
+            "font-size:90%}th{background:#eee}code{background:#f3f3f3}")
+
+
+def embed_png(path: Path) -> str:
+    """An <img> with the PNG inline (the report is one self-contained file)."""
+    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
+    alt = html.escape(Path(path).stem)
+    return f'<img alt="{alt}" src="data:image/png;base64,{data}" style="max-width:100%">'
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def _cell_label(values: dict) -> str:
+    return ", ".join(f"{k}={_fmt(v)}" for k, v in values.items()) or "base scenario"
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _index(summary: dict) -> dict:
+    return {(tuple(c["values"].get(a["key"]) for a in summary["axes"]), c["backend"]): c
+            for c in summary["cells"]}
+
+
+def _mean_capture_time(c: dict) -> float:
+    d = c.get("capture_time_s")
+    return d["mean"] if d else math.nan
+
+
+def plot_maps(summary: dict, plots: Path) -> list[Path]:
+    """Capture probability and mean capture time over the two main varied keys."""
+    axes = summary["axes"]
+    multi = [i for i, a in enumerate(axes) if len(a["values"]) > 1]
+    if len(multi) < 2:
+        return plot_curves(summary, plots, multi[0] if multi else None)
+    iy, ix = multi[0], multi[1]
+    ay, ax_ = axes[iy], axes[ix]
+    others = [i for i in range(len(axes)) if i not in (iy, ix)]
+    index = _index(summary)
+    backends = list(dict.fromkeys(c["backend"] for c in summary["cells"]))
+    facets = [(b, combo) for b in backends
+              for combo in itertools.product(*(axes[i]["values"] for i in others))][:MAX_FACETS]
+    out = []
+    for what, fname in (("capture probability", "capture_probability_map.png"),
+                        ("mean capture time (s)", "capture_time_map.png")):
+        n = len(facets)
+        cols = min(n, 2)
+        rows = math.ceil(n / cols)
+        fig, grid = plt.subplots(rows, cols, figsize=(6.2 * cols, 4.6 * rows), squeeze=False)
+        for f, (backend, combo) in enumerate(facets):
+            ax = grid[f // cols][f % cols]
+            z = np.full((len(ay["values"]), len(ax_["values"])), np.nan)
+            text = [["" for _ in ax_["values"]] for _ in ay["values"]]
+            for r, vy in enumerate(ay["values"]):
+                for c, vx in enumerate(ax_["values"]):
+                    key = [None] * len(axes)
+                    key[iy], key[ix] = vy, vx
+                    for i, v in zip(others, combo, strict=True):
+                        key[i] = v
+                    cell = index.get((tuple(key), backend))
+                    if cell is None:
+                        continue
+                    cap = cell["capture"]
+                    if what.startswith("capture probability"):
+                        if cap["probability"] is not None:
+                            z[r, c] = cap["probability"]
+                            lo, hi = cap["wilson95"]
+                            text[r][c] = f"{z[r, c]:.2f}\n[{lo:.2f}, {hi:.2f}]\nn={cap['n']}"
+                    else:
+                        z[r, c] = _mean_capture_time(cell)
+                        d = cell.get("capture_time_s")
+                        text[r][c] = (f"{z[r, c]:.1f}\nmedian {d['q50']:.1f}" if d
+                                      else "no capture")
+            if what.startswith("capture probability"):
+                im = ax.imshow(z, origin="lower", cmap="viridis", vmin=0.0, vmax=1.0,
+                               aspect="auto")
+            else:
+                cmap = plt.get_cmap("magma_r").copy()
+                cmap.set_bad("#dddddd")
+                im = ax.imshow(np.ma.masked_invalid(z), origin="lower", cmap=cmap, aspect="auto")
+            fig.colorbar(im, ax=ax, label=what)
+            finite = z[np.isfinite(z)]
+            mid = (finite.min() + finite.max()) / 2 if finite.size else 0.0
+            for r in range(z.shape[0]):
+                for c in range(z.shape[1]):
+                    light = np.isfinite(z[r, c]) and (z[r, c] < mid if what.startswith("capture p")
+                                                      else z[r, c] > mid)
+                    ax.text(c, r, text[r][c], ha="center", va="center", fontsize=8,
+                            color="white" if light else "black")
+            ax.set_xticks(range(len(ax_["values"])), [_fmt(v) for v in ax_["values"]])
+            ax.set_yticks(range(len(ay["values"])), [_fmt(v) for v in ay["values"]])
+            ax.set_xlabel(ax_["key"])
+            ax.set_ylabel(ay["key"])
+            extra = ", ".join(f"{axes[i]['key']}={_fmt(v)}" for i, v in zip(others, combo,
+                                                                             strict=True))
+            ax.set_title(f"{what} [{backend}]" + (f"\n{extra}" if extra else ""), fontsize=10)
+        for f in range(n, rows * cols):
+            grid[f // cols][f % cols].axis("off")
+        out.append(_save(fig, plots / fname))
+    return out
+
+
+def plot_curves(summary: dict, plots: Path, i_axis: int | None) -> list[Path]:
+    """One varied key (or none): capture probability and time against it."""
+    cells = summary["cells"]
+    backends = list(dict.fromkeys(c["backend"] for c in cells))
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    for b in backends:
+        cs = [c for c in cells if c["backend"] == b]
+        if i_axis is None:
+            labels = [b]
+        else:
+            key = summary["axes"][i_axis]["key"]
+            labels = [_fmt(c["values"][key]) for c in cs]
+        x = np.arange(len(cs))
+        p = np.array([c["capture"]["probability"] if c["capture"]["probability"] is not None
+                      else np.nan for c in cs])
+        lo = np.array([c["capture"]["wilson95"][0] for c in cs])
+        hi = np.array([c["capture"]["wilson95"][1] for c in cs])
+        a1.errorbar(x, p, yerr=[p - lo, hi - p], marker="o", capsize=4, label=b)
+        t = np.array([_mean_capture_time(c) for c in cs])
+        a2.plot(x, t, marker="o", label=b)
+        a1.set_xticks(x, labels)
+        a2.set_xticks(x, labels)
+    xlabel = summary["axes"][i_axis]["key"] if i_axis is not None else ""
+    a1.set(ylim=(-0.02, 1.02), ylabel="capture probability (Wilson 95 %)", xlabel=xlabel)
+    a2.set(ylabel="mean capture time (s)", xlabel=xlabel)
+    a1.legend(fontsize=8)
+    return [_save(fig, plots / "capture_probability.png")]
+
+
+def plot_capture_times(summary: dict, plots: Path) -> Path | None:
+    cells = [c for c in summary["cells"] if c.get("capture_time_s")]
+    if not cells:
+        return None
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(cells) + 2), 4))
+    stats = [{"med": c["capture_time_s"]["q50"], "q1": c["capture_time_s"]["q25"],
+              "q3": c["capture_time_s"]["q75"], "whislo": c["capture_time_s"]["q05"],
+              "whishi": c["capture_time_s"]["q95"], "mean": c["capture_time_s"]["mean"],
+              "label": _cell_label(c["values"]).replace(", ", "\n") + f"\n[{c['backend']}]"}
+             for c in cells]
+    ax.bxp(stats, showfliers=False, showmeans=True)
+    ax.set_ylabel("capture time (s): 5-25-50-75-95 %, mean ▲")
+    ax.tick_params(axis="x", labelsize=7)
+    return _save(fig, plots / "capture_time.png")
+
+
+def plot_nees(summary: dict, plots: Path, who: str) -> Path | None:
+    cells = [c for c in summary["cells"] if c["nees"].get(who)][:MAX_NEES_PANELS]
+    if not cells:
+        return None
+    cols = min(3, len(cells))
+    rows = math.ceil(len(cells) / cols)
+    fig, grid = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.2 * rows), squeeze=False)
+    for f, c in enumerate(cells):
+        ax = grid[f // cols][f % cols]
+        d = c["nees"][who]
+        t = np.array(d["t_s"])
+        mean = np.array([np.nan if v is None else v for v in d["mean"]])
+        lo = np.array([np.nan if v is None else v for v in d["lower"]])
+        hi = np.array([np.nan if v is None else v for v in d["upper"]])
+        ax.fill_between(t, lo, hi, color="tab:green", alpha=0.25, step="mid",
+                        label=f"95 % band (N={d['n_trials']})")
+        ax.plot(t, mean, color="tab:blue", lw=1, label="averaged NEES")
+        ax.axhline(d["dof"], color="k", lw=0.7, ls="--", label=f"dof = {d['dof']}")
+        ax.set_yscale("log")
+        ax.set_xlabel("t (s)")
+        ax.set_title(f"{_cell_label(c['values'])} [{c['backend']}]\n{d['verdict']}: "
+                     f"{d['share_inside']:.0%} of steps inside", fontsize=8)
+        if f == 0:
+            ax.legend(fontsize=7)
+    for f in range(len(cells), rows * cols):
+        grid[f // cols][f % cols].axis("off")
+    fig.suptitle(f"{who} NEES averaged over trials (Bar-Shalom)", fontsize=11)
+    return _save(fig, plots / f"nees_{who}.png")
+
+
+def _ci(c: dict) -> str:
+    cap = c["capture"]
+    if cap["probability"] is None:
+        return "—"
+    lo, hi = cap["wilson95"]
+    return f"{cap['probability']:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def _dist(d: dict | None, unit: str = "") -> str:
+    if not d:
+        return "—"
+    return f"{d['q50']:.2f}{unit} [{d['q25']:.2f}–{d['q75']:.2f}]"
+
+
+def _nees_cell(d: dict | None) -> str:
+    if not d:
+        return "—"
+    colour = {"honest": "#070", "optimistic": "#b00", "pessimistic": "#a60"}[d["verdict"]]
+    return (f"<span style='color:{colour}'>{d['verdict']}</span> {d['share_inside']:.0%} in; "
+            f"mean {d['time_mean']:.2f}/{d['dof']}")
+
+
+def _num(v, fmt=".3f") -> str:
+    return "—" if v is None else format(v, fmt)
+
+
+def answers(summary: dict) -> list[str]:
+    """Plain sentences: where the robot catches the target, how fast, is the filter honest."""
+    out = []
+    for b in dict.fromkeys(c["backend"] for c in summary["cells"]):
+        cs = [c for c in summary["cells"] if c["backend"] == b]
+        sure = [c for c in cs if c["capture"]["n"] and c["capture"]["wilson95"][0] >= 0.9]
+        never = [c for c in cs if c["capture"]["n"] and c["capture"]["wilson95"][1] <= 0.1]
+        best = sorted((c for c in cs if c.get("capture_time_s")),
+                      key=lambda c: (-(c["capture"]["probability"] or 0), c["capture_time_s"]["q50"]))
+        line = [f"<b>{html.escape(b)} world.</b>"]
+        line.append(f"Captures reliably (Wilson lower bound ≥ 0.9) in {len(sure)} of {len(cs)} "
+                    "cells" + (": " + "; ".join(html.escape(_cell_label(c["values"])) for c in sure)
+                               if sure and len(sure) <= 8 else "") + ".")
+        if never:
+            line.append("Practically never (upper bound ≤ 0.1): "
+                        + "; ".join(html.escape(_cell_label(c["values"])) for c in never) + ".")
+        if best:
+            c = best[0]
+            line.append(f"Best: {html.escape(_cell_label(c['values']))}, P = {_ci(c)}, median "
+                        f"capture {c['capture_time_s']['q50']:.2f} s.")
+            fast = min(best, key=lambda c: c["capture_time_s"]["q50"])
+            if fast is not c:
+                line.append(f"Fastest median capture: {html.escape(_cell_label(fast['values']))} "
+                            f"({fast['capture_time_s']['q50']:.2f} s, P = {_ci(fast)}).")
+        for who in ("robot", "target"):
+            ds = [c["nees"].get(who) for c in cs if c["nees"].get(who)]
+            if ds:
+                verdicts = {v: sum(d["verdict"] == v for d in ds)
+                            for v in ("honest", "optimistic", "pessimistic")}
+                said = ", ".join(f"{n} {v}" for v, n in verdicts.items() if n)
+                line.append(f"{who.capitalize()} filter (averaged NEES vs χ² band): {said} "
+                            f"of {len(ds)} cells; median share of steps inside "
+                            f"{np.median([d['share_inside'] for d in ds]):.0%}.")
+        cov = [c["mean_ellipse95_coverage_robot"] for c in cs
+               if c.get("mean_ellipse95_coverage_robot") is not None]
+        if cov:
+            line.append(f"Robot 95 % ellipse coverage {min(cov):.2f}–{max(cov):.2f} across cells "
+                        "(0.95 when honest).")
+        out.append(" ".join(line))
+    return out
+
+
+def cells_table(summary: dict) -> str:
+    keys = [a["key"] for a in summary["axes"]]
+    head = "".join(f"<th>{html.escape(k)}</th>" for k in keys) + (
+        "<th>backend</th><th>n</th><th>failed</th><th>P(capture) [Wilson 95 %]</th>"
+        "<th>capture time s, median [IQR]</th><th>miss distance m, median [IQR]</th>"
+        "<th>robot NEES</th><th>target NEES</th><th>ellipse95 robot</th>"
+        "<th>ellipse95 target</th><th>robot RMSE m</th><th>target RMSE m</th>")
+    body = []
+    for c in summary["cells"]:
+        tds = [_fmt(c["values"][k]) for k in keys] + [
+            c["backend"], str(c["n_trials"]), str(c["n_failed"]), _ci(c),
+            _dist(c.get("capture_time_s")), _dist(c.get("min_range_m"))]
+        cells = "".join(f"<td>{html.escape(t)}</td>" for t in tds)
+        cells += f"<td>{_nees_cell(c['nees'].get('robot'))}</td>"
+        cells += f"<td>{_nees_cell(c['nees'].get('target'))}</td>"
+        cells += "".join(f"<td>{_num(c.get(k))}</td>" for k in (
+            "mean_ellipse95_coverage_robot", "mean_ellipse95_coverage_target",
+            "mean_robot_pos_rmse_m", "mean_target_pos_rmse_m"))
+        body.append(f"<tr>{cells}</tr>")
+    return (f"<table><tr>{head}</tr>{''.join(body)}</table>")
+
+
+def write_sweep_report(summary: dict, out_dir: str | Path) -> Path:
+    """Write plots/ and report.html (images embedded) into ``out_dir``."""
+    out_dir = Path(out_dir)
+    plots = out_dir / "plots"
+    plots.mkdir(parents=True, exist_ok=True)
+    maps = plot_maps(summary, plots)
+    times = plot_capture_times(summary, plots)
+    nees = [p for p in (plot_nees(summary, plots, "robot"), plot_nees(summary, plots, "target"))
+            if p is not None]
+    camp = summary["campaign"]
+    run = summary.get("run", {})
+    status = ("complete" if summary["complete"] else
+              "<b style='color:#b00'>incomplete</b> (run the same command again to resume)")
+    vary = "; ".join(f"{html.escape(k)} = {', '.join(_fmt(v) for v in vs)}"
+                     for k, vs in camp["vary"].items()) or "nothing (the base scenario only)"
+    speed = (f" Last run: {run['trials_run']} trials in {run['wall_time_s']:.1f} s "
+             f"({run['trials_per_s']:.2f} trials/s, {html.escape(str(run['executor']))})."
+             if run.get("trials_run") else "")
+    img = "".join
+    doc = (
+        "<!doctype html><html><head><meta charset='utf-8'>"
+        f"<title>sweep: {html.escape(camp['scenario_name'])}</title><style>{PAGE_CSS}"
+        "</style></head><body>"
+        f"<h1>Sweep of {html.escape(camp['scenario_name'])}</h1>"
+        f"<p>Varied: {vary}. {camp['trials']} trials per cell, backends "
+        f"{', '.join(camp['backends'])}. {summary['n_trials_done']} of "
+        f"{camp['n_trials_planned']} trials done, {summary['n_failed']} failed; {status}.{speed}</p>"
+        "<h2>Answers</h2>" + "".join(f"<p>{a}</p>" for a in answers(summary)) +
+        "<h2>Capture maps</h2>" + img(f"<p>{embed_png(p)}</p>" for p in maps) +
+        (f"<h2>Capture time</h2><p>{embed_png(times)}</p>" if times else "") +
+        "<h2>Cells</h2>" + cells_table(summary) +
+        "<h2>Filter consistency (Bar-Shalom averaged NEES)</h2>"
+        "<p>Averaged over the trials still running at each step, against the two-sided 95 % "
+        "χ² band for that many trials. Above the band: the filter claims more certainty than "
+        "it has (optimistic); below: pessimistic.</p>"
+        + img(f"<p>{embed_png(p)}</p>" for p in nees) +
+        "<h2>Definitions</h2><table>" +
+        "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>"
+                for k, v in summary["definitions"].items()) +
+        f"<tr><td>seed rule</td><td>{html.escape(camp['seed_rule'])}</td></tr></table>"
+        "<p>Numbers: <code>summary.json</code>; one row per trial: <code>results.parquet</code>; "
+        "base scenario: <code>scenario.toml</code>.</p></body></html>")
+    path = out_dir / "report.html"
+    tmp = path.with_suffix(".html.tmp")
+    tmp.write_text(doc, encoding="utf-8")
+    tmp.replace(path)
+    return path
