@@ -28,7 +28,7 @@ P_FALSE = 1e-5
 @pytest.fixture(scope="module")
 def out(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("reproduce")
-    rp.reproduce(d, progress=False, n_samples=N_SAMPLES)
+    rp.reproduce(d, progress=False, n_samples=N_SAMPLES, n_ekf_runs=10)
     return d
 
 
@@ -323,19 +323,26 @@ def test_literal_ellipse_of_the_seed_draws_the_minor_axis_along_phi():
 # ---- figs 12-14: the EKF redo is honest --------------------------------------------
 
 def test_ekf_redo_is_consistent_by_seeded_monte_carlo():
-    """Mean NEES over 40 seeded runs of both bodies inside the chi-square band (3 dof)."""
+    """NEES of the EKF redo averages the state dimension 3 (honest covariance).
+
+    Runs are independent: the mean over 60 runs is within the normal bound of the
+    per-run means' spread; and at each step the run average times 60 is chi^2(180), so
+    nearly every step lies inside that step's two-sided 1 - P_FALSE band.
+    """
     from tracker import _seed_code
 
     lit = _seed_code.path_planning()
     rng = np.random.default_rng(7)
-    total, dof = 0.0, 0
-    for _ in range(40):
-        for motion in (lit["robot_motion"], lit["dest_motion"]):
-            r = rp.ekf_redo(motion, rng)
-            total += r["nees"].sum()
-            dof += 3 * r["nees"].size
-    lo, hi = chi2.ppf([P_FALSE / 2, 1 - P_FALSE / 2], dof)
-    assert lo < total < hi, (total / (dof / 3), lo / (dof / 3), hi / (dof / 3))
+    n_runs = 60
+    z = norm.ppf(1 - P_FALSE / 2)
+    for motion in (lit["robot_motion"], lit["dest_motion"]):
+        nees = np.array([rp.ekf_redo(motion, rng)["nees"][1:] for _ in range(n_runs)])
+        run_means = nees.mean(axis=1)
+        se = run_means.std(ddof=1) / math.sqrt(n_runs)
+        assert abs(run_means.mean() - 3.0) < z * se, (run_means.mean(), se)
+        lo, hi = chi2.ppf([P_FALSE / 2, 1 - P_FALSE / 2], 3 * n_runs) / n_runs
+        per_step = nees.mean(axis=0)
+        assert np.mean((per_step > lo) & (per_step < hi)) >= 0.9, per_step
 
 
 def test_ekf_redo_jacobians_by_finite_differences():

@@ -289,9 +289,11 @@ def navlaw_summary(table: dict[str, np.ndarray], N: float, c_rad: float) -> dict
     within = np.flatnonzero(rng <= step_m)
     seg = np.hypot(np.diff(table["robot_x_m"]), np.diff(table["robot_y_m"]))
     first = int(within[0]) if within.size else None
-    # The first closest approach: the first step after which the range grows again.
-    grows = np.flatnonzero(np.diff(rng) > 0)
-    closest = int(grows[0]) if grows.size else rng.size - 1
+    # The first closest approach: from the first step within one step's travel, on
+    # while the range still shrinks.
+    closest = int(np.argmin(rng)) if first is None else first
+    while first is not None and closest + 1 < rng.size and rng[closest + 1] < rng[closest]:
+        closest += 1
     return {
         "N": N, "c_rad": c_rad,
         "n_rows": int(t.size),
@@ -441,6 +443,30 @@ def ekf_redo(motion: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarr
     return {"x": xs, "P": ps, "z": np.array(zs), "nees": nees, "truth": truth[1:]}
 
 
+def ekf_consistency(motion: np.ndarray, rng: np.random.Generator, n_runs: int
+                    ) -> dict[str, Any]:
+    """Seeded Monte Carlo of :func:`ekf_redo`: is its covariance honest?
+
+    NEES e^T P^-1 e (heading wrapped) averages 3 for an honest filter. Runs are
+    independent, so at each step the run average times n_runs is chi^2(3 n_runs); the
+    share of steps inside that 95 % band should be about 0.95. Steps within a run are
+    correlated, so the per-run means are judged by their spread across runs.
+    """
+    from scipy.stats import chi2
+
+    nees = np.array([ekf_redo(motion, rng)["nees"][1:] for _ in range(n_runs)])
+    per_step = nees.mean(axis=0)
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * n_runs) / n_runs
+    run_means = nees.mean(axis=1)
+    return {
+        "n_runs": int(n_runs),
+        "nees_mean": float(nees.mean()),
+        "nees_mean_standard_error": float(run_means.std(ddof=1) / math.sqrt(n_runs)),
+        "per_step_95_band": [float(lo), float(hi)],
+        "share_of_steps_in_band": float(np.mean((per_step >= lo) & (per_step <= hi))),
+    }
+
+
 def kf_path(rng: np.random.Generator) -> dict[str, Any]:
     """Figs 12-14: the literal port and the EKF redo for robot and destination."""
     lit = _seed_code.path_planning()
@@ -450,8 +476,6 @@ def kf_path(rng: np.random.Generator) -> dict[str, Any]:
 
 
 def kf_path_summary(path: dict[str, Any]) -> dict[str, Any]:
-    from scipy.stats import chi2
-
     lit = path["literal"]
     out: dict[str, Any] = {"n_steps": int(lit["X_C"].shape[0]),
                            "ellipse_steps": list(ELLIPSE_STEPS)}
@@ -461,8 +485,6 @@ def kf_path_summary(path: dict[str, Any]) -> dict[str, Any]:
         lit_err = lit[state_key][2:, :2] - motion[2:, :2]
         ekf = path[body]
         e = ekf["x"][1:, :2] - ekf["truth"][1:, :2]
-        n = ekf["nees"].size - 1
-        lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
         ellipses = {}
         for k in ELLIPSE_STEPS:
             lit_cov = lit[cov_key][k - 1][:2, :2]
@@ -480,8 +502,7 @@ def kf_path_summary(path: dict[str, Any]) -> dict[str, Any]:
             "measurement_position_error_rms_m": float(np.sqrt(np.mean(np.sum(
                 (ekf["z"][1:, :2] - ekf["truth"][1:, :2]) ** 2, 1)))),
             "ekf_final_variance_diag": np.diag(ekf["P"][-1]).tolist(),
-            "ekf_nees_mean": float(ekf["nees"][1:].mean()),
-            "ekf_nees_mean_95_bounds": [float(lo), float(hi)],
+            "ekf_nees_mean_this_run": float(ekf["nees"][1:].mean()),
             "ellipses": ellipses,
         }
     final_heading = float(lit["dest_motion"][-1, 2])
@@ -601,7 +622,8 @@ def plot_navlaw(tables: dict[tuple[int, int], dict[str, np.ndarray]],
     """Paths up to the first approach within one step (dots, as the seed), then
     ``after_capture_s`` of the post-capture motion (faint line)."""
     plt = _plt()
-    fig, axes = plt.subplots(1, len(runs), figsize=(4.6 * len(runs), 5.4), layout="constrained")
+    fig, axes = plt.subplots(1, len(runs), figsize=(3.7 * len(runs) + 0.6, 6.4),
+                             layout="constrained")
     for ax, (N, c) in zip(np.atleast_1d(axes), runs, strict=True):
         t = tables[(N, c)]
         rng = np.hypot(t["target_x_m"] - t["robot_x_m"], t["target_y_m"] - t["robot_y_m"])
@@ -619,17 +641,20 @@ def plot_navlaw(tables: dict[tuple[int, int], dict[str, np.ndarray]],
         ax.plot(t["target_x_m"][0], t["target_y_m"][0], "ko", mfc="none")
         if within.size:
             ax.plot(t["robot_x_m"][end - 1], t["robot_y_m"][end - 1], "k*", ms=9,
-                    label=f"within 1 m at t = {t['t_s'][end - 1]:.2f} s")
+                    label="first within 1 m (one step)")
+            ax.text(0.03, 0.97, f"within 1 m at t = {t['t_s'][end - 1]:.2f} s",
+                    transform=ax.transAxes, va="top", fontsize=8)
         xs = np.concatenate([t["robot_x_m"][:end], t["target_x_m"][:end]])
         ys = np.concatenate([t["robot_y_m"][:end], t["target_y_m"][:end]])
         ax.set_xlim(xs.min() - 3, xs.max() + 3)
-        ax.set_ylim(ys.min() - 3, ys.max() + 5)
+        ax.set_ylim(ys.min() - 3, ys.max() + 8)
         ax.set_aspect("equal")
         ax.grid(alpha=0.3)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_title(f"N = {N}, c = {c} rad")
-        ax.legend(fontsize=7, loc="lower right")
+    handles, labels = np.atleast_1d(axes)[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=8)
     fig.suptitle(title)
     _save(fig, path)
 
@@ -943,16 +968,19 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
     add(_img(plots["fig14"]))
     add("<table><tr><th></th><th>literal: ‖X − motion‖ rms (m)</th>"
         "<th>EKF: position error rms (m)</th><th>observation error rms (m)</th>"
-        "<th>EKF mean NEES (95 % band)</th><th>literal final diag</th>"
+        "<th>EKF mean NEES: this run; Monte Carlo ± s.e. (runs)</th>"
+        "<th>steps in the 95 % NEES band</th><th>literal final diag</th>"
         "<th>EKF final diag</th></tr>")
     for body in ("robot", "dest"):
         b = kp[body]
-        lo, hi = b["ekf_nees_mean_95_bounds"]
+        mc = b["ekf_consistency"]
         add(f"<tr><th>{'robot' if body == 'robot' else 'destination'}</th>"
             f"<td>{_fmt(b['literal_position_error_rms_m'])}</td>"
             f"<td>{_fmt(b['ekf_position_error_rms_m'])}</td>"
             f"<td>{_fmt(b['measurement_position_error_rms_m'])}</td>"
-            f"<td>{b['ekf_nees_mean']:.2f} ({lo:.2f}–{hi:.2f})</td>"
+            f"<td>{b['ekf_nees_mean_this_run']:.2f}; {mc['nees_mean']:.3f} ± "
+            f"{mc['nees_mean_standard_error']:.3f} ({mc['n_runs']})</td>"
+            f"<td>{100 * mc['share_of_steps_in_band']:.0f} %</td>"
             f"<td>{', '.join(f'{v:.3g}' for v in b['literal_final_variance_diag'])}</td>"
             f"<td>{', '.join(f'{v:.3g}' for v in b['ekf_final_variance_diag'])}</td></tr>")
     add("</table>")
@@ -974,7 +1002,7 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
         "observations truth + N(0, 0.3 I) with the heading residual wrapped; the Joseph-form "
         "update (filterpy's ExtendedKalmanFilter); P starts at 0.93 I as the listing's page 2. "
         "Its covariance settles within a few steps below the measurement variance, its mean "
-        "NEES is checked against the χ² band, and its ellipses are tilted because the "
+        "NEES is checked by seeded Monte Carlo against the χ² band, and its ellipses are tilted because the "
         "heading couples into position. In the project's own runs robot and target share one "
         "joint EKF (<code>tracker.estimation.JointEstimator</code>) driven by wheel odometry "
         "and range/bearing observations.</div>")
@@ -999,7 +1027,7 @@ def _jsonable(x: Any) -> Any:
 
 
 def reproduce(out_dir: Path, *, progress: bool = True, n_samples: int = 1_000_000,
-              seed: int = 2010) -> dict:
+              n_ekf_runs: int = 200, seed: int = 2010) -> dict:
     """Regenerate the seed's figures 6-14 into ``out_dir``.
 
     Writes ``navlaw_N{N}_c{c}.csv`` (five runs), ``kf_ellipses.csv``,
@@ -1011,6 +1039,7 @@ def reproduce(out_dir: Path, *, progress: bool = True, n_samples: int = 1_000_00
       out_dir: created if missing.
       progress: one line per stage on stderr.
       n_samples: Monte Carlo samples for figs 6-8.
+      n_ekf_runs: seeded runs of the figs 12-14 EKF redo for its NEES check.
       seed: seeds numpy's default_rng (Monte Carlo and the EKF redo's noise streams).
 
     Returns:
@@ -1019,7 +1048,8 @@ def reproduce(out_dir: Path, *, progress: bool = True, n_samples: int = 1_000_00
     out_dir = Path(out_dir)
     plot_dir = out_dir / "plots"
     plot_dir.mkdir(parents=True, exist_ok=True)
-    mc_rng, ekf_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
+    mc_rng, ekf_rng, nees_rng = (np.random.default_rng(s)
+                                 for s in np.random.SeedSequence(seed).spawn(3))
     plots: dict[str, Path] = {}
 
     _log(progress, f"figs 6-8: Monte Carlo of the sensor, {n_samples:,} samples")
@@ -1062,6 +1092,8 @@ def reproduce(out_dir: Path, *, progress: bool = True, n_samples: int = 1_000_00
         _write_csv(out_dir / f"kf_path_literal_{name}.csv",
                    {"x": lit[key][:, 0], "y": lit[key][:, 1], "w": lit[key][:, 2]})
     kps = kf_path_summary(path_data)
+    for body, key in (("robot", "robot_motion"), ("dest", "dest_motion")):
+        kps[body]["ekf_consistency"] = ekf_consistency(lit[key], nees_rng, n_ekf_runs)
     plots["fig12"] = plot_dir / "fig12_kf_path.png"
     plots["fig13"] = plot_dir / "fig13_covariance.png"
     plots["fig14"] = plot_dir / "fig14_ellipses_steps_1_15.png"
