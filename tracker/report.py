@@ -1,96 +1,1090 @@
-"""Plots and a self-contained HTML report for one run."""
+"""Plots and a self-contained HTML report for one run, and the pieces other reports reuse.
+
+``write_run_report(result, out_dir)`` writes ``out_dir/plots/*.png`` and
+``out_dir/report.html`` (every image embedded as base64, no external reference):
+
+  trajectory.png   truth, estimate and dead reckoning of robot and target, 95 % error
+                   ellipses every few steps, landmarks, friction patches, capture point
+  range.png        true and measured range, capture radius
+  errors.png       estimate - truth of robot x, y, heading and target x, y with +-2 sigma
+  consistency.png  NEES (robot 3 dof, target 4 or 5) and NIS (2 dof) with chi-square bounds
+  drift.png        dead-reckoning error against its own predicted +-2 sigma
+  wheels.png       physics runs only: slip, torque, commanded and measured wheel speed
+
+Building blocks for the comparison report (``tracker compare``): the axes-level
+``plot_*`` functions draw one run onto a given matplotlib ``Axes`` (with a label
+prefix and a palette, so two runs can share one set of axes); ``nees_bounds`` and
+``chi2_interval`` give chi-square bounds; ``html_page``, ``embed_png``,
+``figure_html``, ``metrics_table`` and ``scenario_html`` build the page.
+
+Figures are built with :class:`matplotlib.figure.Figure` directly (no pyplot, no
+global state), so this module can be used from threads and never opens a window.
+"""
 
 from __future__ import annotations
 
 import base64
 import html
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Ellipse, Patch, Rectangle
+from matplotlib.ticker import FuncFormatter, LogLocator, NullLocator
+from scipy.stats import chi2
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+from tracker import scenario as scenario_mod
+from tracker.estimation import error_ellipse
+from tracker.runner import PHYSICS_COLUMNS, RunResult
+from tracker.state import wrap_angle_array
 
-from tracker import scenario as scenario_mod  # noqa: E402
-from tracker.runner import RunResult  # noqa: E402
+#: Probability of every bound, band and ellipse in the report.
+PROBABILITY = 0.95
+#: About this many error ellipses per track on the trajectory plot.
+N_ELLIPSES = 18
+#: Length of the moving window of the NEES/NIS averages, seconds.
+WINDOW_S = 2.0
+DPI = 100
+
+ROBOT_DOF = 3
+NIS_DOF = 2
 
 
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+# ---- chi-square bounds ------------------------------------------------------------
 
 
-def plot_trajectory(result: RunResult, path: Path) -> Path:
+def _check_probability(probability: float) -> None:
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f"probability must be in (0, 1), got {probability}")
+
+
+def chi2_interval(dof: float, probability: float = PROBABILITY) -> tuple[float, float]:
+    """Two-sided interval that holds ``probability`` of a chi-square(dof) variable.
+
+    Returns (lo, hi) with P(X < lo) = P(X > hi) = (1 - probability) / 2.
+    """
+    _check_probability(probability)
+    if not dof > 0:
+        raise ValueError(f"dof must be > 0, got {dof}")
+    tail = 0.5 * (1.0 - probability)
+    return float(chi2.ppf(tail, dof)), float(chi2.ppf(1.0 - tail, dof))
+
+
+def nees_bounds(dof: int, n_runs: int = 1, probability: float = PROBABILITY) -> tuple[float, float]:
+    """Bounds on the average of ``n_runs`` independent NEES (or NIS) values of ``dof``.
+
+    For an honest filter each value is chi-square(dof), so n * mean is
+    chi-square(n * dof) (Bar-Shalom, Li & Kirubarajan 2001, sec. 5.4.2); the bounds
+    are that interval divided by n. ``n_runs = 1`` gives the single-value (pointwise)
+    bounds; the same formula bounds a time average over n samples if they are
+    independent (true of NIS, only roughly of NEES at consecutive steps).
+
+    Args:
+      dof: state (NEES) or measurement (NIS) dimension, > 0.
+      n_runs: number of values averaged, >= 1.
+      probability: in (0, 1).
+
+    Returns:
+      (lo, hi).
+    """
+    if n_runs < 1:
+        raise ValueError(f"n_runs must be >= 1, got {n_runs}")
+    lo, hi = chi2_interval(n_runs * dof, probability)
+    return lo / n_runs, hi / n_runs
+
+
+def moving_mean(t: np.ndarray, values: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Trailing mean over the last ``window`` finite samples (NaN rows skipped).
+
+    Returns (t_end, mean), one entry per complete window, t_end the time of its last sample.
+    """
+    ok = np.isfinite(values)
+    tv, v = np.asarray(t)[ok], np.asarray(values)[ok]
+    if window < 1 or v.size < window:
+        return np.empty(0), np.empty(0)
+    c = np.concatenate(([0.0], np.cumsum(v)))
+    return tv[window - 1:], (c[window:] - c[:-window]) / window
+
+
+def target_dof(scenario) -> int:
+    """Dimension of the filter's target block: 4 (cv) or 5 (ctrv)."""
+    return 5 if scenario.estimation.target_model == "ctrv" else 4
+
+
+@dataclass(frozen=True, slots=True)
+class Check:
+    """What a metric should be: a chi-square interval (lo, hi) or an expected value."""
+
+    lo: float | None = None
+    hi: float | None = None
+    expected: float | None = None
+    note: str = ""
+
+    def passes(self, value) -> bool | None:
+        if self.lo is None or value is None or not isinstance(value, int | float):
+            return None
+        return bool(self.lo <= value <= self.hi)
+
+
+def windows(result: RunResult) -> tuple[int, int]:
+    """(NEES window in control steps, NIS window in observations) for WINDOW_S."""
+    sc = result.scenario
+    return (max(5, round(WINDOW_S / sc.sim.control_dt_s)),
+            max(5, round(WINDOW_S * sc.sensor.rate_hz)))
+
+
+def consistency_checks(result: RunResult, probability: float = PROBABILITY) -> dict[str, Check]:
+    """Chi-square bounds for the run's mean NEES and NIS, and the coverage targets.
+
+    A run's mean over n samples is bounded by ``nees_bounds(dof, n)``: the samples
+    are treated as independent, which is strict for NEES (consecutive steps are
+    correlated), so a small excursion is a hint and a large one a verdict.
+    """
     t = result.table
-    fig, ax = plt.subplots(figsize=(7, 6))
-    ax.plot(t["robot_x_m"], t["robot_y_m"], color="tab:blue", label="robot (truth)")
-    ax.plot(t["est_robot_x_m"], t["est_robot_y_m"], "--", color="tab:blue", lw=1,
-            label="robot (estimate)")
-    ax.plot(t["odo_x_m"], t["odo_y_m"], ":", color="tab:gray", label="dead reckoning")
-    ax.plot(t["target_x_m"], t["target_y_m"], color="tab:red", label="target (truth)")
-    ax.plot(t["est_target_x_m"], t["est_target_y_m"], "--", color="tab:red", lw=1,
-            label="target (estimate)")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
+    out: dict[str, Check] = {}
+    for key, col, dof in (("nees_robot_mean", "nees_robot", ROBOT_DOF),
+                          ("nees_target_mean", "nees_target", target_dof(result.scenario)),
+                          ("nis_mean", "nis", NIS_DOF)):
+        n = int(np.sum(np.isfinite(t[col]))) if col in t else 0
+        if n:
+            lo, hi = nees_bounds(dof, n, probability)
+            out[key] = Check(lo=lo, hi=hi, expected=float(dof),
+                             note=f"{dof} dof, mean of {n} samples")
+    pct = f"{100 * probability:.0f} %"
+    for key in ("ellipse95_coverage_robot", "ellipse95_coverage_target"):
+        out[key] = Check(expected=probability, note=f"expected about {pct}")
+    return out
+
+
+# ---- palettes and small helpers ---------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Palette:
+    """Colours of one run's lines; a comparison gives each run its own palette."""
+
+    robot: str = "#1f6fb4"
+    target: str = "#d0342c"
+    odometry: str = "#7a7a7a"
+    measured: str = "#e08a00"
+
+
+DEFAULT_PALETTE = Palette()
+#: A second palette for overlaying another run (e.g. physics over ideal).
+ALT_PALETTE = Palette(robot="#2a9d5c", target="#8e44ad", odometry="#b08d57", measured="#c2185b")
+
+_TEXT = "#333333"
+_GRID = dict(color="#dddddd", linewidth=0.6)
+
+
+def _style_axes(ax) -> None:
+    ax.grid(True, **_GRID)
+    ax.set_axisbelow(True)
+    for side in ("top", "right"):
+        ax.spines[side].set_visible(False)
+    ax.tick_params(labelsize=8.5, colors=_TEXT)
+    ax.xaxis.label.set_size(9.5)
+    ax.yaxis.label.set_size(9.5)
+
+
+def _log_y(ax) -> None:
+    """Log y axis with plain decade labels (0.1, 1, 10): no mathtext, no minor ticks (fast)."""
+    ax.set_yscale("log")
+    ax.yaxis.set_major_locator(LogLocator(base=10.0, numticks=12))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
+    ax.yaxis.set_minor_locator(NullLocator())
+
+
+def _col(table: Mapping[str, np.ndarray], name: str) -> np.ndarray | None:
+    v = table.get(name)
+    if v is None or not np.any(np.isfinite(v)):
+        return None
+    return v
+
+
+def _has_estimate(result: RunResult) -> bool:
+    return result.scenario.estimation.enabled and _col(result.table, "est_target_x_m") is not None
+
+
+def has_physics_columns(result: RunResult) -> bool:
+    return all(c in result.table for c in PHYSICS_COLUMNS)
+
+
+def capture_index(result: RunResult) -> int | None:
+    """Row of the capture, or None if the target was not caught."""
+    ct = result.metrics.get("capture_time_s")
+    if not result.metrics.get("captured") or ct is None:
+        return None
+    t = result.table["t_s"]
+    return int(np.argmin(np.abs(t - ct)))
+
+
+def _empty_note(ax, text: str) -> None:
+    ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center",
+            color="#888888", fontsize=9, style="italic")
+
+
+def _status_text(result: RunResult) -> str:
+    m = result.metrics
+    if result.failure:
+        return "FAILED"
+    if m.get("captured"):
+        return f"captured at {m['capture_time_s']:.2f} s"
+    return "not captured"
+
+
+# ---- axes-level plots (reusable) ----------------------------------------------------
+
+
+def ellipse_rows(n_rows: int, n_ellipses: int = N_ELLIPSES) -> np.ndarray:
+    """Rows at which to draw ellipses: evenly spaced, first and last included."""
+    if n_rows <= 0:
+        return np.empty(0, dtype=int)
+    every = max(1, math.ceil((n_rows - 1) / max(1, n_ellipses - 1)))
+    rows = list(range(0, n_rows, every))
+    if rows[-1] != n_rows - 1:
+        rows.append(n_rows - 1)
+    return np.array(rows, dtype=int)
+
+
+def add_error_ellipses(ax, x: np.ndarray, y: np.ndarray, cxx: np.ndarray, cxy: np.ndarray,
+                       cyy: np.ndarray, rows: Sequence[int], *, color: str,
+                       probability: float = PROBABILITY, label: str | None = None) -> list[Ellipse]:
+    """Add the ``probability`` error ellipse of each row as an Ellipse patch.
+
+    Args:
+      x, y: ellipse centres (m), (n,).
+      cxx, cxy, cyy: position covariance entries (m^2), (n,).
+      rows: which rows to draw; rows with a non-finite or non-PSD covariance are skipped.
+
+    Returns:
+      The patches added (the first carries ``label``).
+    """
+    patches = []
+    for i in rows:
+        c = np.array([[cxx[i], cxy[i]], [cxy[i], cyy[i]]])
+        if not (np.all(np.isfinite(c)) and np.isfinite(x[i]) and np.isfinite(y[i])):
+            continue
+        try:
+            a, b, ang = error_ellipse(c, probability)
+        except ValueError:
+            continue
+        e = Ellipse((x[i], y[i]), 2 * a, 2 * b, angle=math.degrees(ang), facecolor=color,
+                    alpha=0.9, edgecolor=color, linewidth=0.9, fill=False,
+                    label=label if not patches else None, zorder=4)
+        ax.add_patch(e)
+        patches.append(e)
+    return patches
+
+
+def plot_trajectories(ax, result: RunResult, *, label_prefix: str = "",
+                      palette: Palette = DEFAULT_PALETTE, n_ellipses: int = N_ELLIPSES,
+                      probability: float = PROBABILITY, decorations: bool = True) -> None:
+    """Truth, estimate, dead reckoning and error ellipses of one run on ``ax``.
+
+    Args:
+      ax: a matplotlib Axes (its aspect is set equal).
+      label_prefix: prepended to every legend label (e.g. "physics: ").
+      palette: line colours.
+      n_ellipses: about this many ellipses per track (robot and target).
+      probability: of the ellipses.
+      decorations: draw landmarks, friction patches and start markers (set False for
+        the second run on shared axes).
+    """
+    t = result.table
+    p, pre = palette, label_prefix
+    pct = f"{100 * probability:.0f} %"
+    sc = result.scenario
+    if decorations:
+        _draw_patches(ax, result)
+        for j, lm in enumerate(sc.estimation.landmarks):
+            ax.plot(lm.x_m, lm.y_m, marker="^", ms=9, color="#222222", ls="none", zorder=6,
+                    label="landmark" if j == 0 else None)
+    ax.plot(t["robot_x_m"], t["robot_y_m"], color=p.robot, lw=1.8, label=f"{pre}robot truth",
+            zorder=3)
+    ax.plot(t["odo_x_m"], t["odo_y_m"], color=p.odometry, lw=1.2, ls=(0, (1, 1.5)),
+            label=f"{pre}robot dead reckoning", zorder=3)
+    estimate = _has_estimate(result)
+    if estimate:
+        ax.plot(t["est_robot_x_m"], t["est_robot_y_m"], color=p.robot, lw=1.1, ls="--",
+                alpha=0.85, label=f"{pre}robot estimate", zorder=3)
+    ax.plot(t["target_x_m"], t["target_y_m"], color=p.target, lw=1.8, label=f"{pre}target truth",
+            zorder=3)
+    if estimate:
+        ax.plot(t["est_target_x_m"], t["est_target_y_m"], color=p.target, lw=1.1, ls="--",
+                alpha=0.85, label=f"{pre}target estimate", zorder=3)
+    rows = ellipse_rows(t["t_s"].size, n_ellipses)
+    add_error_ellipses(ax, t["est_robot_x_m"], t["est_robot_y_m"], t["est_robot_cov_xx_m2"],
+                       t["est_robot_cov_xy_m2"], t["est_robot_cov_yy_m2"], rows, color=p.robot,
+                       probability=probability, label=f"{pre}robot {pct} ellipse")
+    if estimate:
+        add_error_ellipses(ax, t["est_target_x_m"], t["est_target_y_m"],
+                           t["est_target_cov_xx_m2"], t["est_target_cov_xy_m2"],
+                           t["est_target_cov_yy_m2"], rows, color=p.target,
+                           probability=probability, label=f"{pre}target {pct} ellipse")
+    if decorations:
+        ax.plot(t["robot_x_m"][0], t["robot_y_m"][0], "o", color=p.robot, ms=7, mfc="white",
+                mew=1.8, zorder=6, label="start")
+        ax.plot(t["target_x_m"][0], t["target_y_m"][0], "o", color=p.target, ms=7, mfc="white",
+                mew=1.8, zorder=6)
+    _draw_end(ax, result, palette, pre)
+    ax.set_xlabel("x (m, east)")
+    ax.set_ylabel("y (m, north)")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(fontsize=8)
-    ax.set_title(f"{result.scenario.name} [{result.backend}]")
-    return _save(fig, path)
+    _style_axes(ax)
 
 
-def plot_range(result: RunResult, path: Path) -> Path:
+def _draw_patches(ax, result: RunResult) -> None:
+    patches = result.scenario.physics.patches
+    if not patches or result.backend == "ideal":
+        return
+    for j, pt in enumerate(patches):
+        ax.add_patch(Rectangle((pt.x_min_m, pt.y_min_m), pt.x_max_m - pt.x_min_m,
+                               pt.y_max_m - pt.y_min_m, facecolor="#f5d76e", alpha=0.35,
+                               edgecolor="#c9a227", hatch="//", lw=0.8, zorder=1,
+                               label="friction patch" if j == 0 else None))
+        ax.text(0.5 * (pt.x_min_m + pt.x_max_m), 0.5 * (pt.y_min_m + pt.y_max_m),
+                f"μ = {pt.friction:g}", ha="center", va="center", fontsize=8, color="#7a5c00",
+                zorder=2)
+
+
+def _draw_end(ax, result: RunResult, palette: Palette, pre: str) -> None:
+    """Capture point (star and capture circle), or the closest approach, or the failure point."""
     t = result.table
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    ax.plot(t["t_s"], t["range_m"], label="true range")
-    ax.plot(t["t_s"], t["meas_range_m"], ".", ms=2, label="measured")
-    ax.axhline(result.scenario.sim.capture_radius_m, color="k", lw=0.8, ls="--",
-               label="capture radius")
+    i = capture_index(result)
+    if i is not None:
+        ax.plot(t["robot_x_m"][i], t["robot_y_m"][i], marker="*", ms=15, color="#f2b705",
+                mec="#333333", mew=0.8, ls="none", zorder=7, label=f"{pre}capture")
+        ax.add_patch(Circle((t["target_x_m"][i], t["target_y_m"][i]),
+                            result.scenario.sim.capture_radius_m, fill=False, ls=":",
+                            edgecolor="#333333", lw=1.0, zorder=5))
+        return
+    if t["range_m"].size:
+        j = int(np.nanargmin(t["range_m"]))
+        ax.plot([t["robot_x_m"][j], t["target_x_m"][j]], [t["robot_y_m"][j], t["target_y_m"][j]],
+                color="#333333", lw=1.0, ls="-", marker="x", ms=7, zorder=7,
+                label=f"{pre}closest approach ({t['range_m'][j]:.2f} m)")
+    if result.failure:
+        ax.plot(t["robot_x_m"][-1], t["robot_y_m"][-1], marker="X", ms=12, color="#b00020",
+                ls="none", zorder=8, label=f"{pre}run failed here")
+
+
+def plot_range(ax, result: RunResult, *, label_prefix: str = "",
+               palette: Palette = DEFAULT_PALETTE, decorations: bool = True) -> None:
+    """True range (line) and measured range (dots) over time; capture radius and time."""
+    t = result.table
+    pre = label_prefix
+    ax.plot(t["t_s"], t["range_m"], color=palette.robot, lw=1.6, label=f"{pre}true range")
+    meas = _col(t, "meas_range_m")
+    if meas is not None:
+        ok = np.isfinite(meas)
+        ax.plot(t["t_s"][ok], meas[ok], ".", ms=3, color=palette.measured, alpha=0.7,
+                label=f"{pre}measured range")
+    if decorations:
+        ax.axhline(result.scenario.sim.capture_radius_m, color="#333333", lw=0.9, ls="--",
+                   label=f"capture radius ({result.scenario.sim.capture_radius_m:g} m)")
+        max_r = result.scenario.sensor.max_range_m
+        if math.isfinite(max_r) and max_r < 2 * np.nanmax(t["range_m"]):
+            ax.axhline(max_r, color="#888888", lw=0.9, ls="-.", label=f"sensor max range ({max_r:g} m)")
+    i = capture_index(result)
+    if i is not None:
+        ax.axvline(t["t_s"][i], color="#f2b705", lw=1.2,
+                   label=f"{pre}capture at {t['t_s'][i]:.2f} s")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("range (m)")
-    ax.legend(fontsize=8)
-    return _save(fig, path)
+    ax.set_ylim(bottom=0)
+    _style_axes(ax)
 
 
-def write_plots(result: RunResult, out_dir: Path) -> list[Path]:
+def _band(ax, t, err, sigma, color, label_err, probability_k=2.0):
+    inside = None
+    if sigma is not None:
+        ax.fill_between(t, -probability_k * sigma, probability_k * sigma, color=color, alpha=0.15,
+                        lw=0, label="±2σ (filter)")
+        ok = np.isfinite(err) & np.isfinite(sigma)
+        if np.any(ok):
+            inside = float(np.mean(np.abs(err[ok]) <= probability_k * sigma[ok]))
+    ax.plot(t, err, color=color, lw=1.1, label=label_err)
+    ax.axhline(0.0, color="#555555", lw=0.6)
+    return inside
+
+
+def plot_error_panels(axes: Sequence, result: RunResult, *, palette: Palette = DEFAULT_PALETTE
+                      ) -> None:
+    """Five panels: robot x, y, heading and target x, y error (estimate - truth), +-2 sigma."""
+    t = result.table
+    ts = t["t_s"]
+    est = _has_estimate(result)
+    specs = [
+        ("robot x error (m)", t["est_robot_x_m"] - t["robot_x_m"], t["est_robot_cov_xx_m2"],
+         palette.robot, 1.0),
+        ("robot y error (m)", t["est_robot_y_m"] - t["robot_y_m"], t["est_robot_cov_yy_m2"],
+         palette.robot, 1.0),
+        ("robot heading error (°)",
+         wrap_angle_array(t["est_robot_theta_rad"] - t["robot_theta_rad"]),
+         t["est_robot_cov_thth_rad2"], palette.robot, 180.0 / math.pi),
+        ("target x error (m)", t["est_target_x_m"] - t["target_x_m"] if est else None,
+         t["est_target_cov_xx_m2"], palette.target, 1.0),
+        ("target y error (m)", t["est_target_y_m"] - t["target_y_m"] if est else None,
+         t["est_target_cov_yy_m2"], palette.target, 1.0),
+    ]
+    for ax, (label, err, var, color, scale) in zip(axes, specs, strict=True):
+        _style_axes(ax)
+        ax.set_ylabel(label, fontsize=8.5)
+        if err is None or not np.any(np.isfinite(err)):
+            _empty_note(ax, "no estimate in this run")
+            continue
+        sigma = np.sqrt(np.clip(var, 0, None)) * scale if var is not None and np.any(
+            np.isfinite(var)) else None
+        inside = _band(ax, ts, err * scale, sigma, color, "estimate − truth")
+        if inside is not None:
+            ok = inside >= 0.9
+            ax.text(0.995, 0.96, f"inside ±2σ: {100 * inside:.1f} % (expect ≈ 95 %)",
+                    transform=ax.transAxes, ha="right", va="top", fontsize=8,
+                    color="#1b7a3a" if ok else "#b00020",
+                    bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="none", alpha=0.8))
+        lim = _robust_limit(err * scale, sigma)
+        if lim:
+            ax.set_ylim(-lim, lim)
+    axes[-1].set_xlabel("t (s)")
+
+
+def _robust_limit(err: np.ndarray, sigma: np.ndarray | None) -> float | None:
+    """A symmetric y-limit that shows the error and its band without the first-step spike."""
+    vals = [np.abs(err[np.isfinite(err)])]
+    if sigma is not None:
+        vals.append(2.0 * sigma[np.isfinite(sigma)])
+    v = np.concatenate(vals)
+    if not v.size:
+        return None
+    top = float(np.max(v))
+    p99 = float(np.percentile(v, 99))
+    lim = top if top <= 3 * p99 else 1.5 * p99
+    return 1.08 * lim if lim > 0 else None
+
+
+def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window: int,
+                     title: str, probability: float = PROBABILITY, color: str = "#1f6fb4",
+                     accepted: np.ndarray | None = None, label_prefix: str = "") -> dict | None:
+    """One NEES or NIS series on a log axis with its chi-square bounds.
+
+    Draws the per-sample values, the single-sample (pointwise) ``probability`` bounds
+    of chi-square(dof), the trailing mean over ``window`` samples and its bound
+    (``nees_bounds(dof, window)``), and the expected value ``dof``.
+
+    Args:
+      t, values: times (s) and NEES/NIS values (NaN where there is none), (n,).
+      accepted: optional, 1/0 per sample (NIS: gate accepted/rejected); rejected
+        samples are drawn as red crosses.
+
+    Returns:
+      {"mean", "n", "inside_share", "bounds", "window_bounds"} or None if no samples.
+    """
+    _style_axes(ax)
+    ax.set_title(title, fontsize=10, loc="left", color=_TEXT)
+    ok = np.isfinite(values)
+    if not np.any(ok):
+        _empty_note(ax, "no values in this run")
+        return None
+    tv, v = t[ok], values[ok]
+    lo, hi = nees_bounds(dof, 1, probability)
+    wlo, whi = nees_bounds(dof, window, probability)
+    pct = f"{100 * probability:.0f} %"
+    ax.axhspan(lo, hi, color="#2a9d5c", alpha=0.07, lw=0)
+    ax.axhline(lo, color="#2a9d5c", lw=0.9, ls="--")
+    ax.axhline(hi, color="#2a9d5c", lw=0.9, ls="--", label=f"{pct} bounds, one sample")
+    ax.axhline(dof, color="#555555", lw=0.7, ls="-", label=f"expected ({dof})")
+    floor = 1e-3
+    if accepted is not None:
+        acc = accepted[ok]
+        good = acc > 0.5
+        ax.plot(tv[good], np.maximum(v[good], floor), ".", ms=3.5, color=color, alpha=0.55,
+                label=f"{label_prefix}value (accepted)")
+        if np.any(~good):
+            ax.plot(tv[~good], np.maximum(v[~good], floor), "x", ms=5, color="#b00020",
+                    label=f"{label_prefix}rejected by gate")
+    else:
+        ax.plot(tv, np.maximum(v, floor), color=color, lw=0.7, alpha=0.45,
+                label=f"{label_prefix}value")
+    tw, mw = moving_mean(t, values, window)
+    if mw.size:
+        ax.axhline(wlo, color="#8e44ad", lw=0.9, ls=":")
+        ax.axhline(whi, color="#8e44ad", lw=0.9, ls=":",
+                   label=f"{pct} bounds, mean of {window}")
+        ax.plot(tw, mw, color="#222222", lw=1.6, label=f"{label_prefix}mean of last {window}")
+    _log_y(ax)
+    top = max(hi * 3, float(np.nanmax(v)) * 1.5)
+    bottom = max(floor, min(lo / 3, float(np.nanpercentile(v, 2)) / 1.5))
+    ax.set_ylim(bottom, top)
+    inside = float(np.mean((v >= lo) & (v <= hi)))
+    mean = float(np.mean(v))
+    mlo, mhi = nees_bounds(dof, v.size, probability)
+    flag = mlo <= mean <= mhi
+    ax.text(0.995, 0.97,
+            f"mean {mean:.2f} ({'inside' if flag else 'OUTSIDE'} [{mlo:.2f}, {mhi:.2f}]);"
+            f" {100 * inside:.1f} % of samples inside one-sample bounds",
+            transform=ax.transAxes, ha="right", va="top", fontsize=8,
+            color="#1b7a3a" if flag else "#b00020",
+            bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="none", alpha=0.85))
+    return {"mean": mean, "n": int(v.size), "inside_share": inside, "bounds": (lo, hi),
+            "window_bounds": (wlo, whi)}
+
+
+def plot_drift_panels(axes: Sequence, result: RunResult, *, palette: Palette = DEFAULT_PALETTE
+                      ) -> None:
+    """Dead reckoning minus truth in x and y with the predicted +-2 sigma, and |error|."""
+    t = result.table
+    ts = t["t_s"]
+    ex, ey = t["odo_x_m"] - t["robot_x_m"], t["odo_y_m"] - t["robot_y_m"]
+    for ax, err, var, name in ((axes[0], ex, t["odo_cov_xx_m2"], "x"),
+                               (axes[1], ey, t["odo_cov_yy_m2"], "y")):
+        _style_axes(ax)
+        sigma = np.sqrt(np.clip(var, 0, None))
+        inside = _band(ax, ts, err, sigma, palette.odometry, "dead reckoning − truth")
+        ax.set_ylabel(f"{name} drift (m)", fontsize=8.5)
+        if inside is not None:
+            ax.text(0.995, 0.96, f"inside ±2σ: {100 * inside:.1f} % (expect ≈ 95 %)",
+                    transform=ax.transAxes, ha="right", va="top", fontsize=8,
+                    color="#1b7a3a" if inside >= 0.9 else "#b00020",
+                    bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="none", alpha=0.8))
+        lim = _robust_limit(err, sigma)
+        if lim:
+            ax.set_ylim(-lim, lim)
+    ax = axes[2]
+    _style_axes(ax)
+    ax.plot(ts, np.hypot(ex, ey), color=palette.odometry, lw=1.4, label="dead reckoning")
+    if _has_estimate(result):
+        ax.plot(ts, np.hypot(t["est_robot_x_m"] - t["robot_x_m"],
+                             t["est_robot_y_m"] - t["robot_y_m"]),
+                color=palette.robot, lw=1.2, ls="--", label="EKF estimate")
+    ax.set_ylabel("|position error| (m)", fontsize=8.5)
+    ax.set_xlabel("t (s)")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8, loc="upper left", frameon=False)
+
+
+def plot_wheel_panels(axes: Sequence, result: RunResult) -> None:
+    """Physics runs: slip ratio, motor torque (with its limit), wheel speeds."""
+    t = result.table
+    ts = t["t_s"]
+    left, right = "#1f6fb4", "#e08a00"
+    ax = axes[0]
+    _style_axes(ax)
+    ax.plot(ts, t["slip_left"], color=left, lw=1.0, label="left")
+    ax.plot(ts, t["slip_right"], color=right, lw=1.0, label="right")
+    ax.set_ylabel("slip ratio", fontsize=8.5)
+    ax.legend(fontsize=8, loc="upper right", frameon=False, ncol=2)
+    ax = axes[1]
+    _style_axes(ax)
+    ax.plot(ts, t["torque_left_Nm"], color=left, lw=1.0, label="left")
+    ax.plot(ts, t["torque_right_Nm"], color=right, lw=1.0, label="right")
+    lim = result.scenario.physics.motor_torque_limit_Nm
+    ax.axhline(lim, color="#b00020", lw=0.9, ls="--", label=f"limit ±{lim:g} N·m")
+    ax.axhline(-lim, color="#b00020", lw=0.9, ls="--")
+    ax.set_ylabel("torque (N·m)", fontsize=8.5)
+    ax.legend(fontsize=8, loc="upper right", frameon=False, ncol=3)
+    if len(axes) > 2:
+        ax = axes[2]
+        _style_axes(ax)
+        for side, color in (("left", left), ("right", right)):
+            ax.plot(ts, t[f"cmd_wheel_{side}_radps"], color=color, lw=0.9, ls="--",
+                    label=f"{side} commanded")
+            ax.plot(ts, t[f"wheel_speed_{side}_radps"], color=color, lw=1.1,
+                    label=f"{side} measured")
+        ax.set_ylabel("wheel speed (rad/s)", fontsize=8.5)
+        ax.legend(fontsize=8, loc="upper right", frameon=False, ncol=4)
+    axes[-1].set_xlabel("t (s)")
+
+
+# ---- figures ----------------------------------------------------------------------
+
+
+def _title(result: RunResult) -> str:
+    return f"{result.scenario.name} [{result.backend}] — {_status_text(result)}"
+
+
+def new_figure(width_in: float, height_in: float, nrows: int = 1, *, top_in: float = 0.45,
+               gap_in: float = 0.25, left_in: float = 0.8, bottom_in: float = 0.55):
+    """A Figure with ``nrows`` stacked axes (shared x) at fixed margins, in inches.
+
+    Fixed margins instead of constrained layout: the layout engine would cost more than
+    drawing the data. Returns (fig, axes list).
+    """
+    fig = Figure(figsize=(width_in, height_in))
+    panel = (height_in - top_in - bottom_in - gap_in * (nrows - 1)) / nrows
+    axes = fig.subplots(nrows, 1, sharex=True, squeeze=False, gridspec_kw=dict(
+        left=left_in / width_in, right=1 - 0.2 / width_in, bottom=bottom_in / height_in,
+        top=1 - top_in / height_in, hspace=gap_in / panel))[:, 0]
+    return fig, list(axes)
+
+
+def figure_trajectory(result: RunResult) -> Figure:
+    fig, (ax,) = new_figure(9.5, 7.2, top_in=0.35)
+    plot_trajectories(ax, result)
+    ax.set_title(_title(result), fontsize=11, loc="left")
+    handles, labels = ax.get_legend_handles_labels()
+    ax.legend(handles, labels, fontsize=8, loc="best", framealpha=0.9, ncol=2)
+    return fig
+
+
+def figure_range(result: RunResult) -> Figure:
+    fig, (ax,) = new_figure(9.5, 3.6, top_in=0.35)
+    plot_range(ax, result)
+    ax.set_title("Range to the target", fontsize=10, loc="left")
+    ax.legend(fontsize=8, loc="upper right", framealpha=0.9)
+    return fig
+
+
+def figure_errors(result: RunResult) -> Figure:
+    fig, axes = new_figure(9.5, 9.0, 5, top_in=0.45, gap_in=0.12)
+    plot_error_panels(axes, result)
+    fig.suptitle("Estimation error (estimate − truth) and the filter's ±2σ", fontsize=11,
+                 x=0.01, ha="left")
+    handles = [Line2D([], [], color="#555555", lw=1.1, label="estimate − truth"),
+               Patch(color="#555555", alpha=0.2, label="±2σ from the filter's covariance")]
+    axes[0].legend(handles=handles, fontsize=8, loc="upper left", frameon=False, ncol=2)
+    return fig
+
+
+def figure_consistency(result: RunResult) -> Figure:
+    t = result.table
+    fig, axes = new_figure(9.5, 9.0, 3, top_in=0.35, gap_in=0.4)
+    w_nees, w_nis = windows(result)
+    tdof = target_dof(result.scenario)
+    plot_consistency(axes[0], t["t_s"], t["nees_robot"], ROBOT_DOF, window=w_nees,
+                     title=f"Robot NEES ({ROBOT_DOF} dof: x, y, heading)", color=DEFAULT_PALETTE.robot)
+    plot_consistency(axes[1], t["t_s"], t["nees_target"], tdof, window=w_nees,
+                     title=f"Target NEES ({tdof} dof, {result.scenario.estimation.target_model} model)",
+                     color=DEFAULT_PALETTE.target)
+    plot_consistency(axes[2], t["t_s"], t["nis"], NIS_DOF, window=w_nis,
+                     title=f"NIS of target observations ({NIS_DOF} dof: range, bearing)",
+                     color=DEFAULT_PALETTE.measured, accepted=t.get("gate_accepted"))
+    for ax in axes:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7.5, loc="lower left", ncol=3, framealpha=0.85)
+        ax.set_ylabel("value (log scale)", fontsize=8.5)
+    axes[-1].set_xlabel("t (s)")
+    return fig
+
+
+def figure_drift(result: RunResult) -> Figure:
+    fig, axes = new_figure(9.5, 6.6, 3, top_in=0.45, gap_in=0.12)
+    plot_drift_panels(axes, result)
+    fig.suptitle("Dead reckoning (odometry alone) against truth, with its predicted ±2σ",
+                 fontsize=11, x=0.01, ha="left")
+    return fig
+
+
+def figure_wheels(result: RunResult) -> Figure:
+    fig, axes = new_figure(9.5, 6.6, 3, top_in=0.45, gap_in=0.12)
+    plot_wheel_panels(axes, result)
+    fig.suptitle("Wheels: slip, motor torque, speed", fontsize=11, x=0.01, ha="left")
+    return fig
+
+
+@dataclass(frozen=True, slots=True)
+class PlotSpec:
+    name: str
+    title: str
+    caption: str
+    build: object  # (RunResult) -> Figure
+
+
+PLOTS = (
+    PlotSpec("trajectory", "Trajectories",
+             "Solid: truth. Dashed: the EKF's estimate. Dotted grey: dead reckoning from the wheel "
+             "encoders alone. Ellipses: 95 % error ellipses of the estimate, every few steps "
+             "(robot blue, target red); the robot's are small when odometry and the sensor keep "
+             "it well localised. Star: the robot at capture, inside the dotted capture circle.",
+             figure_trajectory),
+    PlotSpec("range", "Range",
+             "True range (line) and the sensor's noisy range (dots), with the capture radius.",
+             figure_range),
+    PlotSpec("errors", "Estimation errors",
+             "Estimate minus truth, against ±2 standard deviations from the filter's own "
+             "covariance. An honest filter keeps about 95 % of the error inside the band; "
+             "much less means it is overconfident, much more that it is too cautious.",
+             figure_errors),
+    PlotSpec("consistency", "Consistency (NEES, NIS)",
+             "Normalised estimation error squared (NEES, needs the truth) and normalised "
+             "innovation squared (NIS, from the measurements alone), log scale. Green dashed: "
+             "the 95 % chi-square bounds of a single value; purple dotted: the bounds of the "
+             "moving mean drawn in black (2 s window; the bound treats the samples as "
+             "independent, which is exact for NIS and strict for NEES).",
+             figure_consistency),
+    PlotSpec("drift", "Dead-reckoning drift",
+             "What odometry alone would believe: its error against truth and the ±2σ its "
+             "Chong–Kleeman covariance predicts. Bottom: the position error of dead reckoning "
+             "and of the EKF.", figure_drift),
+    PlotSpec("wheels", "Wheels (physics)",
+             "Slip ratio (0 rolling, 1 spinning in place), motor torque against its limit, "
+             "and commanded against measured wheel speed.", figure_wheels),
+)
+
+
+def plots_for(result: RunResult) -> list[PlotSpec]:
+    """The plots that apply to this run (the wheel plot only for physics runs)."""
+    return [p for p in PLOTS if p.name != "wheels" or has_physics_columns(result)]
+
+
+def write_plots(result: RunResult, out_dir: Path) -> dict[str, Path]:
+    """Write ``out_dir/plots/NAME.png`` for every plot that applies; returns name -> path.
+
+    A plot that cannot be drawn does not stop the others: its error is returned as a
+    string in place of the path, and the report shows it.
+    """
     plots = Path(out_dir) / "plots"
     plots.mkdir(parents=True, exist_ok=True)
-    return [plot_trajectory(result, plots / "trajectory.png"),
-            plot_range(result, plots / "range.png")]
+    out: dict[str, Path] = {}
+    for spec in plots_for(result):
+        path = plots / f"{spec.name}.png"
+        try:
+            fig = spec.build(result)
+            fig.savefig(path, dpi=DPI, facecolor="white")
+        except Exception as exc:  # a report of a broken run must still be written
+            out[spec.name] = f"{type(exc).__name__}: {exc}"
+            continue
+        out[spec.name] = path
+    return out
 
 
-def embed_png(path: Path) -> str:
+# ---- HTML ---------------------------------------------------------------------------
+
+
+PAGE_CSS = """
+:root{--fg:#222;--muted:#666;--line:#e3e3e3;--ok:#1b7a3a;--bad:#b00020;--warn:#a86200;
+--bg-ok:#e8f5ec;--bg-bad:#fdecee;--bg-warn:#fff4e0;}
+*{box-sizing:border-box}
+body{font-family:-apple-system,"Segoe UI",Roboto,"Helvetica Neue",Arial,sans-serif;color:var(--fg);
+max-width:1080px;margin:0 auto;padding:1.5em 1.5em 4em;line-height:1.45;font-size:15px}
+h1{font-size:1.6em;margin:.2em 0 .1em}h2{font-size:1.25em;margin:1.8em 0 .5em;padding-bottom:.2em;
+border-bottom:1px solid var(--line)}h3{font-size:1.05em;margin:1.2em 0 .4em}
+.sub{color:var(--muted);margin:0 0 1em}
+nav{font-size:.9em;margin:.5em 0 1em}nav a{margin-right:1em;color:#1f6fb4;text-decoration:none}
+.banner{padding:.7em 1em;border-radius:6px;margin:1em 0;font-weight:600}
+.banner.ok{background:var(--bg-ok);color:var(--ok)}.banner.bad{background:var(--bg-bad);color:var(--bad)}
+.banner.warn{background:var(--bg-warn);color:var(--warn)}
+.banner pre{font-weight:normal;white-space:pre-wrap;margin:.4em 0 0;background:none;padding:0}
+.cards{display:flex;flex-wrap:wrap;gap:.7em;margin:1em 0}
+.card{border:1px solid var(--line);border-radius:6px;padding:.5em .9em;min-width:9.5em}
+.card .v{font-size:1.3em;font-weight:600}.card .k{font-size:.8em;color:var(--muted)}
+.card.bad{border-color:#e8a0a8;background:var(--bg-bad)}.card.ok{border-color:#a9d8b8}
+table.metrics{border-collapse:collapse;width:100%;font-size:.92em}
+table.metrics th,table.metrics td{border-bottom:1px solid var(--line);padding:.28em .6em;
+text-align:left;vertical-align:top}
+table.metrics th{background:#f6f7f9;font-weight:600}
+table.metrics tr.group td{background:#eef1f5;font-weight:600;color:#334;padding-top:.5em}
+table.metrics td.val{white-space:nowrap;font-variant-numeric:tabular-nums}
+table.metrics td.exp{color:var(--muted);font-size:.92em}
+code{font-family:ui-monospace,Menlo,Consolas,monospace;font-size:.8em;color:#777}
+table.metrics code{display:block;margin-top:.05em}
+.badge{display:inline-block;font-size:.78em;font-weight:600;padding:.05em .45em;border-radius:4px;
+margin-left:.4em}.badge.ok{background:var(--bg-ok);color:var(--ok)}
+.badge.bad{background:var(--bad);color:#fff}
+.bound{display:block;font-size:.8em;color:var(--muted)}
+figure{margin:1.2em 0 2em}figure img{max-width:100%;height:auto;border:1px solid var(--line);
+border-radius:4px}figcaption{font-size:.9em;color:var(--muted);margin-top:.3em}
+pre{background:#f6f7f9;padding:1em;overflow:auto;border-radius:4px;font-size:.85em}
+details summary{cursor:pointer;color:#1f6fb4}
+.error{color:var(--bad)}
+"""
+
+
+def esc(text) -> str:
+    return html.escape(str(text), quote=True)
+
+
+def _anchor(title: str) -> str:
+    return "".join(ch if ch.isalnum() else "-" for ch in title.lower()).strip("-")
+
+
+def embed_png(path: Path, alt: str = "") -> str:
+    """An <img> with the PNG inlined as a base64 data URI (the page needs no other file)."""
     data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
-    return f'<img src="data:image/png;base64,{data}" style="max-width:100%">'
+    return f'<img src="data:image/png;base64,{data}" alt="{esc(alt)}">'
 
 
-def metrics_table(metrics: dict) -> str:
-    rows = []
-    for k, v in metrics.items():
-        shown = f"{v:.4g}" if isinstance(v, float) else str(v)
-        rows.append(f"<tr><td>{html.escape(k)}</td><td>{html.escape(shown)}</td></tr>")
-    return "<table>" + "".join(rows) + "</table>"
+def figure_html(path_or_error, caption: str = "", alt: str = "") -> str:
+    """A <figure> with the embedded PNG and a caption; an error string shows as an error."""
+    if isinstance(path_or_error, str):
+        return f'<p class="error">This plot could not be drawn: {esc(path_or_error)}</p>'
+    cap = f"<figcaption>{esc(caption)}</figcaption>" if caption else ""
+    return f"<figure>{embed_png(path_or_error, alt)}{cap}</figure>"
 
 
-PAGE_CSS = ("body{font-family:sans-serif;max-width:1000px;margin:2em auto;}"
-            "table{border-collapse:collapse}td{border:1px solid #ccc;padding:2px 8px}"
-            "pre{background:#f6f6f6;padding:1em;overflow:auto}")
+def html_page(title: str, sections: Sequence[tuple[str, str]], *, subtitle: str = "",
+              banner: str = "") -> str:
+    """A complete, self-contained HTML document.
+
+    Args:
+      title: the <h1> and <title>.
+      sections: (heading, body HTML) pairs, in order; each gets an <h2> and a link in
+        the navigation bar. Bodies are inserted as given (escape your own text).
+      subtitle: a line of plain text under the title.
+      banner: HTML inserted between the title and the navigation (e.g. ``status_banner``).
+    """
+    nav = " ".join(f'<a href="#{_anchor(h)}">{esc(h)}</a>' for h, _ in sections)
+    body = "".join(f'<section id="{_anchor(h)}"><h2>{esc(h)}</h2>{b}</section>'
+                   for h, b in sections)
+    sub = f'<p class="sub">{esc(subtitle)}</p>' if subtitle else ""
+    return ("<!doctype html><html lang='en'><head><meta charset='utf-8'>"
+            "<meta name='viewport' content='width=device-width, initial-scale=1'>"
+            f"<title>{esc(title)}</title><style>{PAGE_CSS}</style></head><body>"
+            f"<h1>{esc(title)}</h1>{sub}{banner}<nav>{nav}</nav>{body}</body></html>")
+
+
+def status_banner(result: RunResult) -> str:
+    """Green (captured), amber (not captured) or red (failed, with the message)."""
+    m = result.metrics
+    if result.failure:
+        return ('<div class="banner bad">The run failed. Its files hold every step up to the '
+                f"failure.<pre>{esc(result.failure)}</pre></div>")
+    if m.get("captured"):
+        return (f'<div class="banner ok">Captured at t = {m["capture_time_s"]:.2f} s '
+                f"(range ≤ {result.scenario.sim.capture_radius_m:g} m).</div>")
+    return (f'<div class="banner warn">Not captured in {m.get("sim_time_s", float("nan")):.1f} s; '
+            f'closest approach {m.get("min_range_m", float("nan")):.2f} m.</div>')
+
+
+@dataclass(frozen=True, slots=True)
+class MetricInfo:
+    """How one metrics.json key is shown: group, label, unit, one-line meaning."""
+
+    key: str
+    group: str
+    label: str
+    unit: str
+    explain: str
+    kind: str = "float"  # float | bool | int | share | rad | factor | text
+
+
+GROUPS = ("Outcome", "Estimation quality", "Consistency", "Gate counts", "Performance", "Other")
+
+METRICS = (
+    MetricInfo("captured", "Outcome", "Captured", "", "the robot came within the capture radius",
+               "bool"),
+    MetricInfo("capture_time_s", "Outcome", "Capture time", "s",
+               "first time the true range was within the capture radius"),
+    MetricInfo("min_range_m", "Outcome", "Closest approach", "m", "smallest true range"),
+    MetricInfo("final_range_m", "Outcome", "Final range", "m", "true range at the last step"),
+    MetricInfo("path_length_m", "Outcome", "Robot path length", "m", "distance the robot drove (truth)"),
+    MetricInfo("sim_time_s", "Outcome", "Simulated time", "s", "length of the run"),
+    MetricInfo("backend", "Outcome", "World", "", "ideal kinematics or MuJoCo physics", "text"),
+    MetricInfo("failed", "Outcome", "Failed", "", "the world or the filter broke", "bool"),
+    MetricInfo("failure", "Outcome", "Failure", "", "why the run stopped early", "text"),
+    MetricInfo("robot_pos_rmse_m", "Estimation quality", "Robot position RMSE", "m",
+               "root mean square of |estimated − true robot position| over all steps"),
+    MetricInfo("robot_heading_rmse_rad", "Estimation quality", "Robot heading RMSE", "rad",
+               "root mean square heading error (wrapped)", "rad"),
+    MetricInfo("target_pos_rmse_m", "Estimation quality", "Target position RMSE", "m",
+               "root mean square of |estimated − true target position|"),
+    MetricInfo("odometry_pos_rmse_m", "Estimation quality", "Dead-reckoning position RMSE", "m",
+               "the same for odometry alone (what the filter improves on)"),
+    MetricInfo("odometry_final_error_m", "Estimation quality", "Dead-reckoning final error", "m",
+               "distance between dead reckoning and truth at the end"),
+    MetricInfo("n_observations", "Estimation quality", "Target observations", "",
+               "range/bearing measurements of the target received", "int"),
+    MetricInfo("nees_robot_mean", "Consistency", "Robot NEES, mean", "",
+               "mean of eᵀP⁻¹e over the robot pose; an honest filter averages 3"),
+    MetricInfo("nees_target_mean", "Consistency", "Target NEES, mean", "",
+               "the same over the target state; averages its dimension (4 cv, 5 ctrv)"),
+    MetricInfo("nis_mean", "Consistency", "NIS, mean", "",
+               "mean of yᵀS⁻¹y of the target innovations; averages 2"),
+    MetricInfo("ellipse95_coverage_robot", "Consistency", "Robot inside its 95 % ellipse", "",
+               "share of steps whose true robot position lies inside the 95 % ellipse", "share"),
+    MetricInfo("ellipse95_coverage_target", "Consistency", "Target inside its 95 % ellipse", "",
+               "the same for the target", "share"),
+    MetricInfo("n_target_accepted", "Gate counts", "Target observations accepted", "",
+               "inside the χ² gate, used to update", "int"),
+    MetricInfo("n_target_rejected", "Gate counts", "Target observations rejected", "",
+               "outside the χ² gate, ignored", "int"),
+    MetricInfo("n_landmark_accepted", "Gate counts", "Landmark observations accepted", "",
+               "ranges/bearings to known beacons used to update", "int"),
+    MetricInfo("n_landmark_rejected", "Gate counts", "Landmark observations rejected", "",
+               "outside the χ² gate, ignored", "int"),
+    MetricInfo("n_control_steps", "Performance", "Control steps", "", "steps of the loop run", "int"),
+    MetricInfo("n_physics_steps", "Performance", "Physics steps", "",
+               "MuJoCo steps (0 in the ideal world)", "int"),
+    MetricInfo("loop_wall_time_s", "Performance", "Loop wall time", "s",
+               "time the loop took (without writing files)"),
+    MetricInfo("realtime_factor", "Performance", "Real-time factor", "×",
+               "simulated seconds per wall-clock second", "factor"),
+)
+METRIC_INFO = {m.key: m for m in METRICS}
+
+
+def format_value(value, info: MetricInfo | None) -> str:
+    """A metric value as text with its unit ("—" for none)."""
+    kind = info.kind if info else "float"
+    unit = f" {info.unit}" if info and info.unit and info.unit != "×" else ""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "—"
+    if isinstance(value, bool) or kind == "bool":
+        return "yes" if value else "no"
+    if kind == "text" or isinstance(value, str):
+        return str(value)
+    if kind == "int":
+        return f"{int(value):,}"
+    if kind == "share":
+        return f"{100 * value:.1f} %"
+    if kind == "factor":
+        return f"{value:,.0f}×" if value >= 10 else f"{value:.2f}×"
+    if kind == "rad":
+        return f"{value:.4g} rad ({math.degrees(value):.2f}°)"
+    if isinstance(value, int):
+        return f"{value:,}{unit}"
+    return f"{value:.4g}{unit}"
+
+
+def _cell(value, info: MetricInfo | None, check: Check | None) -> str:
+    text = esc(format_value(value, info))
+    if check is None:
+        return text
+    verdict = check.passes(value)
+    if verdict is True:
+        text += '<span class="badge ok">within bounds</span>'
+    elif verdict is False:
+        text += '<span class="badge bad">OUTSIDE 95 % BOUNDS</span>'
+    if check.lo is not None:
+        text += f'<span class="bound">95 % bounds [{check.lo:.3g}, {check.hi:.3g}] ({esc(check.note)})</span>'
+    elif check.note:
+        text += f'<span class="bound">{esc(check.note)}</span>'
+    return text
+
+
+def metrics_table(columns: Mapping[str, Mapping], *,
+                  checks: Mapping[str, Mapping[str, Check]] | None = None,
+                  hide: Sequence[str] = ()) -> str:
+    """The metrics of one or more runs as one grouped HTML table.
+
+    Args:
+      columns: column heading -> metrics dict (one column per run, e.g.
+        {"ideal": m1, "physics": m2}). Keys that METRIC_INFO does not know go under
+        "Other", so new metrics show up without an edit here.
+      checks: column heading -> metric key -> Check (from ``consistency_checks``); a
+        value outside its chi-square interval gets a red badge.
+      hide: keys not to show.
+
+    Returns:
+      A <table class="metrics"> element.
+    """
+    checks = checks or {}
+    names = list(columns)
+    keys: list[str] = []
+    for m in columns.values():
+        keys.extend(k for k in m if k not in keys and k not in hide)
+    by_group: dict[str, list[str]] = {g: [] for g in GROUPS}
+    for k in [m.key for m in METRICS if m.key in keys] + [k for k in keys if k not in METRIC_INFO]:
+        by_group[METRIC_INFO[k].group if k in METRIC_INFO else "Other"].append(k)
+    head = "".join(f"<th>{esc(n)}</th>" for n in names)
+    rows = [f"<tr><th>Metric</th>{head}<th>Meaning</th></tr>"]
+    span = len(names) + 2
+    for group, group_keys in by_group.items():
+        if not group_keys:
+            continue
+        rows.append(f'<tr class="group"><td colspan="{span}">{esc(group)}</td></tr>')
+        for k in group_keys:
+            info = METRIC_INFO.get(k)
+            label = info.label if info else k.replace("_", " ")
+            cells = "".join(
+                f'<td class="val">{_cell(columns[n].get(k), info, checks.get(n, {}).get(k))}</td>'
+                for n in names)
+            rows.append(f"<tr><td>{esc(label)} <code>{esc(k)}</code></td>{cells}"
+                        f'<td class="exp">{esc(info.explain if info else "")}</td></tr>')
+    return '<table class="metrics">' + "".join(rows) + "</table>"
+
+
+def summary_cards(result: RunResult, checks: Mapping[str, Check]) -> str:
+    """A row of headline numbers."""
+    m = result.metrics
+
+    def card(label, value, cls=""):
+        return f'<div class="card {cls}"><div class="v">{esc(value)}</div><div class="k">{esc(label)}</div></div>'
+
+    out = [card("outcome", _status_text(result), "bad" if result.failure else
+                ("ok" if m.get("captured") else ""))]
+    out.append(card("closest approach", format_value(m.get("min_range_m"), METRIC_INFO["min_range_m"])))
+    out.append(card("robot position RMSE", format_value(m.get("robot_pos_rmse_m"),
+                                                        METRIC_INFO["robot_pos_rmse_m"])))
+    out.append(card("target position RMSE", format_value(m.get("target_pos_rmse_m"),
+                                                         METRIC_INFO["target_pos_rmse_m"])))
+    for key, label in (("nees_robot_mean", "robot NEES mean (expect 3)"),
+                       ("nees_target_mean",
+                        f"target NEES mean (expect {target_dof(result.scenario)})"),
+                       ("nis_mean", "NIS mean (expect 2)")):
+        v = m.get(key)
+        c = checks.get(key)
+        verdict = c.passes(v) if c else None
+        out.append(card(label, format_value(v, METRIC_INFO[key]),
+                        {True: "ok", False: "bad"}.get(verdict, "")))
+    out.append(card("real-time factor", format_value(m.get("realtime_factor"),
+                                                     METRIC_INFO["realtime_factor"])))
+    return '<div class="cards">' + "".join(out) + "</div>"
+
+
+def scenario_html(scenario, *, open_: bool = False) -> str:
+    """The resolved scenario (TOML, every default filled in) in a collapsible block."""
+    text = scenario_mod.dumps(scenario)
+    return (f"<details{' open' if open_ else ''}><summary>show the TOML "
+            f"({len(text.splitlines())} lines; re-run it with <code>tracker run</code>)</summary>"
+            f"<pre>{esc(text)}</pre></details>")
+
+
+def scenario_summary(scenario) -> str:
+    """One paragraph on what was run: robot, target, guidance, sensor, filter."""
+    sc = scenario
+    r, g, gd, se, es = sc.robot, sc.target, sc.guidance, sc.sensor, sc.estimation
+    law = {"linear": f"linear law θ = Nψ + c, N = {gd.N:g}, c = {gd.c_rad:g} rad",
+           "rate": f"rate law ω = N dψ/dt, N = {gd.N:g}",
+           "pursuit": "pure pursuit"}.get(gd.law, gd.law)
+    feed = "the estimate" if es.enabled and es.guidance_uses_estimate else "truth"
+    sensor = (f"range/bearing at {se.rate_hz:g} Hz (σr = {se.range_sigma_m:g} m, "
+              f"σβ = {se.bearing_sigma_rad:g} rad, {se.bearing_frame} frame)"
+              if se.enabled else "no sensor")
+    filt = (f"joint EKF, target model {es.target_model}, gate p = {es.gate_probability:g}"
+            + (f", {len(es.landmarks)} landmarks" if es.landmarks else "")
+            if es.enabled else "no filter (dead reckoning only)")
+    parts = [f"Robot from ({r.x_m:g}, {r.y_m:g}) m at {r.speed_mps:g} m/s",
+             f"target from ({g.x_m:g}, {g.y_m:g}) m at {g.speed_mps:g} m/s, {g.maneuver}",
+             f"guidance: {law}, on {feed}", f"sensor: {sensor}", f"estimation: {filt}",
+             f"control step {sc.sim.control_dt_s:g} s, seed {sc.seed}"]
+    return f'<p class="sub">{esc("; ".join(parts))}.</p>'
+
+
+def run_report_html(result: RunResult, plots: Mapping[str, Path | str]) -> str:
+    """The report page of one run, given its written plots (name -> path or error)."""
+    sc = result.scenario
+    checks = consistency_checks(result)
+    sections = [("Summary", summary_cards(result, checks) + scenario_summary(sc))]
+    specs = {p.name: p for p in PLOTS}
+    figs = "".join(f"<h3>{esc(specs[name].title)}</h3>"
+                   + figure_html(path, specs[name].caption, specs[name].title)
+                   for name, path in plots.items())
+    sections.append(("Plots", figs))
+    hide = () if result.failure else ("failure",)
+    sections.append((
+        "Metrics",
+        metrics_table({"value": result.metrics}, checks={"value": checks}, hide=hide)
+        + f"<p class='sub'>Observations are gated at χ²(2) p = {sc.estimation.gate_probability:g}. "
+        "The bounds of a mean are the two-sided 95 % χ² interval of the mean of n independent "
+        "samples: exact for NIS, strict for NEES (errors at consecutive steps are correlated, so "
+        "a mean just outside is a hint, one far outside a verdict).</p>"))
+    sections.append(("Resolved scenario", scenario_html(sc)))
+    return html_page(f"{sc.name} — {result.backend} world", sections,
+                     subtitle=sc.description or "", banner=status_banner(result))
 
 
 def write_run_report(result: RunResult, out_dir: Path) -> Path:
+    """Write ``out_dir/plots/*.png`` and ``out_dir/report.html``; returns the report's path."""
     out_dir = Path(out_dir)
-    pngs = write_plots(result, out_dir)
-    failure = (f"<p style='color:#b00'><b>Run failed:</b> {html.escape(result.failure)}</p>"
-               if result.failure else "")
-    body = "".join(f"<p>{embed_png(p)}</p>" for p in pngs)
-    doc = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(result.scenario.name)}"
-           f"</title><style>{PAGE_CSS}</style></head><body>"
-           f"<h1>{html.escape(result.scenario.name)} — {result.backend} world</h1>{failure}"
-           f"<p>{html.escape(result.scenario.description)}</p>{body}"
-           f"<h2>Metrics</h2>{metrics_table(result.metrics)}"
-           f"<h2>Resolved scenario</h2><pre>{html.escape(scenario_mod.dumps(result.scenario))}</pre>"
-           "</body></html>")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    plots = write_plots(result, out_dir)
     path = out_dir / "report.html"
-    path.write_text(doc, encoding="utf-8")
+    tmp = path.with_suffix(".html.tmp")
+    tmp.write_text(run_report_html(result, plots), encoding="utf-8")
+    tmp.replace(path)
     return path
