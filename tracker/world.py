@@ -348,6 +348,7 @@ class MujocoBackend:
         self._pi.reset()
         self._encoders.reset()
         self._wheel_angle = [0.0, 0.0]
+        self._control_steps = 0
         return self._report(0, 0, 0)
 
     def step(self, command: WheelCommand) -> BackendStep:
@@ -361,6 +362,7 @@ class MujocoBackend:
             v = qvel.tolist()  # plain floats: numpy scalars would slow the PI down
             ctrl[:] = update(targets, (v[d0], v[d1], v[d2], v[d3]))
             mj_step(m, d)
+        self._control_steps += 1
         self._check()
         q = d.qpos
         angle = (float(q[self._robot.qpos_wheels[0]]), float(q[self._robot.qpos_wheels[1]]))
@@ -380,12 +382,13 @@ class MujocoBackend:
         """
         d = self.data
         if d.warning.number.any():
-            raised = [f"{mujoco.mjtWarning(i).name} x{n} (info {d.warning[i].lastinfo})"
+            raised = [f"{mujoco.mjtWarning(i).name} x{n} (index {d.warning[i].lastinfo})"
                       for i, n in enumerate(d.warning.number) if n]
+            t_end = self._control_steps * self._scenario.sim.control_dt_s
             raise SimulationError(
-                f"MuJoCo diverged by t = {d.time:.3f} s: {', '.join(raised)}; timestep "
-                f"{self.model.opt.timestep} s, torque limit "
-                f"{self.pi_design.plant.torque_limit_Nm} N m")
+                f"physics diverged in the control step ending at t = {t_end:.3f} s: MuJoCo "
+                f"warned {', '.join(raised)}; timestep {self.model.opt.timestep} s, torque "
+                f"limit {self.pi_design.plant.torque_limit_Nm} N m")
 
     def _pose(self, ids: _RobotIds) -> Pose2D:
         q = self.data.qpos
