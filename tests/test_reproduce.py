@@ -191,16 +191,16 @@ def test_measurement_stds_and_the_exact_density(numbers):
     mp = numbers["measurement_pdf"]
     n = mp["n_samples"]
     z = norm.ppf(1 - P_FALSE / 2)
-    grid = np.linspace(-12.0, 14.0, 2601)
+    grid = np.linspace(-12.0, 14.0, 1041)
     for q in ("x", "y"):
-        dens = rp.position_density(grid, q)
+        dens = rp.position_density(grid, q, n_psi=4001)
         mass = np.trapezoid(dens, grid)
         mean = np.trapezoid(grid * dens, grid)
         var = np.trapezoid((grid - mean) ** 2 * dens, grid)
         mu4 = np.trapezoid((grid - mean) ** 4 * dens, grid)
-        assert mass == pytest.approx(1.0, abs=2e-3)
-        assert mean == pytest.approx(mp[f"{q}_mean_analytic_m"], abs=5e-3)
-        assert math.sqrt(var) == pytest.approx(mp[f"{q}_std_analytic_m"], abs=5e-3)
+        assert mass == pytest.approx(1.0, abs=1e-6)
+        assert mean == pytest.approx(mp[f"{q}_mean_analytic_m"], abs=1e-4)
+        assert math.sqrt(var) == pytest.approx(mp[f"{q}_std_analytic_m"], abs=2e-4)
         sd_s2 = math.sqrt((mu4 - var**2) / n)
         assert abs(mp[f"{q}_std_m"] ** 2 - mp[f"{q}_std_analytic_m"] ** 2) < z * sd_s2
 
