@@ -1003,7 +1003,8 @@ def summary_cards(result: RunResult, checks: Mapping[str, Check]) -> str:
     m = result.metrics
 
     def card(label, value, cls=""):
-        return f'<div class="card {cls}"><div class="v">{esc(value)}</div><div class="k">{esc(label)}</div></div>'
+        return (f'<div class="card {cls}"><div class="v">{esc(value)}</div>'
+                f'<div class="k">{esc(label)}</div></div>')
 
     out = [card("outcome", _status_text(result), "bad" if result.failure else
                 ("ok" if m.get("captured") else ""))]
