@@ -156,7 +156,7 @@ def measurement_samples(n_samples: int, rng: np.random.Generator) -> dict[str, n
     return {"v1": v1, "v2": v2, "r": r, "psi": psi, "x": r * np.cos(psi), "y": r * np.sin(psi)}
 
 
-def position_density(grid_m: np.ndarray, axis: str, n_psi: int = 8001) -> np.ndarray:
+def position_density(grid_m: np.ndarray, axis: str, n_psi: int = 4001) -> np.ndarray:
     """Exact density of x = r~ cos(psi~) (axis "x") or y = r~ sin(psi~) on ``grid_m``.
 
     By quadrature over psi~ of the CDF, P(r~ cos psi~ <= x | psi~) = Phi((x/cos psi~ - r)/s_r)
