@@ -144,6 +144,26 @@ def test_navlaw_matches_the_seed_loop(out, N, c):
     assert err.max() < 1e-9, (N, c, int(np.argmax(err)), err.max())
 
 
+def test_navlaw_summary_agrees_with_the_listing_port(numbers):
+    for N, c in RUNS:
+        v = numbers["navlaw"][f"N{N}_c{c}"]
+        assert v["max_deviation_from_listing_before_horizon_m"] < 1e-9
+        assert v["first_within_one_step_s"] is not None
+
+
+def test_same_seed_same_numbers():
+    a, _ = rp.measurement_pdf(1000, np.random.default_rng(3))
+    b, _ = rp.measurement_pdf(1000, np.random.default_rng(3))
+    c, _ = rp.measurement_pdf(1000, np.random.default_rng(4))
+    assert a == b and a["x_mean_m"] != c["x_mean_m"]
+    from tracker import _seed_code
+
+    motion = _seed_code.path_planning()["robot_motion"]
+    r1 = rp.ekf_redo(motion, np.random.default_rng(5))
+    r2 = rp.ekf_redo(motion, np.random.default_rng(5))
+    assert np.array_equal(r1["x"], r2["x"]) and np.array_equal(r1["P"], r2["P"])
+
+
 def test_pure_pursuit_run_against_the_closed_form(numbers):
     """N = 1 is pure pursuit: T = r0 (vP + vT cos phi0) / (vP^2 - vT^2)."""
     r0, phi0 = 20 * math.sqrt(2), math.pi / 4

@@ -289,6 +289,12 @@ def navlaw_summary(table: dict[str, np.ndarray], N: float, c_rad: float) -> dict
     within = np.flatnonzero(rng <= step_m)
     seg = np.hypot(np.diff(table["robot_x_m"]), np.diff(table["robot_y_m"]))
     first = int(within[0]) if within.size else None
+    # The project's loop against the listing's, up to the rounding horizon.
+    horizon_s = roundoff_horizon_s(N, c_rad)
+    ref = _seed_code.navlaw(N, c_rad, n_steps=t.size - 1)
+    upto = t.size if horizon_s is None else int(round(horizon_s / NAVLAW_DT_S))
+    dev = max(float(np.max(np.abs(table[k][:upto] - ref[k][:upto])))
+              for k in NAVLAW_COLUMNS[1:])
     # The first closest approach: from the first step within one step's travel, on
     # while the range still shrinks.
     closest = int(np.argmin(rng)) if first is None else first
@@ -305,7 +311,8 @@ def navlaw_summary(table: dict[str, np.ndarray], N: float, c_rad: float) -> dict
         "first_closest_approach_m": float(rng[closest]),
         "path_length_to_first_within_one_step_m":
             None if first is None else float(seg[:first].sum()),
-        "roundoff_horizon_s": roundoff_horizon_s(N, c_rad),
+        "roundoff_horizon_s": horizon_s,
+        "max_deviation_from_listing_before_horizon_m": dev,
     }
 
 
