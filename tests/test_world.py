@@ -234,3 +234,16 @@ def test_divergence_raises_simulation_error():
     with pytest.raises(SimulationError, match=r"physics diverged .* mjWARN_BADQACC"):
         for _ in range(10):
             b.step(WheelCommand(robot=WheelSpeeds(1e9, -1e9), target=STILL))
+
+
+def test_lateral_velocity_shows_a_skid_on_ice():
+    # A hard turn at speed (1 m/s, 3.3 rad/s): on the grippy floor the chassis creeps
+    # sideways a little (soft contacts, like a tyre's slip angle); on ice it skids.
+    def peak_skid(friction):
+        b = _backend({"physics": {"floor_friction": friction}})
+        _drive(b, WheelSpeeds(20.0, 20.0), 75)
+        return max(abs(b.step(WheelCommand(robot=WheelSpeeds(10.0, 30.0), target=STILL))
+                       .lateral_velocity_mps) for _ in range(25))
+
+    grippy, ice = peak_skid(1.0), peak_skid(0.05)
+    assert grippy < 0.08 and ice > 0.2 and ice > 3 * grippy

@@ -80,6 +80,8 @@ class BackendStep:
       wheel_speed_left_radps, wheel_speed_right_radps: measured wheel speeds.
       n_physics_steps: physics steps taken for this control step (0 at reset).
       qpos: the full MuJoCo generalised position, for rendering (None in the ideal world).
+      lateral_velocity_mps: the robot chassis' sideways velocity (body y, m/s): 0 for a
+        differential drive that rolls, non-zero when it skids in a turn (physics only).
     """
 
     robot: Pose2D
@@ -95,3 +97,4 @@ class BackendStep:
     wheel_speed_right_radps: float = 0.0
     n_physics_steps: int = 0
     qpos: np.ndarray | None = None
+    lateral_velocity_mps: float = 0.0

@@ -215,6 +215,7 @@ def no_slip_variant(scenario: Scenario, friction: float = 5.0) -> Scenario:
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
 class _RobotIds:
     qpos_root: int
+    dof_root: int
     qpos_wheels: tuple[int, int]
     dof_wheels: tuple[int, int]
     actuators: tuple[int, int]
@@ -240,6 +241,7 @@ def _ids(model: mujoco.MjModel, prefix: str) -> _RobotIds:
     a = mujoco.mjtObj.mjOBJ_ACTUATOR
     return _RobotIds(
         qpos_root=int(model.jnt_qposadr[obj(j, ROOT_JOINT)]),
+        dof_root=int(model.jnt_dofadr[obj(j, ROOT_JOINT)]),
         qpos_wheels=tuple(int(model.jnt_qposadr[i]) for i in joints),
         dof_wheels=tuple(int(model.jnt_dofadr[i]) for i in joints),
         actuators=(obj(a, LEFT_MOTOR), obj(a, RIGHT_MOTOR)),
@@ -409,12 +411,15 @@ class MujocoBackend:
             slip = 0.0 if scale < SLIP_SPEED_FLOOR_MPS else (rim - hub) / scale
             slips.append(min(1.0, max(-1.0, slip)))
         force = d.actuator_force
+        robot = self._pose(ids)
+        vx, vy = (float(v) for v in d.qvel[ids.dof_root:ids.dof_root + 2])  # world frame
+        lateral = -vx * math.sin(robot.theta_rad) + vy * math.cos(robot.theta_rad)
         return BackendStep(
-            robot=self._pose(ids), target=self._pose(self._target),
+            robot=robot, target=self._pose(self._target),
             encoder_left_ticks=left_ticks, encoder_right_ticks=right_ticks,
             gyro_z_radps=float(sensors[ids.gyro + 2]),
             slip_left=slips[0], slip_right=slips[1],
             torque_left_Nm=float(force[ids.actuators[0]]),
             torque_right_Nm=float(force[ids.actuators[1]]),
             wheel_speed_left_radps=speeds[0], wheel_speed_right_radps=speeds[1],
-            n_physics_steps=n_steps, qpos=d.qpos.copy())
+            n_physics_steps=n_steps, qpos=d.qpos.copy(), lateral_velocity_mps=lateral)
