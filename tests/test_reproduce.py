@@ -303,6 +303,8 @@ def test_literal_port_first_steps_by_hand(out, numbers):
     lit = numbers["kf_path"]["dest"]["ellipses"]["1"]["literal_cov_2x2"]
     assert (lit[0][0], lit[1][1]) == pytest.approx((p_lit[0], p_lit[1]), rel=1e-12)
     assert lit[0][0] > d[0]
+    for k in ("1", "15"):  # every page is diagonal (.*eye(3))
+        assert numbers["kf_path"]["dest"]["ellipses"][k]["literal_cov_2x2"][0][1] == 0.0
 
     # robot, i = 2: tr3 = td3, wr3 = 2 tr3, step H11 vr
     h = 0.492

@@ -313,6 +313,8 @@ def navlaw_summary(table: dict[str, np.ndarray], N: float, c_rad: float) -> dict
             None if first is None else float(seg[:first].sum()),
         "roundoff_horizon_s": horizon_s,
         "max_deviation_from_listing_before_horizon_m": dev,
+        "initial_heading_rad": float(math.atan2(table["robot_y_m"][1] - table["robot_y_m"][0],
+                                                table["robot_x_m"][1] - table["robot_x_m"][0])),
     }
 
 
@@ -910,7 +912,7 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
     add(_img(plots["fig10"]))
     add("<table><tr><th>N</th><th>c (rad)</th><th>first within one step (1 m), s</th>"
         "<th>path to it (m)</th><th>min range (m)</th><th>at t (s)</th>"
-        "<th>first closest approach (m at s)</th>"
+        "<th>first closest approach (m at s)</th><th>first heading (deg)</th>"
         "<th>final range (m)</th><th>rounding horizon (s; — never)</th></tr>")
     for v in nav.values():
         if not isinstance(v, dict):
@@ -920,13 +922,17 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
             f"<td>{_fmt(v['path_length_to_first_within_one_step_m'])}</td>"
             f"<td>{_fmt(v['min_range_m'], 3)}</td><td>{_fmt(v['t_min_range_s'])}</td>"
             f"<td>{v['first_closest_approach_m']:.3f} at {v['first_closest_approach_s']:g}</td>"
+            f"<td>{math.degrees(v['initial_heading_rad']):.0f}</td>"
             f"<td>{_fmt(v['final_range_m'], 3)}</td><td>{_fmt(v['roundoff_horizon_s'])}</td>"
             "</tr>")
     add("</table>")
     add(f"<p>Closed-form pure-pursuit capture time for this geometry: "
         f"{nav['pure_pursuit_capture_time_s']:.3f} s; the N = 1 run (explicit Euler, "
         f"h = 0.25 s) makes its first closest approach at "
-        f"{nav['N1_c0']['first_closest_approach_s']:g} s.</p>")
+        f"{nav['N1_c0']['first_closest_approach_s']:g} s. How much a run curves at the "
+        "start is set by the first heading N ψ0 + c taken modulo 2π (ψ0 ≈ 45.7°), not by N "
+        "alone: N = 10 starts at 10·45.7° ≡ 97°, almost along the goal's path, while N = 3 "
+        "starts at 137°, away from it.</p>")
     add("<div class='wrong'>" + html.escape(errors["navlaw_typo"]) + " The seed's loop has no "
         "capture test and no turn limit: after capture the robot keeps moving 1 m per step "
         "and circles the goal at a range below one step, where the heading Nψ + c amplifies "
@@ -991,6 +997,9 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
             f"<td>{', '.join(f'{v:.3g}' for v in b['literal_final_variance_diag'])}</td>"
             f"<td>{', '.join(f'{v:.3g}' for v in b['ekf_final_variance_diag'])}</td></tr>")
     add("</table>")
+    add("<p>Every page of X_C and X_CD is diagonal (<code>.*eye(3)</code> keeps only the "
+        "diagonal, and H, HD, X_W are multiples of I), so the seed's surfc shows three "
+        "spikes per page; fig. 13 plots those diagonals over the steps instead.</p>")
     add(f"<p>The listing's headings grow geometrically (td(i+1) = 1.225·td(i) once "
         f"w = 2θ): the destination's heading reaches {kp['final_heading_unwrapped_rad']:.4g} "
         "rad by step 49, so after the first few steps the path is a walk in "
