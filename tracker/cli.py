@@ -112,6 +112,61 @@ def cmd_run(args) -> int:
     return EXIT_OK
 
 
+def _check_optional(flag: str, module: str, what: str) -> None:
+    import importlib.util
+
+    if importlib.util.find_spec(module) is None:
+        raise BadInput(f"{flag}: {what} ({module}) is not available in this installation")
+
+
+def cmd_compare(args) -> int:
+    """Ideal and physics worlds, one seed (tracker.compare): runs, comparison.json, report."""
+    sc = load_scenario(args.scenario, _overrides(args))
+    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-compare"
+    check_out_dir(out)
+    if args.video:
+        _check_optional("--video", "tracker.render", "video rendering")
+    if args.rrd:
+        _check_optional("--rrd", "tracker.rerun_sink", "the rerun recording")
+    from tracker import compare, world
+
+    try:
+        world.compile_model(sc)  # geometry the physics model cannot carry is bad input
+    except ValueError as exc:
+        raise BadInput(f"{args.scenario}: the physics world cannot be built: {exc}") from None
+    comp = compare.compare(sc, progress=None if args.quiet else
+                           (lambda name: print(f"running {name} ...", file=sys.stderr)))
+    extra_error = None
+    try:
+        compare.write_comparison(comp, out, video=args.video, rrd=args.rrd)
+    except Exception as exc:  # video/rrd sinks: the comparison files are already written
+        if not (args.video or args.rrd):
+            raise
+        extra_error = f"{type(exc).__name__}: {exc}"
+    mi, mp = comp.runs["ideal"].metrics, comp.runs["physics"].metrics
+
+    def cap(m):
+        return f"{m['capture_time_s']:.2f} s" if m["captured"] else "no capture"
+
+    print(f"{sc.name}: capture ideal {cap(mi)}, physics {cap(mp)}; robot NEES mean ideal "
+          f"{mi['nees_robot_mean'] if mi['nees_robot_mean'] is not None else float('nan'):.2f}, "
+          f"physics "
+          f"{mp['nees_robot_mean'] if mp['nees_robot_mean'] is not None else float('nan'):.2f}")
+    print(f"wrote {out}/ (ideal/, physics/, variants/, comparison.json, report.html)")
+    status = EXIT_OK
+    for name, why in comp.failed.items():
+        print(f"error: the {name} run failed: {why} (its files keep every step up to it)",
+              file=sys.stderr)
+        status = EXIT_FAILED
+    for name, why in comp.data["failures"].items():
+        if name not in comp.failed:
+            print(f"warning: variant run {name} failed: {why}", file=sys.stderr)
+    if extra_error is not None:
+        print(f"error: writing --video/--rrd failed: {extra_error}", file=sys.stderr)
+        status = EXIT_FAILED
+    return status
+
+
 def cmd_reproduce(args) -> int:
     out = Path(args.out)
     check_out_dir(out)
@@ -176,6 +231,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, help="override the scenario's seed")
     s.add_argument("--duration", type=float, help="override duration_s")
     s.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("compare", help="ideal and physics worlds side by side, with an "
+                       "error attribution")
+    s.add_argument("scenario", help="scenario file, or a bundled scenario's name")
+    s.add_argument("--out", help="output directory (default runs/NAME-compare)")
+    s.add_argument("--seed", type=int, help="override the scenario's seed")
+    s.add_argument("--duration", type=float, help="override duration_s")
+    s.add_argument("--video", action="store_true", help="also write DIR/video.mp4 (side by side)")
+    s.add_argument("--rrd", action="store_true", help="also write DIR/run.rrd (rerun)")
+    s.add_argument("--quiet", action="store_true", help="no progress lines")
+    s.set_defaults(func=cmd_compare)
 
     s = sub.add_parser("reproduce", help="regenerate the seed thesis's figures 6-14")
     s.add_argument("--out", default="runs/reproduce")

@@ -103,8 +103,11 @@ class OdometryConfig:
     slip_aware: bool = _f(False, "inflate the EKF's wheel noise while encoders and gyro "
                           "disagree, or after a target innovation fails its test")
     slip_gyro_gate_probability: float = _f(
-        0.99, "chi-square (1 dof) test of the encoder-vs-gyro yaw-rate discrepancy against "
+        0.999, "chi-square (1 dof) test of the encoder-vs-gyro yaw-rate discrepancy against "
         "the encoders' modelled noise", gt=0.0, lt=1.0)
+    slip_gyro_window_s: float = _f(
+        0.2, "the discrepancy is summed over this trailing window before the test (a "
+        "persistent small bias shows in the sum)", gt=0.0)
     slip_gyro_sigma_radps: float = _f(0.005, "gyro yaw-rate noise assumed by that test",
                                       ge=0.0)
     slip_error_sigmas: float = _f(

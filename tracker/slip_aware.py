@@ -40,6 +40,7 @@ one scale for both wheels, so the added variance is expressed as the scale
 from __future__ import annotations
 
 import math
+from collections import deque
 
 from scipy.stats import chi2
 
@@ -80,6 +81,11 @@ class SlipAwareOdometry:
         self._episode_error_rad = 0.0
         self._episode_added_m2 = 0.0  # wheel variance added this episode (both wheels)
         self._quiet_steps = 0
+        self._in_episode = False
+        self._window_steps = max(1, int(round(odo.slip_gyro_window_s / self._dt)))
+        self._window: deque = deque()
+        self._win_sum = 0.0
+        self._win_var = 0.0
         self._hold_left = 0
         self.last_scale = 1.0
         self.n_gyro_steps = 0
@@ -102,19 +108,36 @@ class SlipAwareOdometry:
         q2 = self._m_per_tick ** 2
         var_enc = (nominal + 2.0 * q2 / 6.0) / (self._b * self._dt) ** 2
         d_omega = odo_omega_radps - step.gyro_z_radps
+        # Heading disagreement over the last window (rad) and its modelled variance:
+        # a persistent bias too small to see in one step shows in the window's sum.
+        step_var = (var_enc + self._gyro_var) * self._dt ** 2
+        self._window.append((d_omega * self._dt, step_var))
+        self._win_sum += d_omega * self._dt
+        self._win_var += step_var
+        if len(self._window) > self._window_steps:
+            old_e, old_v = self._window.popleft()
+            self._win_sum -= old_e
+            self._win_var -= old_v
         added = 0.0
-        if d_omega * d_omega > self._gyro_gate * (var_enc + self._gyro_var):
+        if self._win_sum ** 2 > self._gyro_gate * self._win_var:
+            if self._quiet_steps >= self._end_steps or not self._in_episode:
+                # A new episode starts with the window's disagreement so far.
+                self._episode_error_rad = self._win_sum
+                self._episode_added_m2 = 0.0
+            else:
+                self._episode_error_rad += d_omega * self._dt
+            self._in_episode = True
             self._quiet_steps = 0
-            self._episode_error_rad += d_omega * self._dt
             wanted = (self._sigmas * self._episode_error_rad * self._b) ** 2  # both wheels
             added = max(0.0, wanted - self._episode_added_m2)
             self._episode_added_m2 += added
             self.n_gyro_steps += 1
         else:
             self._quiet_steps += 1
+            if self._in_episode:
+                self._episode_error_rad += d_omega * self._dt
             if self._quiet_steps >= self._end_steps:
-                self._episode_error_rad = 0.0
-                self._episode_added_m2 = 0.0
+                self._in_episode = False
         scale = 1.0
         if added > 0.0:
             # One tick of travel as the floor, so a wheel at rest can still carry noise.
