@@ -221,6 +221,7 @@ class _RobotIds:
     actuators: tuple[int, int]
     gyro: int
     hub_velocity: tuple[int, int]
+    wheel_speed: tuple[int, int]
     tyres: tuple[int, int]
     wheel_bodies: tuple[int, int]
     chassis: int
@@ -246,6 +247,8 @@ def _ids(model: mujoco.MjModel, prefix: str) -> _RobotIds:
         dof_wheels=tuple(int(model.jnt_dofadr[i]) for i in joints),
         actuators=(obj(a, LEFT_MOTOR), obj(a, RIGHT_MOTOR)),
         gyro=int(model.sensor_adr[obj(s, GYRO_SENSOR)]),
+        wheel_speed=(int(model.sensor_adr[obj(s, LEFT_WHEEL_SPEED_SENSOR)]),
+                     int(model.sensor_adr[obj(s, RIGHT_WHEEL_SPEED_SENSOR)])),
         hub_velocity=(int(model.sensor_adr[obj(s, LEFT_HUB_VELOCITY_SENSOR)]),
                       int(model.sensor_adr[obj(s, RIGHT_HUB_VELOCITY_SENSOR)])),
         tyres=(obj(g, LEFT_TYRE_GEOM), obj(g, RIGHT_TYRE_GEOM)),
@@ -291,6 +294,11 @@ class MujocoBackend:
     each wheel's PI before every ``mj_step``, then reads encoders (wheel ``qpos``,
     with the scenario's Chong-Kleeman noise, quantised), true chassis poses, the
     gyro, per-wheel slip, torques and wheel speeds.
+
+    Truth (poses, wheel speeds, wheel angles for the encoders) is the state at the
+    end of the control step. The gyro and the slip inputs are MuJoCo sensor samples,
+    which mj_step takes before it integrates: 1 physics step older, as a real IMU
+    sample is never quite at the control instant.
 
     Slip, per wheel: (rim speed - hub speed) / max(|rim|, |hub|) along the chassis'
     forward axis, clipped to [-1, 1]: 0 rolling, 1 spinning in place, -1 locked and
@@ -405,8 +413,9 @@ class MujocoBackend:
         speeds = [float(d.qvel[i]) for i in ids.dof_wheels]
         slips = []
         for k in range(2):
-            rim = speeds[k] * self.true_wheel_radii_m[k]
-            hub = float(sensors[ids.hub_velocity[k]])  # forward (body x) hub speed
+            # Sensor pair of one instant: jointvel and the hub's velocimeter (body x).
+            rim = float(sensors[ids.wheel_speed[k]]) * self.true_wheel_radii_m[k]
+            hub = float(sensors[ids.hub_velocity[k]])
             scale = max(abs(rim), abs(hub))
             slip = 0.0 if scale < SLIP_SPEED_FLOOR_MPS else (rim - hub) / scale
             slips.append(min(1.0, max(-1.0, slip)))
