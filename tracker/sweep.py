@@ -422,8 +422,18 @@ def _run_serial(todo: Sequence[Trial], on_row: Callable[[dict], None]) -> None:
         on_row(run_trial(t))
 
 
+def _preload(todo: Sequence[Trial]) -> None:
+    """Import what trials need before forking, so each worker does not import it again."""
+    import tracker.estimation  # noqa: F401  (filterpy)
+    import tracker.runner  # noqa: F401
+
+    if any(t.backend == "physics" for t in todo):
+        import tracker.world  # noqa: F401  (mujoco)
+
+
 def _run_pool(todo: Sequence[Trial], workers: int, on_row: Callable[[dict], None]) -> None:
     ctx = multiprocessing.get_context("fork" if sys.platform == "linux" else "spawn")
+    _preload(todo)
     pending = iter(todo)
     in_flight: set[cf.Future] = set()
     pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_ignore_sigint)
@@ -616,7 +626,11 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None
                           "executor": (f"dask {scheduler or 'client'}" if client is not None
                                        else f"{workers} local process(es)")}
         outputs.write_json(out_dir / "summary.json", summary)
-        sweep_report.write_sweep_report(summary, out_dir)
+        try:
+            sweep_report.write_sweep_report(summary, out_dir)
+        except KeyboardInterrupt:  # a second Ctrl-C: the results and summary are written
+            outcome.interrupted = True
+            return outcome
         outcome.summary = summary
     return outcome
 

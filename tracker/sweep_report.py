@@ -111,8 +111,7 @@ def plot_maps(summary: dict, plots: Path) -> list[Path]:
                 im = ax.imshow(z, origin="lower", cmap="viridis", vmin=0.0, vmax=1.0,
                                aspect="auto")
             else:
-                cmap = plt.get_cmap("magma_r").copy()
-                cmap.set_bad("#dddddd")
+                cmap = plt.get_cmap("magma_r").with_extremes(bad="#dddddd")
                 im = ax.imshow(np.ma.masked_invalid(z), origin="lower", cmap=cmap, aspect="auto")
             fig.colorbar(im, ax=ax, label=what)
             finite = z[np.isfinite(z)]
