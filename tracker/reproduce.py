@@ -336,6 +336,7 @@ def kf_ellipses() -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         "P11": kf["P"][:, 0, 0], "P12": kf["P"][:, 0, 1], "P22": kf["P"][:, 1, 1],
         "semi_major": rows[:, 0], "semi_minor": rows[:, 1], "angle_rad": rows[:, 2],
     }
+    assert tuple(cols) == KF_ELLIPSE_COLUMNS
     return cols, kf
 
 
@@ -564,6 +565,8 @@ def plot_noise(samples: dict[str, np.ndarray], path: Path) -> None:
         x = np.linspace(-4.5 * sd, 4.5 * sd, 400)
         _hist(ax, samples[key], 120, label=f"Monte Carlo ({samples[key].size:,})")
         ax.plot(x, _normal_pdf(x, 0.0, sd), "k", lw=1.5, label=f"N(0, {sd}²)")
+        ax.axvline(samples[key].mean(), color="C3", ls="--", lw=1,
+                   label=f"MC mean {samples[key].mean():+.4f} (analytic 0)")
         ax.set_xlabel(f"{key} ({label} noise, {unit})")
         ax.set_ylabel("density")
         ax.set_title(f"Fig. 6: PDF of {key}, σ = {sd} {unit}")
