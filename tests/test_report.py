@@ -225,7 +225,7 @@ def test_consistency_plot_has_chi_square_bound_lines(captured_run):
     assert any(v == pytest.approx(wlo) for v in tlevels)
     assert any(v == pytest.approx(whi) for v in tlevels)
     assert robot_ax.get_yscale() == "log"
-    assert any("mean of last" in lab for lab in nis_ax.get_legend_handles_labels()[1])
+    assert any("moving mean" in lab for lab in nis_ax.get_legend_handles_labels()[1])
 
 
 def test_landmarks_and_ctrv_target(tmp_path):

@@ -300,20 +300,21 @@ def plot_trajectories(ax, result: RunResult, *, label_prefix: str = "",
     pct = f"{100 * probability:.0f} %"
     sc = result.scenario
     if decorations:
-        _draw_patches(ax, result)
+        _draw_patches(ax, result, _track_bounds(t))
         for j, lm in enumerate(sc.estimation.landmarks):
             ax.plot(lm.x_m, lm.y_m, marker="^", ms=9, color="#222222", ls="none", zorder=6,
                     label="landmark" if j == 0 else None)
-    ax.plot(t["robot_x_m"], t["robot_y_m"], color=p.robot, lw=1.8, label=f"{pre}robot truth",
-            zorder=3)
+    # the robot often runs down the target's track: draw it thinner, on top
+    ax.plot(t["robot_x_m"], t["robot_y_m"], color=p.robot, lw=1.6, label=f"{pre}robot truth",
+            zorder=3.2)
     ax.plot(t["odo_x_m"], t["odo_y_m"], color=p.odometry, lw=1.2, ls=(0, (1, 1.5)),
             label=f"{pre}robot dead reckoning", zorder=3)
     estimate = _has_estimate(result)
     if estimate:
         ax.plot(t["est_robot_x_m"], t["est_robot_y_m"], color=p.robot, lw=1.1, ls="--",
                 alpha=0.85, label=f"{pre}robot estimate", zorder=3)
-    ax.plot(t["target_x_m"], t["target_y_m"], color=p.target, lw=1.8, label=f"{pre}target truth",
-            zorder=3)
+    ax.plot(t["target_x_m"], t["target_y_m"], color=p.target, lw=2.8, alpha=0.9,
+            label=f"{pre}target truth", zorder=3)
     if estimate:
         ax.plot(t["est_target_x_m"], t["est_target_y_m"], color=p.target, lw=1.1, ls="--",
                 alpha=0.85, label=f"{pre}target estimate", zorder=3)
@@ -338,18 +339,34 @@ def plot_trajectories(ax, result: RunResult, *, label_prefix: str = "",
     _style_axes(ax)
 
 
-def _draw_patches(ax, result: RunResult) -> None:
+def _track_bounds(t: Mapping[str, np.ndarray]) -> tuple[float, float, float, float]:
+    """(x_min, x_max, y_min, y_max) of every track in the table (truth, estimate, odometry)."""
+    xs = [t[c] for c in ("robot_x_m", "target_x_m", "est_robot_x_m", "est_target_x_m", "odo_x_m")]
+    ys = [t[c] for c in ("robot_y_m", "target_y_m", "est_robot_y_m", "est_target_y_m", "odo_y_m")]
+    x, y = np.concatenate(xs), np.concatenate(ys)
+    x, y = x[np.isfinite(x)], y[np.isfinite(y)]
+    return float(x.min()), float(x.max()), float(y.min()), float(y.max())
+
+
+def _draw_patches(ax, result: RunResult, bounds: tuple[float, float, float, float]) -> None:
+    """Friction patches, without letting them set the view (they may extend far off the tracks)."""
     patches = result.scenario.physics.patches
     if not patches or result.backend == "ideal":
         return
+    x0, x1, y0, y1 = bounds
     for j, pt in enumerate(patches):
-        ax.add_patch(Rectangle((pt.x_min_m, pt.y_min_m), pt.x_max_m - pt.x_min_m,
-                               pt.y_max_m - pt.y_min_m, facecolor="#f5d76e", alpha=0.35,
-                               edgecolor="#c9a227", hatch="//", lw=0.8, zorder=1,
-                               label="friction patch" if j == 0 else None))
-        ax.text(0.5 * (pt.x_min_m + pt.x_max_m), 0.5 * (pt.y_min_m + pt.y_max_m),
-                f"μ = {pt.friction:g}", ha="center", va="center", fontsize=8, color="#7a5c00",
-                zorder=2)
+        # add_artist, not add_patch: drawn and in the legend, but no autoscaling to it
+        ax.add_artist(Rectangle((pt.x_min_m, pt.y_min_m), pt.x_max_m - pt.x_min_m,
+                                pt.y_max_m - pt.y_min_m, facecolor="#f5d76e", alpha=0.35,
+                                edgecolor="#c9a227", hatch="//", lw=0.8, zorder=1,
+                                label="friction patch" if j == 0 else None))
+        # label the part that is in view
+        lx0, lx1 = max(pt.x_min_m, x0), min(pt.x_max_m, x1)
+        ly0, ly1 = max(pt.y_min_m, y0), min(pt.y_max_m, y1)
+        if lx0 <= lx1 and ly0 <= ly1:
+            ax.text(0.5 * (lx0 + lx1), ly1, f"μ = {pt.friction:g}", ha="center", va="bottom",
+                    fontsize=8.5, color="#7a5c00", zorder=2, clip_on=True,
+                    bbox=dict(boxstyle="round,pad=0.15", fc="#fff8dc", ec="none", alpha=0.8))
 
 
 def _draw_end(ax, result: RunResult, palette: Palette, pre: str) -> None:
@@ -469,7 +486,8 @@ def _robust_limit(err: np.ndarray, sigma: np.ndarray | None) -> float | None:
 
 def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window: int,
                      title: str, probability: float = PROBABILITY, color: str = "#1f6fb4",
-                     accepted: np.ndarray | None = None, label_prefix: str = "") -> dict | None:
+                     accepted: np.ndarray | None = None, label_prefix: str = "",
+                     window_label: str | None = None) -> dict | None:
     """One NEES or NIS series on a log axis with its chi-square bounds.
 
     Draws the per-sample values, the single-sample (pointwise) ``probability`` bounds
@@ -480,6 +498,10 @@ def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window:
       t, values: times (s) and NEES/NIS values (NaN where there is none), (n,).
       accepted: optional, 1/0 per sample (NIS: gate accepted/rejected); rejected
         samples are drawn as red crosses.
+      window_label: how the window is named in the legend (default "N samples").
+
+    The run's mean, whether it is inside ``nees_bounds(dof, n)`` and the share of
+    samples inside the one-value bounds are written as the right-hand title.
 
     Returns:
       {"mean", "n", "inside_share", "bounds", "window_bounds"} or None if no samples.
@@ -496,14 +518,14 @@ def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window:
     pct = f"{100 * probability:.0f} %"
     ax.axhspan(lo, hi, color="#2a9d5c", alpha=0.07, lw=0)
     ax.axhline(lo, color="#2a9d5c", lw=0.9, ls="--")
-    ax.axhline(hi, color="#2a9d5c", lw=0.9, ls="--", label=f"{pct} bounds, one sample")
-    ax.axhline(dof, color="#555555", lw=0.7, ls="-", label=f"expected ({dof})")
+    ax.axhline(hi, color="#2a9d5c", lw=0.9, ls="--", label=f"{pct} bounds of one value")
+    ax.axhline(dof, color="#555555", lw=0.7, ls="-", label="expected value (= dof)")
     floor = 1e-3
     if accepted is not None:
         acc = accepted[ok]
         good = acc > 0.5
         ax.plot(tv[good], np.maximum(v[good], floor), ".", ms=3.5, color=color, alpha=0.55,
-                label=f"{label_prefix}value (accepted)")
+                label=f"{label_prefix}value (gate accepted)")
         if np.any(~good):
             ax.plot(tv[~good], np.maximum(v[~good], floor), "x", ms=5, color="#b00020",
                     label=f"{label_prefix}rejected by gate")
@@ -514,8 +536,9 @@ def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window:
     if mw.size:
         ax.axhline(wlo, color="#8e44ad", lw=0.9, ls=":")
         ax.axhline(whi, color="#8e44ad", lw=0.9, ls=":",
-                   label=f"{pct} bounds, mean of {window}")
-        ax.plot(tw, mw, color="#222222", lw=1.6, label=f"{label_prefix}mean of last {window}")
+                   label=f"{pct} bounds of the moving mean")
+        ax.plot(tw, mw, color="#222222", lw=1.6,
+                label=f"{label_prefix}moving mean ({window_label or f'{window} samples'})")
     _log_y(ax)
     top = max(hi * 3, float(np.nanmax(v)) * 1.5)
     bottom = max(floor, min(lo / 3, float(np.nanpercentile(v, 2)) / 1.5))
@@ -524,12 +547,9 @@ def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window:
     mean = float(np.mean(v))
     mlo, mhi = nees_bounds(dof, v.size, probability)
     flag = mlo <= mean <= mhi
-    ax.text(0.995, 0.97,
-            f"mean {mean:.2f} ({'inside' if flag else 'OUTSIDE'} [{mlo:.2f}, {mhi:.2f}]);"
-            f" {100 * inside:.1f} % of samples inside one-sample bounds",
-            transform=ax.transAxes, ha="right", va="top", fontsize=8,
-            color="#1b7a3a" if flag else "#b00020",
-            bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="none", alpha=0.85))
+    ax.set_title(f"mean {mean:.2f}, {'inside' if flag else 'OUTSIDE'} [{mlo:.2f}, {mhi:.2f}] · "
+                 f"{100 * inside:.1f} % of values inside one-value bounds",
+                 loc="right", fontsize=8.5, color="#1b7a3a" if flag else "#b00020")
     return {"mean": mean, "n": int(v.size), "inside_share": inside, "bounds": (lo, hi),
             "window_bounds": (wlo, whi)}
 
@@ -652,22 +672,32 @@ def figure_errors(result: RunResult) -> Figure:
 
 def figure_consistency(result: RunResult) -> Figure:
     t = result.table
-    fig, axes = new_figure(9.5, 9.0, 3, top_in=0.35, gap_in=0.4)
+    fig, axes = new_figure(9.5, 9.2, 3, top_in=0.75, gap_in=0.45)
     w_nees, w_nis = windows(result)
     tdof = target_dof(result.scenario)
     plot_consistency(axes[0], t["t_s"], t["nees_robot"], ROBOT_DOF, window=w_nees,
-                     title=f"Robot NEES ({ROBOT_DOF} dof: x, y, heading)", color=DEFAULT_PALETTE.robot)
+                     title=f"Robot NEES ({ROBOT_DOF} dof: x, y, heading)",
+                     color=DEFAULT_PALETTE.robot, window_label=f"{w_nees} steps")
     plot_consistency(axes[1], t["t_s"], t["nees_target"], tdof, window=w_nees,
                      title=f"Target NEES ({tdof} dof, {result.scenario.estimation.target_model} model)",
-                     color=DEFAULT_PALETTE.target)
+                     color=DEFAULT_PALETTE.target, window_label=f"{w_nees} steps")
     plot_consistency(axes[2], t["t_s"], t["nis"], NIS_DOF, window=w_nis,
                      title=f"NIS of target observations ({NIS_DOF} dof: range, bearing)",
-                     color=DEFAULT_PALETTE.measured, accepted=t.get("gate_accepted"))
+                     color=DEFAULT_PALETTE.measured, accepted=t.get("gate_accepted"),
+                     window_label=f"{w_nis} observations")
     for ax in axes:
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7.5, loc="lower left", ncol=3, framealpha=0.85)
         ax.set_ylabel("value (log scale)", fontsize=8.5)
     axes[-1].set_xlabel("t (s)")
+    pct = f"{100 * PROBABILITY:.0f} %"
+    handles = [
+        Line2D([], [], color="#2a9d5c", lw=0.9, ls="--", label=f"{pct} bounds of one value"),
+        Line2D([], [], color="#555555", lw=0.7, label="expected value (= dof)"),
+        Line2D([], [], color="#222222", lw=1.6, label=f"moving mean ({WINDOW_S:g} s)"),
+        Line2D([], [], color="#8e44ad", lw=0.9, ls=":", label=f"{pct} bounds of the moving mean"),
+        Line2D([], [], color="#b00020", marker="x", ls="none", label="rejected by the gate"),
+    ]
+    fig.legend(handles=handles, loc="upper center", ncol=5, fontsize=8, frameon=False,
+               bbox_to_anchor=(0.5, 1 - 0.08 / 9.2))
     return fig
 
 
@@ -699,7 +729,9 @@ PLOTS = (
              "Solid: truth. Dashed: the EKF's estimate. Dotted grey: dead reckoning from the wheel "
              "encoders alone. Ellipses: 95 % error ellipses of the estimate, every few steps "
              "(robot blue, target red); the robot's are small when odometry and the sensor keep "
-             "it well localised. Star: the robot at capture, inside the dotted capture circle.",
+             "it well localised. Star: the robot at capture, inside the dotted capture circle "
+             "around the target; without a capture, a line joins robot and target at the "
+             "closest approach.",
              figure_trajectory),
     PlotSpec("range", "Range",
              "True range (line) and the sensor's noisy range (dots), with the capture radius.",
