@@ -289,10 +289,12 @@ def navlaw_summary(table: dict[str, np.ndarray], N: float, c_rad: float) -> dict
     within = np.flatnonzero(rng <= step_m)
     seg = np.hypot(np.diff(table["robot_x_m"]), np.diff(table["robot_y_m"]))
     first = int(within[0]) if within.size else None
-    # The project's loop against the listing's, up to the rounding horizon.
+    # The project's loop against the listing's, up to a conservative rounding horizon
+    # (1e-13 relative differences grown to 1e-9, earlier than machine rounding's).
     horizon_s = roundoff_horizon_s(N, c_rad)
+    compare_s = roundoff_horizon_s(N, c_rad, eps=1e-13)
     ref = _seed_code.navlaw(N, c_rad, n_steps=t.size - 1)
-    upto = t.size if horizon_s is None else int(round(horizon_s / NAVLAW_DT_S))
+    upto = t.size if compare_s is None else int(round(compare_s / NAVLAW_DT_S))
     dev = max(float(np.max(np.abs(table[k][:upto] - ref[k][:upto])))
               for k in NAVLAW_COLUMNS[1:])
     # The first closest approach: from the first step within one step's travel, on
@@ -312,6 +314,7 @@ def navlaw_summary(table: dict[str, np.ndarray], N: float, c_rad: float) -> dict
         "path_length_to_first_within_one_step_m":
             None if first is None else float(seg[:first].sum()),
         "roundoff_horizon_s": horizon_s,
+        "compared_with_listing_until_s": None if compare_s is None else compare_s,
         "max_deviation_from_listing_before_horizon_m": dev,
         "initial_heading_rad": float(math.atan2(table["robot_y_m"][1] - table["robot_y_m"][0],
                                                 table["robot_x_m"][1] - table["robot_x_m"][0])),
