@@ -573,7 +573,7 @@ def plot_noise(samples: dict[str, np.ndarray], path: Path) -> None:
         ax.set_xlabel(f"{key} ({label} noise, {unit})")
         ax.set_ylabel("density")
         ax.set_title(f"Fig. 6: PDF of {key}, σ = {sd} {unit}")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7, loc="upper right")
     _save(fig, path)
 
 
