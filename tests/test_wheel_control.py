@@ -12,6 +12,7 @@ from tracker.wheel_control import (
     WheelPlant,
     design_wheel_pi,
     pi_loop,
+    pi_step_response,
     twist_to_wheel_speeds,
     wheel_speeds_to_twist,
 )
@@ -130,3 +131,11 @@ def test_plant_comes_from_the_compiled_model():
     assert plant.free_inertia_kgm2 == pytest.approx(PLANT.free_inertia_kgm2, rel=1e-6)
     assert plant.damping_Nms_per_rad == PLANT.damping_Nms_per_rad
     assert plant.torque_limit_Nm == 0.6
+
+
+def test_step_response_for_the_report():
+    d = design_wheel_pi(PLANT, period_s=PERIOD_S)
+    t, y = pi_step_response(d)
+    assert t.shape == y.shape and t[-1] == pytest.approx(3 * d.settling_time_s, abs=PERIOD_S)
+    assert y.max() == pytest.approx(1 + d.overshoot_pct / 100, rel=1e-6)
+    assert y[-1] == pytest.approx(1.0, abs=0.02)

@@ -181,6 +181,22 @@ def design_wheel_pi(plant: WheelPlant, *, period_s: float, bandwidth_radps: floa
         free_wheel_stable=bool(all(abs(p) < 1.0 for p in ct.poles(free_closed))))
 
 
+def pi_step_response(design: WheelPIDesign, duration_s: float | None = None, *,
+                     free_wheel: bool = False):
+    """Unit step of the wheel-speed target through the sampled loop, for plotting.
+
+    Returns:
+      (t_s, speed) arrays of shape (n,): time (s) and wheel speed per rad/s of step.
+    """
+    ct = _require_control()
+    t = design.gains.period_s
+    duration_s = 3.0 * design.settling_time_s if duration_s is None else duration_s
+    timepts = [i * t for i in range(int(round(duration_s / t)) + 1)]
+    _, closed = pi_loop(design.plant, design.gains, free_wheel=free_wheel)
+    response = ct.step_response(closed, timepts=timepts)
+    return response.time, response.outputs.reshape(-1)
+
+
 def _db(gain: float) -> float:
     return math.inf if not math.isfinite(gain) else 20.0 * math.log10(gain)
 
