@@ -318,6 +318,11 @@ def test_physics_run_gets_wheel_plot_and_friction_patches(tmp_path):
               if isinstance(ln, Line2D) and len(ln.get_ydata()) == 2}
     assert {limit, -limit} <= levels
     assert len(slip_ax.get_lines()) == 2
+    # slip-aware odometry that inflated the wheel noise gets a fourth panel
+    k = np.ones_like(result.table["t_s"])
+    k[50:80] = 25.0
+    inflated = dataclasses.replace(result, table=dict(result.table, odo_k_scale=k))
+    assert len(report.figure_wheels(inflated).axes) == 4
 
 
 # ---- speed ---------------------------------------------------------------------------------

@@ -588,7 +588,8 @@ def plot_drift_panels(axes: Sequence, result: RunResult, *, palette: Palette = D
 
 
 def plot_wheel_panels(axes: Sequence, result: RunResult) -> None:
-    """Physics runs: slip ratio, motor torque (with its limit), wheel speeds."""
+    """Physics runs: slip ratio, motor torque (with its limit), wheel speeds, and on a
+    fourth axes if given the wheel-noise scale of the slip-aware odometry (odo_k_scale)."""
     t = result.table
     ts = t["t_s"]
     left, right = "#1f6fb4", "#e08a00"
@@ -617,7 +618,21 @@ def plot_wheel_panels(axes: Sequence, result: RunResult) -> None:
                     label=f"{side} measured")
         ax.set_ylabel("wheel speed (rad/s)", fontsize=8.5)
         ax.legend(fontsize=8, loc="upper right", frameon=False, ncol=4)
+    if len(axes) > 3:
+        ax = axes[3]
+        _style_axes(ax)
+        ax.plot(ts, t["odo_k_scale"], color="#8e44ad", lw=1.2, drawstyle="steps-post")
+        ax.axhline(1.0, color="#555555", lw=0.7)
+        ax.set_ylabel("EKF wheel-noise\nscale (slip-aware)", fontsize=8.5)
+        if np.nanmax(t["odo_k_scale"]) > 10 * max(np.nanmin(t["odo_k_scale"]), 1e-12):
+            _log_y(ax)
     axes[-1].set_xlabel("t (s)")
+
+
+def _k_scale_varies(result: RunResult) -> bool:
+    """True if the slip-aware odometry hook changed the EKF's wheel noise at some step."""
+    k = _col(result.table, "odo_k_scale")
+    return k is not None and bool(np.any(np.abs(k[np.isfinite(k)] - 1.0) > 1e-12))
 
 
 # ---- figures ----------------------------------------------------------------------
@@ -710,7 +725,9 @@ def figure_drift(result: RunResult) -> Figure:
 
 
 def figure_wheels(result: RunResult) -> Figure:
-    fig, axes = new_figure(9.5, 6.6, 3, top_in=0.45, gap_in=0.12)
+    k_panel = _k_scale_varies(result)
+    fig, axes = new_figure(9.5, 8.4 if k_panel else 6.6, 4 if k_panel else 3, top_in=0.45,
+                           gap_in=0.12)
     plot_wheel_panels(axes, result)
     fig.suptitle("Wheels: slip, motor torque, speed", fontsize=11, x=0.01, ha="left")
     return fig
@@ -754,7 +771,8 @@ PLOTS = (
              "and of the EKF.", figure_drift),
     PlotSpec("wheels", "Wheels (physics)",
              "Slip ratio (0 rolling, 1 spinning in place), motor torque against its limit, "
-             "and commanded against measured wheel speed.", figure_wheels),
+             "and commanded against measured wheel speed; with slip-aware odometry, the factor "
+             "by which the EKF inflated its wheel noise.", figure_wheels),
 )
 
 
