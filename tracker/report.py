@@ -912,7 +912,8 @@ class MetricInfo:
     kind: str = "float"  # float | bool | int | share | rad | factor | text
 
 
-GROUPS = ("Outcome", "Estimation quality", "Consistency", "Gate counts", "Performance", "Other")
+GROUPS = ("Outcome", "Estimation quality", "Consistency", "Gate counts", "Slip-aware odometry",
+          "Performance", "Other")
 
 METRICS = (
     MetricInfo("captured", "Outcome", "Captured", "", "the robot came within the capture radius",
@@ -956,6 +957,11 @@ METRICS = (
                "ranges/bearings to known beacons used to update", "int"),
     MetricInfo("n_landmark_rejected", "Gate counts", "Landmark observations rejected", "",
                "outside the χ² gate, ignored", "int"),
+    MetricInfo("slip_aware_gyro_steps", "Slip-aware odometry", "Steps inflated by the gyro", "",
+               "steps whose wheel noise was widened because encoders and gyro disagreed", "int"),
+    MetricInfo("slip_aware_innovation_steps", "Slip-aware odometry",
+               "Steps inflated by innovations", "",
+               "steps whose wheel noise was widened after a target NIS beyond its quantile", "int"),
     MetricInfo("n_control_steps", "Performance", "Control steps", "", "steps of the loop run", "int"),
     MetricInfo("n_physics_steps", "Performance", "Physics steps", "",
                "MuJoCo steps (0 in the ideal world)", "int"),
