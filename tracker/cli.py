@@ -167,6 +167,43 @@ def cmd_compare(args) -> int:
     return status
 
 
+def cmd_umbmark(args) -> int:
+    """UMBmark (tracker.umbmark): square both ways, estimate Ed and Eb, correct, drive again."""
+    if args.runs < 1:
+        raise BadInput(f"--runs {args.runs}: must be >= 1")
+    if not args.side > 0:
+        raise BadInput(f"--side {args.side}: must be > 0 (metres)")
+    sc = load_scenario(args.scenario, _overrides(args))
+    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-umbmark"
+    check_out_dir(out)
+    from tracker import umbmark
+
+    if args.world == "physics":
+        from tracker import world
+
+        try:
+            world.compile_model(sc)
+        except ValueError as exc:
+            raise BadInput(f"{args.scenario}: the physics world cannot be built: {exc}") from None
+    res = umbmark.run_umbmark(sc, world=args.world, runs_per_direction=args.runs,
+                              side_m=args.side, progress=None if args.quiet else
+                              (lambda text: print(text, file=sys.stderr)))
+    data = umbmark.write_result(res, out)
+    est = data["estimate"]
+    if est is not None:
+        print(f"{sc.name} [{args.world}]: Ed = {est['Ed']:.6f} (built in "
+              f"{data['injected']['Ed']:.6f}), Eb = {est['Eb']:.6f} (built in "
+              f"{data['injected']['Eb']:.6f})")
+        print(f"E_max,syst {100 * data['before']['e_max_syst_m']:.2f} cm before, "
+              f"{100 * data['after']['e_max_syst_m']:.2f} cm after the correction")
+    print(f"wrote {out}/ (umbmark.json, report.html, plots/umbmark.png, scenario.toml)")
+    if res.failures:
+        for f in res.failures:
+            print(f"error: {f}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
 def cmd_reproduce(args) -> int:
     out = Path(args.out)
     check_out_dir(out)
@@ -242,6 +279,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rrd", action="store_true", help="also write DIR/run.rrd (rerun)")
     s.add_argument("--quiet", action="store_true", help="no progress lines")
     s.set_defaults(func=cmd_compare)
+
+    s = sub.add_parser("umbmark", help="Borenstein's UMBmark: calibrate Ed and Eb from a "
+                       "square driven both ways")
+    s.add_argument("scenario", nargs="?", default="umbmark",
+                   help="scenario file or bundled name (default: umbmark)")
+    s.add_argument("--out", help="output directory (default runs/NAME-umbmark)")
+    s.add_argument("--world", choices=("physics", "ideal"), default="physics",
+                   help="physics (MuJoCo, default) or the ideal world with the same errors")
+    s.add_argument("--runs", type=int, default=5, help="runs per direction (default 5)")
+    s.add_argument("--side", type=float, default=4.0, help="side of the square, m (default 4)")
+    s.add_argument("--seed", type=int, help="override the scenario's seed")
+    s.add_argument("--quiet", action="store_true", help="no progress lines")
+    s.set_defaults(func=cmd_umbmark)
 
     s = sub.add_parser("reproduce", help="regenerate the seed thesis's figures 6-14")
     s.add_argument("--out", default="runs/reproduce")
