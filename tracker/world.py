@@ -375,7 +375,7 @@ class MujocoBackend:
         self._control_steps += 1
         self._check()
         q = d.qpos
-        angle = (float(q[self._robot.qpos_wheels[0]]), float(q[self._robot.qpos_wheels[1]]))
+        angle = (q.item(self._robot.qpos_wheels[0]), q.item(self._robot.qpos_wheels[1]))
         r = self.wheel_radius_m
         left, right = self._encoders.advance((angle[0] - self._wheel_angle[0]) * r,
                                              (angle[1] - self._wheel_angle[1]) * r)
@@ -400,35 +400,34 @@ class MujocoBackend:
                 f"warned {', '.join(raised)}; timestep {self.model.opt.timestep} s, torque "
                 f"limit {self.pi_design.plant.torque_limit_Nm} N m")
 
-    def _pose(self, ids: _RobotIds) -> Pose2D:
-        q = self.data.qpos
+    @staticmethod
+    def _pose(q: list[float], ids: _RobotIds) -> Pose2D:
         a = ids.qpos_root
-        return Pose2D(float(q[a]), float(q[a + 1]),
-                      yaw_from_quat(float(q[a + 3]), float(q[a + 4]), float(q[a + 5]),
-                                    float(q[a + 6])))
+        return Pose2D(q[a], q[a + 1], yaw_from_quat(q[a + 3], q[a + 4], q[a + 5], q[a + 6]))
 
     def _report(self, left_ticks: int, right_ticks: int, n_steps: int) -> BackendStep:
+        # Plain lists: indexing numpy arrays one scalar at a time costs more than this.
         d, ids = self.data, self._robot
-        sensors = d.sensordata
-        speeds = [float(d.qvel[i]) for i in ids.dof_wheels]
+        qpos = d.qpos
+        q, v, sensors, force = qpos.tolist(), d.qvel.tolist(), d.sensordata.tolist(), \
+            d.actuator_force.tolist()
         slips = []
         for k in range(2):
             # Sensor pair of one instant: jointvel and the hub's velocimeter (body x).
-            rim = float(sensors[ids.wheel_speed[k]]) * self.true_wheel_radii_m[k]
-            hub = float(sensors[ids.hub_velocity[k]])
+            rim = sensors[ids.wheel_speed[k]] * self.true_wheel_radii_m[k]
+            hub = sensors[ids.hub_velocity[k]]
             scale = max(abs(rim), abs(hub))
             slip = 0.0 if scale < SLIP_SPEED_FLOOR_MPS else (rim - hub) / scale
             slips.append(min(1.0, max(-1.0, slip)))
-        force = d.actuator_force
-        robot = self._pose(ids)
-        vx, vy = (float(v) for v in d.qvel[ids.dof_root:ids.dof_root + 2])  # world frame
+        robot = self._pose(q, ids)
+        vx, vy = v[ids.dof_root], v[ids.dof_root + 1]  # world frame
         lateral = -vx * math.sin(robot.theta_rad) + vy * math.cos(robot.theta_rad)
         return BackendStep(
-            robot=robot, target=self._pose(self._target),
+            robot=robot, target=self._pose(q, self._target),
             encoder_left_ticks=left_ticks, encoder_right_ticks=right_ticks,
-            gyro_z_radps=float(sensors[ids.gyro + 2]),
+            gyro_z_radps=sensors[ids.gyro + 2],
             slip_left=slips[0], slip_right=slips[1],
-            torque_left_Nm=float(force[ids.actuators[0]]),
-            torque_right_Nm=float(force[ids.actuators[1]]),
-            wheel_speed_left_radps=speeds[0], wheel_speed_right_radps=speeds[1],
-            n_physics_steps=n_steps, qpos=d.qpos.copy(), lateral_velocity_mps=lateral)
+            torque_left_Nm=force[ids.actuators[0]], torque_right_Nm=force[ids.actuators[1]],
+            wheel_speed_left_radps=v[ids.dof_wheels[0]],
+            wheel_speed_right_radps=v[ids.dof_wheels[1]],
+            n_physics_steps=n_steps, qpos=qpos.copy(), lateral_velocity_mps=lateral)
