@@ -19,6 +19,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter  # noqa: E402
 
 MAX_FACETS = 8
 MAX_NEES_PANELS = 12
@@ -199,6 +200,9 @@ def plot_nees(summary: dict, plots: Path, who: str) -> Path | None:
         ax.plot(t, mean, color="tab:blue", lw=1, label="averaged NEES")
         ax.axhline(d["dof"], color="k", lw=0.7, ls="--", label=f"dof = {d['dof']}")
         ax.set_yscale("log")
+        ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("t (s)")
         ax.set_title(f"{_cell_label(c['values'])} [{c['backend']}]\n{d['verdict']}: "
                      f"{d['share_inside']:.0%} of steps inside", fontsize=8)

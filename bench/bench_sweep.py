@@ -1,0 +1,129 @@
+"""Campaign throughput: trials/s on 1 and 2 local workers and on a local Dask cluster.
+
+One campaign (default: scenarios/sweep_pn_random_target.toml, guidance.N = 1, 3 ×
+guidance.c_rad = -0.5, 0, 0.5, --trials per cell) is run end to end by
+``tracker.sweep.run_campaign`` (plan, trials, journal, results.parquet; no report)
+into a fresh directory, by each executor in turn:
+
+  1 worker   the trials in this process, one after another;
+  2 workers  a pool of two forked processes;
+  dask       a LocalCluster on 127.0.0.1 of two worker processes with one thread each
+             (started once, before the rounds; its start-up time is printed apart).
+
+Rounds are interleaved so that other load on the machine hits every executor alike,
+and the best round of each is reported (the median too). Ratios are against 1 worker;
+the issue's target is >= 1.8 on 2 workers. Parallel efficiency = ratio / workers.
+Every executor's rows are checked equal to the first's (wall-clock columns aside).
+
+  /work/venv/bin/python bench/bench_sweep.py [--trials 8] [--rounds 3] [--no-dask]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from tracker import scenario as scenario_mod
+from tracker import sweep
+
+DEFAULT = Path(__file__).resolve().parent.parent / "scenarios" / "sweep_pn_random_target.toml"
+VARY = ["guidance.N=1,3", "guidance.c_rad=-0.5,0,0.5"]
+
+
+def cpu_s() -> tuple[float, float]:
+    """CPU seconds (user + system) of this process and of its reaped children."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime
+
+
+def timed(campaign: sweep.Campaign, root: Path, name: str, **kw) -> tuple[float, float, float, list]:
+    """Wall seconds, CPU seconds of this process and of the pool's workers, the rows."""
+    out = root / name
+    shutil.rmtree(out, ignore_errors=True)
+    c0 = cpu_s()
+    t0 = time.perf_counter()
+    outcome = sweep.run_campaign(campaign, out, progress=False, report=False, **kw)
+    wall = time.perf_counter() - t0
+    c1 = cpu_s()
+    assert outcome.n_run == outcome.n_planned and outcome.n_failed == 0, outcome
+    rows = sweep.comparable(sweep.read_results(out / sweep.RESULTS_FILE))
+    return wall, c1[0] - c0[0], c1[1] - c0[1], rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scenario", nargs="?", default=str(DEFAULT))
+    ap.add_argument("--trials", type=int, default=8, help="trials per cell (6 cells)")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--no-dask", action="store_true")
+    args = ap.parse_args()
+
+    base = scenario_mod.load(args.scenario)
+    campaign = sweep.Campaign(base=base, axes=sweep.parse_vary(VARY, base), trials=args.trials,
+                              backends=("ideal",))
+    n = len(campaign.plan())
+    print(f"campaign: {base.name}, {' '.join('--vary ' + v for v in VARY)}, --trials "
+          f"{args.trials}: {n} trials; {os.cpu_count()} cores; load average before "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+    executors: dict[str, dict] = {"1 worker": {"workers": 1}, "2 workers": {"workers": 2}}
+    cluster = client = None
+    if not args.no_dask:
+        from distributed import Client, LocalCluster
+
+        t0 = time.perf_counter()
+        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                               host="127.0.0.1", dashboard_address=None)
+        client = Client(cluster)
+        client.submit(sweep.run_trial, campaign.plan()[0], pure=False).result()  # warm
+        print(f"dask LocalCluster (2 processes x 1 thread) up and warm in "
+              f"{time.perf_counter() - t0:.1f} s at {cluster.scheduler_address}")
+        executors["dask 2 workers"] = {"client": client}
+
+    walls: dict[str, list[float]] = {k: [] for k in executors}
+    cpus: dict[str, list[tuple[float, float]]] = {k: [] for k in executors}
+    reference = None
+    root = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
+    try:
+        for r in range(args.rounds):
+            for name, kw in executors.items():
+                wall, cpu_main, cpu_workers, rows = timed(campaign, root, name.replace(" ", "_"),
+                                                          **kw)
+                walls[name].append(wall)
+                cpus[name].append((cpu_main, cpu_workers))
+                if reference is None:
+                    reference = rows
+                assert rows == reference, f"{name}: rows differ from the first executor's"
+            print(f"round {r + 1}: " + ", ".join(f"{k} {v[-1]:.2f} s" for k, v in walls.items()))
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+        if client is not None:
+            client.close()
+            cluster.close()
+
+    best1 = min(walls["1 worker"])
+    print(f"\n{'executor':<16}{'best s':>8}{'median s':>10}{'trials/s':>10}{'ratio':>8}"
+          f"{'efficiency':>12}{'CPU ms/trial main+workers':>28}")
+    for name, w in walls.items():
+        workers = 1 if name == "1 worker" else 2
+        ratio = best1 / min(w)
+        i = w.index(min(w))
+        cm, cw = cpus[name][i]
+        cpu = f"{1e3 * cm / n:.0f} + {1e3 * cw / n:.0f}" if "dask" not in name else \
+            f"{1e3 * cm / n:.0f} + (not seen)"
+        print(f"{name:<16}{min(w):>8.2f}{statistics.median(w):>10.2f}{n / min(w):>10.2f}"
+              f"{ratio:>8.2f}{ratio / workers:>12.0%}{cpu:>28}")
+    print("rows identical across executors: yes (wall-clock columns aside)")
+    print(f"target: 2 workers >= 1.8x 1 worker -> "
+          f"{'met' if best1 / min(walls['2 workers']) >= 1.8 else 'NOT met'}; load average after "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+
+if __name__ == "__main__":
+    main()
