@@ -337,3 +337,19 @@ def test_report_of_a_1500_step_run_is_fast(tmp_path):
     report.write_run_report(result, tmp_path)
     cpu_s = time.process_time() - t0
     assert cpu_s < 2.0, f"report took {cpu_s:.2f} s of CPU"
+
+
+def test_zoom_inset_only_when_robot_ellipses_are_too_small_to_see(captured_run):
+    def with_cov_scale(f):
+        t = dict(captured_run.table)
+        for c in ("est_robot_cov_xx_m2", "est_robot_cov_xy_m2", "est_robot_cov_yy_m2"):
+            t[c] = t[c] * f
+        return dataclasses.replace(captured_run, table=t)
+
+    small = report.figure_trajectory(with_cov_scale(1e-6))
+    assert len(small.axes) == 1 and len(small.axes[0].child_axes) == 1
+    inset = small.axes[0].child_axes[0]
+    assert sum(type(p) is Ellipse for p in inset.patches) == 1
+    assert "zoom" in inset.get_title()
+    large = report.figure_trajectory(with_cov_scale(1.0e2))
+    assert not large.axes[0].child_axes

@@ -657,12 +657,123 @@ def new_figure(width_in: float, height_in: float, nrows: int = 1, *, top_in: flo
     return fig, list(axes)
 
 
+def _fit_equal_limits(ax, bounds: tuple[float, float, float, float], pad: float = 0.04) -> None:
+    """Set limits around ``bounds`` with equal scales for the axes box as laid out."""
+    x0, x1, y0, y1 = bounds
+    pos = ax.get_position()
+    fw, fh = ax.figure.get_size_inches()
+    ratio = (pos.height * fh) / (pos.width * fw)
+    w, h = max(x1 - x0, 1e-6) * (1 + 2 * pad), max(y1 - y0, 1e-6) * (1 + 2 * pad)
+    if h / w < ratio:
+        h = w * ratio
+    else:
+        w = h / ratio
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    ax.set_xlim(cx - w / 2, cx + w / 2)
+    ax.set_ylim(cy - h / 2, cy + h / 2)
+    ax.set_aspect("equal", adjustable="box")
+
+
+#: Corner boxes of an axes (x, y, width, height in axes fractions), for the legend or an inset.
+_CORNERS = {"upper left": (0.0, 0.58, 0.44, 0.42), "upper right": (0.56, 0.58, 0.44, 0.42),
+            "lower left": (0.0, 0.0, 0.44, 0.42), "lower right": (0.56, 0.0, 0.44, 0.42)}
+#: Where the zoom inset goes in each corner (x, y, width, height), room left for its labels.
+_INSETS = {"upper left": (0.07, 0.6, 0.32, 0.32), "upper right": (0.67, 0.6, 0.32, 0.32),
+           "lower left": (0.07, 0.07, 0.32, 0.32), "lower right": (0.67, 0.07, 0.32, 0.32)}
+
+
+def _corner_order(ax, t: Mapping[str, np.ndarray], landmarks=()) -> list[str]:
+    """Corners of the axes, emptiest first (counting track points in each corner box; a
+    landmark counts as a hundred)."""
+    (xa, xb), (ya, yb) = ax.get_xlim(), ax.get_ylim()
+    pts = [np.repeat([[(lm.x_m - xa) / (xb - xa), (lm.y_m - ya) / (yb - ya)]], 100, axis=0)
+           for lm in landmarks]
+    for cx, cy in (("robot_x_m", "robot_y_m"), ("target_x_m", "target_y_m"),
+                   ("est_target_x_m", "est_target_y_m"), ("odo_x_m", "odo_y_m")):
+        pts.append(np.column_stack([(t[cx] - xa) / (xb - xa), (t[cy] - ya) / (yb - ya)]))
+    p = np.concatenate(pts)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    counts = {name: int(np.sum((p[:, 0] >= fx) & (p[:, 0] <= fx + w) & (p[:, 1] >= fy)
+                               & (p[:, 1] <= fy + h)))
+              for name, (fx, fy, w, h) in _CORNERS.items()}
+    return sorted(counts, key=lambda k: counts[k])
+
+
+def _view_bounds(ax, t: Mapping[str, np.ndarray], landmarks=()) -> tuple[float, float, float, float]:
+    """Track bounds widened to the ellipses, by at most a quarter of the tracks' span,
+    and to every landmark."""
+    x0, x1, y0, y1 = _track_bounds(t)
+    span = max(x1 - x0, y1 - y0, 1e-3)
+    ex0, ex1, ey0, ey1 = x0, x1, y0, y1
+    for e in ax.patches:
+        if type(e) is Ellipse:
+            (cx, cy), r = e.center, 0.5 * max(e.width, e.height)
+            ex0, ex1 = min(ex0, cx - r), max(ex1, cx + r)
+            ey0, ey1 = min(ey0, cy - r), max(ey1, cy + r)
+    m = 0.25 * span
+    b = [max(ex0, x0 - m), min(ex1, x1 + m), max(ey0, y0 - m), min(ey1, y1 + m)]
+    for lm in landmarks:
+        b = [min(b[0], lm.x_m), max(b[1], lm.x_m), min(b[2], lm.y_m), max(b[3], lm.y_m)]
+    return tuple(b)
+
+
+def add_robot_zoom(ax, result: RunResult, loc: str, *, probability: float = PROBABILITY,
+                   palette: Palette = DEFAULT_PALETTE):
+    """An inset that magnifies the robot's estimate and error ellipse mid-run.
+
+    Drawn when the robot's ellipses are too small to see at the scale of the whole
+    run. Returns the inset axes, or None when no zoom is needed.
+    """
+    t = result.table
+    rows = ellipse_rows(t["t_s"].size)
+    sizes = []
+    for i in rows:
+        c = np.array([[t["est_robot_cov_xx_m2"][i], t["est_robot_cov_xy_m2"][i]],
+                      [t["est_robot_cov_xy_m2"][i], t["est_robot_cov_yy_m2"][i]]])
+        try:
+            sizes.append((error_ellipse(c, probability)[0], i))
+        except ValueError:
+            continue
+    view = ax.get_xlim()[1] - ax.get_xlim()[0]
+    if not sizes or np.median([a for a, _ in sizes]) > 0.012 * view or t["t_s"].size < 3:
+        return None
+    a, i = sizes[len(sizes) // 2]
+    tx, ty = t["robot_x_m"][i], t["robot_y_m"][i]
+    ex, ey = t["est_robot_x_m"][i], t["est_robot_y_m"][i]
+    half = max(1.25 * a, 1.25 * math.hypot(tx - ex, ty - ey), 1e-3)
+    cx, cy = 0.5 * (tx + ex), 0.5 * (ty + ey)
+    ins = ax.inset_axes(list(_INSETS[loc]))
+    ins.plot(t["robot_x_m"], t["robot_y_m"], color=palette.robot, lw=1.6)
+    ins.plot(t["est_robot_x_m"], t["est_robot_y_m"], color=palette.robot, lw=1.1, ls="--")
+    ins.plot(t["odo_x_m"], t["odo_y_m"], color=palette.odometry, lw=1.2, ls=(0, (1, 1.5)))
+    add_error_ellipses(ins, t["est_robot_x_m"], t["est_robot_y_m"], t["est_robot_cov_xx_m2"],
+                       t["est_robot_cov_xy_m2"], t["est_robot_cov_yy_m2"], [i],
+                       color=palette.robot, probability=probability)
+    ins.plot([tx], [ty], "o", color=palette.robot, ms=5)
+    ins.plot([ex], [ey], "+", color=palette.robot, ms=9, mew=1.5)
+    ins.set_xlim(cx - half, cx + half)
+    ins.set_ylim(cy - half, cy + half)
+    ins.set_aspect("equal", adjustable="box")
+    ins.tick_params(labelsize=7)
+    ins.locator_params(nbins=4)
+    ins.set_title(f"robot at t = {t['t_s'][i]:.1f} s, zoom ×{view / (2 * half):.0f}",
+                  fontsize=7.5)
+    ins.set_facecolor("#fbfbfb")
+    ax.indicate_inset_zoom(ins, edgecolor="#555555", alpha=0.6)
+    return ins
+
+
 def figure_trajectory(result: RunResult) -> Figure:
+    """The trajectory figure: every track, ellipses, a zoom on the robot if its ellipses
+    are too small to see, the legend in the emptiest corner."""
     fig, (ax,) = new_figure(9.5, 7.2, top_in=0.35)
     plot_trajectories(ax, result)
     ax.set_title(_title(result), fontsize=11, loc="left")
+    _fit_equal_limits(ax, _view_bounds(ax, result.table, result.scenario.estimation.landmarks))
+    corners = _corner_order(ax, result.table, result.scenario.estimation.landmarks)
     handles, labels = ax.get_legend_handles_labels()
-    ax.legend(handles, labels, fontsize=8, loc="best", framealpha=0.9, ncol=2)
+    ax.legend(handles, labels, fontsize=8, loc=corners[0], framealpha=0.9, ncol=2)
+    add_robot_zoom(ax, result, corners[1])
     return fig
 
 
