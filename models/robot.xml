@@ -54,6 +54,8 @@
       <geom name="front_caster" class="caster" pos="0.12 0 -0.03"/>
       <geom name="back_caster" class="caster" pos="-0.12 0 -0.03"/>
       <site name="imu" pos="0 0 0"/>
+      <!-- Looks straight down from 3 m, following the robot (world-aligned: track). -->
+      <camera name="follow" mode="track" pos="0 0 3" xyaxes="1 0 0 0 1 0" fovy="60"/>
       <site name="left_hub" pos="0 0.15 0"/>
       <site name="right_hub" pos="0 -0.15 0"/>
       <body name="left_wheel" pos="0 0.15 0">

@@ -40,7 +40,7 @@ def test_model_object_counts():
     # Two robots, each: free joint (7 qpos, 6 dof) + two wheel hinges.
     assert (m.nq, m.nv, m.nu, m.na) == (18, 16, 4, 0)
     assert (m.nbody, m.njnt, m.ngeom, m.nsite, m.nsensor) == (7, 6, 13, 6, 14)
-    assert (m.ncam, m.nlight) == (1, 2)
+    assert (m.ncam, m.nlight) == (3, 2)
     with_patches = world.compile_model(scenario.from_dict({"physics": {"patches": [ICE, CARPET]}}))
     assert with_patches.ngeom == 15
 

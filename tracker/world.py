@@ -49,6 +49,7 @@ HEADING_GEOM = "heading_arrow"
 FRONT_CASTER_GEOM = "front_caster"
 BACK_CASTER_GEOM = "back_caster"
 IMU_SITE = "imu"
+FOLLOW_CAMERA = "follow"  # robot_follow, target_follow: top-down, following each robot
 LEFT_HUB_SITE = "left_hub"
 RIGHT_HUB_SITE = "right_hub"
 LEFT_WHEEL_BODY = "left_wheel"
