@@ -13,9 +13,10 @@ rounds so machine load hits them alike, best round of each reported:
   runner     tracker.runner.run(scenario, backend): the full closed loop (guidance,
              odometry, EKF, sensing, the trajectory table).
 
-Ratios are closed-loop / raw physics steps per second; the issue's target is
->= 0.5 (the Python side costs no more than the physics). The runner line also gives
-the real-time factor (simulated seconds per wall-clock second).
+Rates are physics steps per CPU second of this process; ratios are closed-loop /
+raw, and the issue's target is >= 0.5 (the Python side costs no more than the
+physics). The runner line also gives the real-time factor (simulated seconds per
+wall-clock second).
 
   /work/venv/bin/python bench/bench_physics.py [SCENARIO.toml] [--rounds N]
 """
@@ -33,6 +34,9 @@ from tracker import runner
 from tracker import scenario as scenario_mod
 from tracker.world import MujocoBackend
 
+# CPU time of this process: on a shared machine, wall-clock rates mostly measure the
+# neighbours. (The real-time factor is wall-clock, as a user would see it.)
+CLOCK = time.process_time
 DEFAULT = Path(__file__).resolve().parent.parent / "scenarios" / "physics_ice_patch.toml"
 
 
@@ -52,29 +56,29 @@ class _Recording(MujocoBackend):
 
 def raw_rate(model: mujoco.MjModel, torques: np.ndarray, n_sub: int) -> float:
     data = mujoco.MjData(model)
-    t0 = time.perf_counter()
+    t0 = CLOCK()
     for row in torques:
         data.ctrl[:] = row
         for _ in range(n_sub):
             mujoco.mj_step(model, data)
-    return len(torques) * n_sub / (time.perf_counter() - t0)
+    return len(torques) * n_sub / (CLOCK() - t0)
 
 
 def backend_rate(backend: MujocoBackend, commands: list) -> float:
     backend.reset()
-    t0 = time.perf_counter()
+    t0 = CLOCK()
     n = 0
     for command in commands:
         n += backend.step(command).n_physics_steps
-    return n / (time.perf_counter() - t0)
+    return n / (CLOCK() - t0)
 
 
 def runner_rate(scenario: scenario_mod.Scenario, backend: MujocoBackend) -> tuple[float, float]:
-    t0 = time.perf_counter()
+    t0, w0 = CLOCK(), time.perf_counter()
     result = runner.run(scenario, backend)
-    wall = time.perf_counter() - t0
+    cpu, wall = CLOCK() - t0, time.perf_counter() - w0
     n = result.metrics["n_physics_steps"]
-    return n / wall, n * scenario.physics.timestep_s / wall
+    return n / cpu, n * scenario.physics.timestep_s / wall
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -228,7 +228,8 @@ def test_gyro_and_wheel_speeds_report_a_spin():
     assert step.qpos.shape == (b.model.nq,) and step.qpos is not b.data.qpos
 
 
-def test_divergence_raises_simulation_error():
+def test_divergence_raises_simulation_error(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs its warnings to ./MUJOCO_LOG.TXT
     b = _backend({"physics": {"motor_torque_limit_Nm": 1e9}})
     b.reset()
     with pytest.raises(SimulationError, match=r"physics diverged .* mjWARN_BADQACC"):
