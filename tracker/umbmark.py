@@ -60,7 +60,8 @@ LOOKAHEAD_M = 0.3            # cross-track correction: aim this far down the leg
 DECEL_MPS2 = 0.4             # leg speed profile: v = sqrt(2 a s) near the vertex
 MIN_SPEED_MPS = 0.02
 MIN_TURN_RATE_RADPS = 0.05
-TURN_DONE_RAD = 5e-4         # a turn ends inside this heading error (odometry)
+TURN_DONE_RAD = 2e-4         # a turn ends inside this heading error (odometry),
+                             # or within one encoder tick's worth of heading
 SETTLE_S = 0.3               # wait, wheels commanded still, after each leg and turn
 MAX_TIME_FACTOR = 3.0        # a square taking longer than this times its plan fails
 
@@ -200,6 +201,10 @@ def drive_square(backend, scenario: Scenario, direction: str, calib: OdometryCal
     w_max = min(scenario.robot.max_turn_rate_radps, 1.0)
     r_belief, b_belief = backend.wheel_radius_m, backend.wheelbase_m
     m_per_tick = 2.0 * math.pi * r_belief / scenario.odometry.ticks_per_rev
+    # Odometry resolves heading only to about one tick of one wheel (both wheels can
+    # tick together, a jump of two): a turn ends within a little more than one tick.
+    turn_done_rad = max(TURN_DONE_RAD, 1.05 * m_per_tick / calib.wheelbase_m)
+    turn_max_steps = int(round((math.pi / w_max + 2.0) / dt))
     s0 = backend.reset()
     start = s0.robot
     pose = np.zeros(3)  # odometry, start frame
@@ -245,9 +250,9 @@ def drive_square(backend, scenario: Scenario, direction: str, calib: OdometryCal
             ux, uy = ux / length, uy / length
             leg_heading = math.atan2(uy, ux)
             if i > 0:  # turn in place onto the leg
-                while True:
+                for _ in range(turn_max_steps):
                     err = wrap_angle(leg_heading - pose[2])
-                    if abs(err) < TURN_DONE_RAD:
+                    if abs(err) < turn_done_rad:
                         break
                     w = max(MIN_TURN_RATE_RADPS, min(w_max, HEADING_GAIN_PER_S * abs(err)))
                     w = math.copysign(min(w, abs(err) / dt), err)
