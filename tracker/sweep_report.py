@@ -245,14 +245,17 @@ def answers(summary: dict) -> list[str]:
     out = []
     for b in dict.fromkeys(c["backend"] for c in summary["cells"]):
         cs = [c for c in summary["cells"] if c["backend"] == b]
-        sure = [c for c in cs if c["capture"]["n"] and c["capture"]["wilson95"][0] >= 0.9]
+        likely = [c for c in cs if (c["capture"]["probability"] or 0) >= 0.9]
+        sure = [c for c in likely if c["capture"]["wilson95"][0] >= 0.9]
         never = [c for c in cs if c["capture"]["n"] and c["capture"]["wilson95"][1] <= 0.1]
         best = sorted((c for c in cs if c.get("capture_time_s")),
                       key=lambda c: (-(c["capture"]["probability"] or 0), c["capture_time_s"]["q50"]))
         line = [f"<b>{html.escape(b)} world.</b>"]
-        line.append(f"Captures reliably (Wilson lower bound ≥ 0.9) in {len(sure)} of {len(cs)} "
-                    "cells" + (": " + "; ".join(html.escape(_cell_label(c["values"])) for c in sure)
-                               if sure and len(sure) <= 8 else "") + ".")
+        names = "; ".join(html.escape(_cell_label(c["values"])) for c in likely)
+        where = f"all {len(cs)} cells" if len(likely) == len(cs) else f"{len(likely)} of {len(cs)} cells"
+        line.append(f"Capture probability ≥ 0.9 in {where}"
+                    + (f" ({names})" if likely and len(likely) <= 8 and len(likely) < len(cs) else "")
+                    + f", {len(sure)} of them with the Wilson 95 % lower bound ≥ 0.9 too.")
         if never:
             line.append("Practically never (upper bound ≤ 0.1): "
                         + "; ".join(html.escape(_cell_label(c["values"])) for c in never) + ".")
@@ -270,8 +273,13 @@ def answers(summary: dict) -> list[str]:
                 verdicts = {v: sum(d["verdict"] == v for d in ds)
                             for v in ("honest", "optimistic", "pessimistic")}
                 said = ", ".join(f"{n} {v}" for v, n in verdicts.items() if n)
+                honest = [html.escape(_cell_label(c["values"])) for c in cs
+                          if c["nees"].get(who) and c["nees"][who]["verdict"] == "honest"]
                 line.append(f"{who.capitalize()} filter (averaged NEES vs χ² band): {said} "
-                            f"of {len(ds)} cells; median share of steps inside "
+                            f"of {len(ds)} cells"
+                            + (f" (honest: {'; '.join(honest)})" if 0 < len(honest) <= 8
+                               and len(honest) < len(ds) else "")
+                            + f"; median share of steps inside "
                             f"{np.median([d['share_inside'] for d in ds]):.0%}.")
         cov = [c["mean_ellipse95_coverage_robot"] for c in cs
                if c.get("mean_ellipse95_coverage_robot") is not None]
