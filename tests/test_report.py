@@ -353,3 +353,14 @@ def test_zoom_inset_only_when_robot_ellipses_are_too_small_to_see(captured_run):
     assert "zoom" in inset.get_title()
     large = report.figure_trajectory(with_cov_scale(1.0e2))
     assert not large.axes[0].child_axes
+
+
+def test_rows_of_nan_at_the_end_do_not_break_the_plots(tmp_path):
+    result = runner.run(_scenario(duration_s=3.0))
+    t = {k: v.copy() for k, v in result.table.items()}
+    for k, v in t.items():
+        if k != "t_s":
+            v[-5:] = np.nan
+    broken = dataclasses.replace(result, table=t, failure="t = 3.000 s: the state is NaN")
+    doc = report.write_run_report(broken, tmp_path).read_text(encoding="utf-8")
+    assert "could not be drawn" not in doc and "the state is NaN" in doc

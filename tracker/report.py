@@ -345,6 +345,8 @@ def _track_bounds(t: Mapping[str, np.ndarray]) -> tuple[float, float, float, flo
     ys = [t[c] for c in ("robot_y_m", "target_y_m", "est_robot_y_m", "est_target_y_m", "odo_y_m")]
     x, y = np.concatenate(xs), np.concatenate(ys)
     x, y = x[np.isfinite(x)], y[np.isfinite(y)]
+    if not x.size or not y.size:
+        return 0.0, 1.0, 0.0, 1.0
     return float(x.min()), float(x.max()), float(y.min()), float(y.max())
 
 
@@ -380,7 +382,7 @@ def _draw_end(ax, result: RunResult, palette: Palette, pre: str) -> None:
                             result.scenario.sim.capture_radius_m, fill=False, ls=":",
                             edgecolor="#333333", lw=1.0, zorder=5))
         return
-    if t["range_m"].size:
+    if np.any(np.isfinite(t["range_m"])):
         j = int(np.nanargmin(t["range_m"]))
         ax.plot([t["robot_x_m"][j], t["target_x_m"][j]], [t["robot_y_m"][j], t["target_y_m"][j]],
                 color="#333333", lw=1.0, ls="-", marker="x", ms=7, zorder=7,
@@ -1236,7 +1238,8 @@ def run_report_html(result: RunResult, plots: Mapping[str, Path | str]) -> str:
     hide = () if result.failure else ("failure",)
     sections.append((
         "Metrics",
-        metrics_table({"value": result.metrics}, checks={"value": checks}, hide=hide)
+        metrics_table({f"{result.backend} run": result.metrics},
+                      checks={f"{result.backend} run": checks}, hide=hide)
         + f"<p class='sub'>Observations are gated at χ²(2) p = {sc.estimation.gate_probability:g}. "
         "The bounds of a mean are the two-sided 95 % χ² interval of the mean of n independent "
         "samples: exact for NIS, strict for NEES (errors at consecutive steps are correlated, so "
