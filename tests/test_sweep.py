@@ -143,7 +143,7 @@ def test_local_run_writes_rows_summary_and_report(reference, base):
     assert r["nees_dt_s"] == pytest.approx(0.1) and r["nees_target_dof"] == 4
     steps = int(round(r["sim_time_s"] / 0.02))
     assert r["nees_robot_series"].size == steps // 5 + 1
-    assert not (out / sweep.JOURNAL_DIR).exists()
+    assert not (out / sweep.JOURNAL_FILE).exists()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] and len(summary["cells"]) == 4
     for c in summary["cells"]:
@@ -209,11 +209,15 @@ def test_journal_of_a_killed_run_is_recovered(reference, base, tmp_path):
     store = sweep.ResultStore(tmp_path)
     for t in plan[:4]:
         store.add(sweep.run_trial(t))  # journalled, never consolidated: as after kill -9
-    (tmp_path / ".journal" / "torn.parquet").write_bytes(b"PAR1 half a file")
+    store.add(sweep.run_trial(plan[4]))
+    store.close()
+    journal = tmp_path / sweep.JOURNAL_FILE
+    text = journal.read_text()
+    journal.write_text(text[: len(text) - 100])  # the fifth line torn mid-write
     again = sweep.run_campaign(campaign(base), tmp_path, workers=1, progress=False, report=False)
     assert (again.n_done_before, again.n_run) == (4, 8)
     assert rows_of(tmp_path) == rows_of(out)
-    assert not (tmp_path / sweep.JOURNAL_DIR).exists()
+    assert not journal.exists()
 
 
 def test_more_trials_run_only_the_new_ones_and_other_scenario_is_refused(base, tmp_path):

@@ -22,10 +22,10 @@ Files in the output directory:
   ``stride``-th control step, not averaged) to a grid of ``NEES_GRID_DT_S`` so each
   stored value is still the NEES of one time step; element ``j`` is at
   ``t = j * nees_dt_s``. Rows are sorted by grid position, backend and trial.
-- ``.journal/``: every finished trial is first written there as its own small
-  parquet file (temp file + rename), so a crash or Ctrl-C loses at most the trials
-  in flight; ``results.parquet`` is rewritten atomically from memory every few
-  seconds and at the end, after which the journal files it holds are removed.
+- ``results.journal.jsonl``: every finished trial is appended there at once as a JSON
+  line, so a crash, kill or Ctrl-C loses at most the trials in flight;
+  ``results.parquet`` is replaced atomically (temp file + rename) from memory every
+  ten seconds or so and at the end, after which the journal is removed.
 - ``sweep.json`` (the campaign), ``scenario.toml`` (the resolved base scenario),
   ``summary.json`` (:mod:`tracker.sweep_stats`), ``report.html`` and ``plots/``
   (:mod:`tracker.sweep_report`).
@@ -71,9 +71,9 @@ SERIES_COLUMNS = ("nees_robot_series", "nees_target_series")
 #: Identity columns every row starts with.
 ID_COLUMNS = ("trial_id", "cell", "backend", "trial", "seed")
 RESULTS_FILE = "results.parquet"
-JOURNAL_DIR = ".journal"
+JOURNAL_FILE = "results.journal.jsonl"
 CAMPAIGN_FILE = "sweep.json"
-FLUSH_EVERY_S = 5.0
+FLUSH_EVERY_S = 10.0
 INSTALL_CLUSTER = "pip install 'tracker[cluster]'  (or: pip install 'dask[distributed]')"
 
 
@@ -354,59 +354,87 @@ def _write_parquet_atomic(table, path: Path) -> None:
 
 
 class ResultStore:
-    """Finished rows: in memory, journalled per trial, consolidated into results.parquet."""
+    """Finished rows: in memory, journalled per trial, consolidated into results.parquet.
+
+    The journal (``results.journal.jsonl``) gets one JSON line per finished trial,
+    appended and flushed at once (a torn last line after a hard kill is skipped and
+    that trial runs again). :meth:`flush` replaces results.parquet atomically with
+    every row and then empties the journal; the rewrite is rate-limited so that it
+    costs at most ~2 % of the run.
+    """
 
     def __init__(self, out_dir: Path):
         self.out_dir = Path(out_dir)
         self.path = self.out_dir / RESULTS_FILE
-        self.journal = self.out_dir / JOURNAL_DIR
+        self.journal = self.out_dir / JOURNAL_FILE
         self.rows: dict[str, dict] = {}
-        self._journalled: dict[str, Path] = {}
+        self._fh = None
         self._dirty = False
         self._last_flush = time.monotonic()
+        self._flush_cost_s = 0.0
 
     def load(self) -> int:
         """Read results.parquet and any journal left by an interrupted run; rows found."""
         if self.path.exists():
             for r in read_results(self.path):
                 self.rows[r["trial_id"]] = r
-        if self.journal.is_dir():
-            for p in sorted(self.journal.glob("*.parquet")):
-                try:
-                    got = read_results(p)
-                except Exception:  # noqa: BLE001 - a torn file from a hard kill: rerun it
-                    p.unlink(missing_ok=True)
-                    continue
-                for r in got:
+        if self.journal.exists():
+            with open(self.journal, encoding="utf-8") as fh:
+                for line in fh:
+                    try:
+                        r = _decode_row(line)
+                    except ValueError:  # a torn line from a hard kill: that trial reruns
+                        continue
                     self.rows[r["trial_id"]] = r
-                    self._journalled[r["trial_id"]] = p
-                self._dirty = True
+                    self._dirty = True
         return len(self.rows)
 
     def add(self, row: dict) -> None:
-        self.journal.mkdir(parents=True, exist_ok=True)
-        name = hashlib.sha1(row["trial_id"].encode("utf-8")).hexdigest()[:24] + ".parquet"
-        path = self.journal / name
-        _write_parquet_atomic(rows_to_table([row]), path)
+        if self._fh is None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.journal, "a", encoding="utf-8")  # noqa: SIM115 - kept open
+        self._fh.write(_encode_row(row) + "\n")
+        self._fh.flush()
         self.rows[row["trial_id"]] = row
-        self._journalled[row["trial_id"]] = path
         self._dirty = True
 
     def flush(self, order: dict[str, int], *, force: bool = False) -> None:
         """Rewrite results.parquet (sorted by ``order``, unknown ids last) if due."""
-        if not self._dirty or (not force and time.monotonic() - self._last_flush < FLUSH_EVERY_S):
+        now = time.monotonic()
+        due = now - self._last_flush >= max(FLUSH_EVERY_S, 50.0 * self._flush_cost_s)
+        if not self._dirty or not (force or due):
             return
         rows = sorted(self.rows.values(),
                       key=lambda r: (order.get(r["trial_id"], len(order)), r["trial_id"]))
         self.out_dir.mkdir(parents=True, exist_ok=True)
         _write_parquet_atomic(rows_to_table(rows), self.path)
-        for p in self._journalled.values():
-            p.unlink(missing_ok=True)
-        self._journalled.clear()
-        if self.journal.is_dir() and not any(self.journal.iterdir()):
-            self.journal.rmdir()
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+        self.journal.unlink(missing_ok=True)
         self._dirty = False
         self._last_flush = time.monotonic()
+        self._flush_cost_s = self._last_flush - now
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+def _encode_row(row: dict) -> str:
+    return json.dumps({k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                       for k, v in row.items()}, allow_nan=True)
+
+
+def _decode_row(line: str) -> dict:
+    r = json.loads(line)  # raises ValueError (JSONDecodeError) on a torn line
+    if not isinstance(r, dict) or "trial_id" not in r:
+        raise ValueError("not a row")
+    for n in SERIES_COLUMNS:
+        if r.get(n) is not None:
+            r[n] = np.asarray(r[n], np.float32)
+    return r
 
 
 # ---- executing ------------------------------------------------------------------
@@ -608,6 +636,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None
         if bar is not None:
             bar.close()
         store.flush(order, force=True)
+        store.close()
         if own_client is not None:
             own_client.close()
 
