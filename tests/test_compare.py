@@ -1,0 +1,137 @@
+"""tracker compare end to end on a short physics scenario, and its error handling."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tracker import cli, compare, scenario
+
+# 3 s of the ice-patch idea: the robot starts onto an ice band while turning hard.
+SHORT = {
+    "name": "short_compare", "duration_s": 3.0, "seed": 4,
+    "robot": {"theta_rad": -1.5707963267948966, "speed_mps": 1.0},
+    "target": {"x_m": 4.0, "y_m": 2.0, "maneuver": "weave"},
+    "physics": {"motor_torque_limit_Nm": 0.6,
+                "patches": [{"x_min_m": -1.0, "x_max_m": 1.0, "y_min_m": -3.0, "y_max_m": 3.0,
+                             "friction": 0.1}]},
+}
+
+
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cmp") / "out"
+    path = out.parent / "short.toml"
+    path.write_text(scenario.dumps(scenario.from_dict(SHORT)))
+    code = cli.main(["compare", str(path), "--out", str(out), "--quiet"])
+    return code, out
+
+
+def test_compare_writes_both_worlds_and_the_comparison(compared):
+    code, out = compared
+    assert code == 0
+    for world in ("ideal", "physics"):
+        for name in ("trajectory.csv", "metrics.json", "scenario.toml", "report.html"):
+            assert (out / world / name).is_file(), f"{world}/{name}"
+    for name in ("physics_no_slip", "physics_slip_aware", "ideal_slip_aware"):
+        assert (out / "variants" / name / "metrics.json").is_file(), name
+    data = json.loads((out / "comparison.json").read_text())
+    ideal = json.loads((out / "ideal" / "metrics.json").read_text())
+    physics = json.loads((out / "physics" / "metrics.json").read_text())
+    assert data["worlds"]["ideal"]["path_length_m"] == pytest.approx(ideal["path_length_m"])
+    assert data["difference_physics_minus_ideal"]["path_length_m"] == pytest.approx(
+        physics["path_length_m"] - ideal["path_length_m"])
+    # Divergence over time: one value per common row, zero at the start.
+    div = data["divergence"]
+    assert len(div["t_s"]) == len(div["robot_pos_diff_m"]) == div["n_rows_compared"] > 100
+    assert div["robot_pos_diff_m"][0] == pytest.approx(0.0, abs=1e-3)
+    assert div["summary"]["robot"]["max_m"] == pytest.approx(max(div["robot_pos_diff_m"]))
+
+
+def test_attribution_chain_adds_up(compared):
+    _, out = compared
+    att = json.loads((out / "comparison.json").read_text())["attribution"]
+    assert set(att) >= {"capture_time_s", "min_range_m", "path_length_m", "robot_pos_rmse_m",
+                        "odometry_final_error_m", "nees_robot_mean"}
+    for key, row in att.items():
+        if row["total"] is None:
+            continue
+        assert row["actuators_and_lag"] + row["slip"] == pytest.approx(row["total"]), key
+        assert row["total"] == pytest.approx(row["physics"] - row["ideal"]), key
+
+
+def test_slip_aware_runs_are_reported_in_both_worlds(compared):
+    _, out = compared
+    data = json.loads((out / "comparison.json").read_text())
+    sa = data["slip_aware_odometry"]
+    for world in ("ideal", "physics"):
+        assert sa[world]["off"]["slip_aware"] is False and sa[world]["on"]["slip_aware"] is True
+        lo, hi = sa[world]["off"]["nees_mean_bounds"]
+        assert lo < 3.0 < hi
+    # On the ice the slip-aware filter is no more overconfident than the nominal one.
+    assert sa["physics"]["on"]["nees_robot_mean"] < sa["physics"]["off"]["nees_robot_mean"]
+    # Slip is there on the ice band and gone on the floor that does not slip.
+    slip = data["slip"]
+    assert slip["physics"]["max_abs_slip"] > 0.3
+    assert slip["physics_no_slip"]["max_abs_slip"] < slip["physics"]["max_abs_slip"]
+    wc = data["wheel_controller"]
+    assert wc["phase_margin_deg"] > 30 and np.isfinite(wc["settling_time_s"])
+
+
+def test_report_is_self_contained_and_has_every_section(compared):
+    _, out = compared
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 6
+    assert "src=\"http" not in html and "src='http" not in html
+    for heading in ("Error attribution", "Trajectories", "Range and divergence",
+                    "Drift and estimation error", "Slip and torque",
+                    "NEES and slip-aware odometry", "Wheel-speed controller"):
+        assert heading in html, heading
+    assert "This plot could not be drawn" not in html
+
+
+def test_bad_scenario_is_exit_2_and_writes_nothing(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[odometry]\nslip_aware = 3\n")
+    out = tmp_path / "out"
+    assert cli.main(["compare", str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "odometry.slip_aware = 3" in err and "true or false" in err
+    assert not out.exists()
+
+
+def test_diverging_physics_keeps_its_files_and_exits_1(tmp_path, capsys, monkeypatch):
+    # A physics world that breaks at t = 0.2 s (as MuJoCo does on a NaN): the run stops
+    # there, its rows are kept, the comparison is still written, and the exit code is 1.
+    import tracker.world as world
+    from tracker.backend import SimulationError
+
+    class Breaks(world.MujocoBackend):
+        def step(self, command):
+            if self.data.time > 0.19:
+                raise SimulationError("physics diverged (test)")
+            return super().step(command)
+
+    monkeypatch.setattr(world, "MujocoBackend", Breaks)
+    sc = tmp_path / "boom.toml"
+    sc.write_text(scenario.dumps(scenario.from_dict({"duration_s": 1.0})))
+    out = tmp_path / "out"
+    assert cli.main(["compare", str(sc), "--out", str(out), "--quiet"]) == 1
+    assert "the physics run failed: t = 0.220 s: physics diverged (test)" in capsys.readouterr().err
+    rows = (out / "physics" / "trajectory.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 11  # header, the initial state and 10 steps
+    data = json.loads((out / "comparison.json").read_text())
+    assert "physics" in data["failures"]
+    assert "The run failed" in (out / "report.html").read_text()
+
+
+def test_variant_plan_follows_the_scenario():
+    sc = scenario.from_dict({"odometry": {"slip_aware": True},
+                             "estimation": {"guidance_uses_estimate": True}})
+    plan = compare.variant_scenarios(sc)
+    assert "physics_nominal_odometry" in plan and "physics_truth_guided" in plan
+    assert plan["physics_nominal_odometry"][0].odometry.slip_aware is False
+    assert plan["physics_truth_guided"][0].estimation.guidance_uses_estimate is False
+    assert plan["physics_no_slip"][0].physics.floor_friction >= 5.0
