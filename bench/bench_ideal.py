@@ -73,20 +73,22 @@ def main(argv: list[str] | None = None) -> int:
     sc = bench_scenario(args.steps)
     runner.run(bench_scenario(200))  # warm imports (filterpy, scipy)
 
-    rates = []
+    rates, cpu_rates = [], []
     for _ in range(args.repeats):
-        t0 = time.perf_counter()
+        c0 = time.process_time()
         result = runner.run(sc)
-        wall = time.perf_counter() - t0
+        cpu = time.process_time() - c0
         n = result.metrics["n_control_steps"]
         rates.append(n / result.metrics["loop_wall_time_s"])
-        total_rate = n / wall
+        cpu_rates.append(n / cpu)
     print(f"ideal backend, EKF on ({result.extras['n_target_accepted']} target and "
           f"{result.extras['n_landmark_accepted']} landmark updates accepted), "
-          f"{n} control steps of {sc.sim.control_dt_s} s")
-    print(f"  loop: {max(rates):,.0f} control steps/s (best of {args.repeats}; "
-          f"all: {', '.join(f'{r:,.0f}' for r in rates)}); "
-          f"with setup and metrics: {total_rate:,.0f} steps/s")
+          f"{n} control steps of {sc.sim.control_dt_s} s, load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"  loop, wall clock: {max(rates):,.0f} control steps/s (best of {args.repeats}; "
+          f"all: {', '.join(f'{r:,.0f}' for r in rates)})")
+    print(f"  whole run() per CPU second of this process (setup and metrics included, "
+          f"insensitive to other processes): {max(cpu_rates):,.0f} steps/s")
     print(f"  real-time factor: {max(rates) * sc.sim.control_dt_s:,.0f}x")
 
     prof = cProfile.Profile()

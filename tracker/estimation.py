@@ -310,15 +310,21 @@ class JointEstimator:
 
     def _step(self, x: np.ndarray, u) -> np.ndarray:
         d_left, d_right = u
-        out = np.empty_like(x)
-        out[:3] = odometry.step_pose(x[:3], d_left, d_right, self._b)
         if self.ctrv:
+            out = np.empty_like(x)
+            out[:3] = odometry.step_pose(x[:3], d_left, d_right, self._b)
             out[3:] = ctrv_step(x[3:], self._dt)
-        else:
-            dt = self._dt
-            out[3], out[4] = x[3] + dt * x[5], x[4] + dt * x[6]
-            out[5], out[6] = x[5], x[6]
-        return out
+            return out
+        # CV: odometry.step_pose's midpoint update written out in scalars (the same
+        # floating-point operations, so the same bits) with the CV target step; the hot path.
+        ds = 0.5 * (d_right + d_left)
+        dth = (d_right - d_left) / self._b
+        th = x[2]
+        thm = th + 0.5 * dth
+        dt = self._dt
+        vx, vy = x[5], x[6]
+        return np.array([x[0] + ds * math.cos(thm), x[1] + ds * math.sin(thm),
+                         wrap_angle(th + dth), x[3] + dt * vx, x[4] + dt * vy, vx, vy])
 
     def predict(self, d_left_m: float, d_right_m: float,
                 k_scale: float = 1.0) -> None:
@@ -326,8 +332,9 @@ class JointEstimator:
         x = self._ekf.x
         fp, fd = odometry.jacobians(float(x[2]), d_left_m, d_right_m, self._b)
         self._F[:3, :3] = fp
-        self._Q[:3, :3] = fd @ odometry.wheel_noise(
-            d_left_m, d_right_m, self._k[0] * k_scale, self._k[1] * k_scale) @ fd.T
+        # np.dot: the same bits as @ on these small matrices, at less cost per call.
+        self._Q[:3, :3] = np.dot(np.dot(fd, odometry.wheel_noise(
+            d_left_m, d_right_m, self._k[0] * k_scale, self._k[1] * k_scale)), fd.T)
         if self.ctrv:
             self._F[3:, 3:] = ctrv_jacobian(x[3:], self._dt)
             self._Q[3:, 3:] = ctrv_process_noise(x[3:], self._dt, self._accel, self._yaw_accel)
@@ -341,7 +348,7 @@ class JointEstimator:
         ekf = self._ekf
         hx, jac = range_bearing(ekf.x, point_xy, self._robot_frame)
         y = _residual(z, hx)
-        s = jac @ ekf.P @ jac.T + self._R
+        s = np.dot(np.dot(jac, ekf.P), jac.T) + self._R
         nis = float(y @ np.linalg.solve(s, y))
         if nis > self.gate:
             return False, nis
