@@ -10,10 +10,12 @@ Wheel-speed control, and why it runs in Python. Each wheel has a discrete PI wit
 anti-windup (:class:`tracker.wheel_control.WheelPI`) updated every physics step,
 its torque held over the step: so the python-control design of
 :func:`wheel_pi_design` (sampled at the physics timestep, ZOH) is exactly what runs.
-MuJoCo 4's ``pid`` actuator integrates *position* error, not speed error, and a
-PI computed once per control step (50 Hz) cannot stabilise a slipping wheel,
-whose inertia is ~5x smaller than the rolling one. A plain-float PI per physics step
-costs about a tenth of an ``mj_step`` here (bench/bench_physics.py measures it).
+MuJoCo 4's ``pid`` actuator integrates *position* error, not speed error; and a
+PI computed once per control step (50 Hz) would have to be slowed from 30 to about
+8 rad/s (settling 0.6 s instead of 0.17 s) to stay stable on a slipping wheel,
+whose inertia is ~5x smaller than the rolling one (``design_wheel_pi`` reports
+``free_wheel_stable``). A plain-float PI per physics step costs about a tenth of an
+``mj_step`` here (bench/bench_physics.py measures the whole backend against it).
 
 Geometry is read back from the compiled model (``true_*`` attributes); the geometry
 the robot *believes* (``wheel_radius_m``, ``wheelbase_m``, what odometry uses) is
