@@ -182,15 +182,15 @@ def range_bearing(x: np.ndarray, point_xy: tuple[float, float] | None,
     r = math.sqrt(r2)
     psi = math.atan2(dy, dx)
     h = np.array([r, wrap_angle(psi - x[2]) if robot_frame else psi])
-    jac = np.zeros((2, n))
-    jac[0, 0], jac[0, 1] = -dx / r, -dy / r
-    jac[1, 0], jac[1, 1] = dy / r2, -dx / r2
-    if robot_frame:
-        jac[1, 2] = -1.0
+    # Built from two lists in one call (cheaper than element-wise writes into zeros).
+    tail = [0.0] * (n - 5)
     if point_xy is None:
-        jac[0, 3], jac[0, 4] = dx / r, dy / r
-        jac[1, 3], jac[1, 4] = -dy / r2, dx / r2
-    return h, jac
+        row_r = [-dx / r, -dy / r, 0.0, dx / r, dy / r, *tail]
+        row_b = [dy / r2, -dx / r2, -1.0 if robot_frame else 0.0, -dy / r2, dx / r2, *tail]
+    else:
+        row_r = [-dx / r, -dy / r, 0.0, 0.0, 0.0, *tail]
+        row_b = [dy / r2, -dx / r2, -1.0 if robot_frame else 0.0, 0.0, 0.0, *tail]
+    return h, np.array([row_r, row_b])
 
 
 def _residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
