@@ -143,9 +143,13 @@ def test_no_slip_variant():
     assert [p.friction for p in grippy.physics.patches] == [5.0, 5.0]
 
 
-def test_bad_geometry_is_refused():
-    with pytest.raises(ValueError, match="wheel radius 0.5 m is outside"):
+def test_bad_geometry_and_design_are_refused_as_scenario_errors():
+    with pytest.raises(scenario.ScenarioError, match=r"robot\.wheel_radius_m = 0\.5: .* 0\.025"):
         world.compile_model(scenario.from_dict({"robot": {"wheel_radius_m": 0.5}}))
+    with pytest.raises(scenario.ScenarioError, match=r"robot\.wheelbase_m = 0\.1: .* at least"):
+        world.compile_model(scenario.from_dict({"robot": {"wheelbase_m": 0.1}}))
+    with pytest.raises(scenario.ScenarioError, match=r"wheel_pi_bandwidth_radps = 5000\.0: .*unstable"):
+        _backend({"physics": {"wheel_pi_bandwidth_radps": 5000.0}})
 
 
 def test_core_does_not_import_mujoco():

@@ -35,7 +35,7 @@ import mujoco
 import numpy as np
 
 from tracker.backend import EncoderModel, SimulationError
-from tracker.scenario import PatchConfig, Scenario
+from tracker.scenario import PatchConfig, Scenario, ScenarioError
 from tracker.state import BackendStep, Pose2D, WheelCommand
 from tracker.wheel_control import WheelPI, WheelPIDesign, WheelPlant, design_wheel_pi
 
@@ -96,6 +96,7 @@ CASTER_RADIUS_M = 0.02
 SLIP_SPEED_FLOOR_MPS = 0.01  # below this rim and hub speed, slip is reported as 0
 WHEEL_RADIUS_RANGE_M = (0.025, 0.3)
 TYRE_HALF_WIDTH_M = 0.0125
+MIN_CHASSIS_HALF_WIDTH_M = 0.03
 
 def _yaw_quat(theta_rad: float) -> list[float]:
     return [math.cos(0.5 * theta_rad), 0.0, 0.0, math.sin(0.5 * theta_rad)]
@@ -108,18 +109,11 @@ def yaw_from_quat(w: float, x: float, y: float, z: float) -> float:
 
 def _robot_spec(radius_left_m: float, radius_right_m: float, wheelbase_m: float,
                 torque_limit_Nm: float, rgba: tuple[float, ...] | None) -> mujoco.MjSpec:
-    """models/robot.xml, its wheels sized and its motors limited."""
-    lo, hi = WHEEL_RADIUS_RANGE_M
-    for r in (radius_left_m, radius_right_m):
-        if not lo <= r <= hi:
-            raise ValueError(f"wheel radius {r} m is outside what models/robot.xml can "
-                             f"carry ({lo}..{hi} m)")
+    """models/robot.xml, its wheels sized and its motors limited (sizes checked)."""
     spec = mujoco.MjSpec.from_file(str(ROBOT_XML))
     chassis = spec.body(CHASSIS_BODY)
     half_y = 0.5 * wheelbase_m
     box = spec.geom(CHASSIS_GEOM)
-    if half_y - TYRE_HALF_WIDTH_M - 0.01 < 0.03:
-        raise ValueError(f"wheelbase {wheelbase_m} m is too narrow for models/robot.xml")
     box.size = [box.size[0], min(box.size[1], half_y - TYRE_HALF_WIDTH_M - 0.01), box.size[2]]
     axle_z = 0.5 * (radius_left_m + radius_right_m)
     chassis.pos = [0.0, 0.0, axle_z]
@@ -157,8 +151,34 @@ def _add_patch(spec: mujoco.MjSpec, index: int, patch: PatchConfig, floor_fricti
         material=ICE_MATERIAL if patch.friction < floor_friction else CARPET_MATERIAL)
 
 
+def _check_geometry(scenario: Scenario) -> None:
+    """Refuse wheel sizes models/robot.xml cannot carry, naming the scenario key."""
+    phys, robot = scenario.physics, scenario.robot
+    lo, hi = WHEEL_RADIUS_RANGE_M
+    where = f"scenario {scenario.name!r}"
+    for err_key, err in (("left_wheel_radius_error", phys.left_wheel_radius_error),
+                         ("right_wheel_radius_error", phys.right_wheel_radius_error)):
+        r = robot.wheel_radius_m * (1.0 + err)
+        if not lo <= r <= hi:
+            scaled = f" (x (1 + physics.{err_key}) = {r:.4g} m)" if err else ""
+            raise ScenarioError(
+                f"{where}: robot.wheel_radius_m = {robot.wheel_radius_m}{scaled}: the physics "
+                f"world's robot model carries wheel radii from {lo} to {hi} m")
+    narrowest = 2.0 * (MIN_CHASSIS_HALF_WIDTH_M + TYRE_HALF_WIDTH_M + 0.01)
+    b = robot.wheelbase_m * (1.0 + min(phys.wheelbase_error, 0.0))
+    if b < narrowest:
+        raise ScenarioError(
+            f"{where}: robot.wheelbase_m = {robot.wheelbase_m}: the physics world's robot "
+            f"model needs a wheelbase of at least {narrowest:.3f} m")
+
+
 def build_spec(scenario: Scenario) -> mujoco.MjSpec:
-    """The scene of a scenario as an (uncompiled) MjSpec; see :func:`compile_model`."""
+    """The scene of a scenario as an (uncompiled) MjSpec; see :func:`compile_model`.
+
+    Raises:
+      tracker.scenario.ScenarioError: wheel geometry models/robot.xml cannot carry.
+    """
+    _check_geometry(scenario)
     phys, robot, target = scenario.physics, scenario.robot, scenario.target
     spec = mujoco.MjSpec.from_file(str(SCENE_XML))
     spec.option.timestep = phys.timestep_s
@@ -198,7 +218,7 @@ def compile_model(scenario: Scenario) -> mujoco.MjModel:
     see :func:`no_slip_variant`.
 
     Raises:
-      ValueError: wheel geometry models/robot.xml cannot carry.
+      tracker.scenario.ScenarioError: wheel geometry models/robot.xml cannot carry.
     """
     return build_spec(scenario).compile()
 
@@ -334,7 +354,12 @@ class MujocoBackend:
             self.true_wheel_radii_m[0] / (1.0 + phys.left_wheel_radius_error)
             + self.true_wheel_radii_m[1] / (1.0 + phys.right_wheel_radius_error))
         self.wheelbase_m = self.true_wheelbase_m / (1.0 + phys.wheelbase_error)
-        self.pi_design = wheel_pi_design(scenario, m)
+        try:
+            self.pi_design = wheel_pi_design(scenario, m)
+        except ValueError as exc:
+            raise ScenarioError(
+                f"scenario {scenario.name!r}: physics.wheel_pi_bandwidth_radps = "
+                f"{phys.wheel_pi_bandwidth_radps}: {exc}") from None
         plant = self.pi_design.plant
         self.max_wheel_speed_radps = 0.5 * plant.torque_limit_Nm / plant.damping_Nms_per_rad
         self._n_sub = scenario.physics_steps_per_control
