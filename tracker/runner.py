@@ -178,7 +178,9 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
             g.x_m, g.y_m, g.theta_rad)
         rng_m, psi = kinematics.line_of_sight(r, g)
         c["range_m"][i], c["los_rad"][i] = rng_m, psi
-        c["odo_x_m"][i], c["odo_y_m"][i], c["odo_theta_rad"][i] = odo_pose
+        # (element by element: unpacking a numpy array costs ten times as much)
+        c["odo_x_m"][i], c["odo_y_m"][i], c["odo_theta_rad"][i] = (
+            odo_pose[0], odo_pose[1], odo_pose[2])
         c["odo_cov_xx_m2"][i], c["odo_cov_xy_m2"][i], c["odo_cov_yy_m2"][i] = (
             odo_cov[0, 0], odo_cov[0, 1], odo_cov[1, 1])
         c["wheel_speed_left_radps"][i] = s.wheel_speed_left_radps
@@ -191,7 +193,8 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
             c["torque_left_Nm"][i], c["torque_right_Nm"][i] = s.torque_left_Nm, s.torque_right_Nm
         if estimator is not None:
             x, p = estimator.x, estimator.P
-            c["est_robot_x_m"][i], c["est_robot_y_m"][i], c["est_robot_theta_rad"][i] = x[:3]
+            c["est_robot_x_m"][i], c["est_robot_y_m"][i], c["est_robot_theta_rad"][i] = (
+                x[0], x[1], x[2])
             c["est_target_x_m"][i], c["est_target_y_m"][i] = x[3], x[4]
             vx, vy = estimator.target_velocity()
             c["est_target_vx_mps"][i], c["est_target_vy_mps"][i] = vx, vy
