@@ -286,9 +286,11 @@ def _fmt(v, unit: str = "", digits: int = 3) -> str:
 
 
 def _share(part, total) -> str:
+    """" (40 % of the gap)" when the link and the gap agree in sign, else ""."""
     if part is None or total is None or abs(total) < 1e-12:
         return ""
-    return f" ({100 * part / total:.0f} % of the gap)"
+    share = part / total
+    return f" ({100 * share:.0f} % of the gap)" if 0.0 <= share <= 1.0 else ""
 
 
 def attribution_prose(data: dict) -> list[str]:
@@ -319,12 +321,18 @@ def attribution_prose(data: dict) -> list[str]:
                    "robot was carried off its course and had to come back.")
     od = att["odometry_final_error_m"]
     if od["total"] is not None and od["slip"] is not None:
-        out.append(
-            f"Dead reckoning ends {_fmt(od['ideal'], 'm')} from the truth in the ideal world "
-            f"(encoder noise alone), {_fmt(od['physics_no_slip'], 'm')} in physics without slip "
-            f"and {_fmt(od['physics'], 'm')} with it: slip adds {od['slip']:+.3g} m"
-            f"{_share(od['slip'], od['total'])}, the rest is the physical robot's geometry "
-            "and dynamics (rolling radius under load, lag).")
+        s = (f"Dead reckoning ends {_fmt(od['ideal'], 'm')} from the truth in the ideal world "
+             f"(encoder noise alone), {_fmt(od['physics_no_slip'], 'm')} in physics without "
+             f"slip and {_fmt(od['physics'], 'm')} with it")
+        if od["slip"] >= 0:
+            s += (f": slip adds {od['slip']:+.3g} m{_share(od['slip'], od['total'])}, the rest "
+                  "is the physical robot without slip (rolling radius under load, lag, contact).")
+        else:
+            s += (". The floor that does not slip does worse than the real one: raising the "
+                  "friction changed more than slip (a tyre that touches the floor across its "
+                  "width scrubs harder in turns, which a hub-slip ratio does not show), so the "
+                  "slip link of this table is not slip alone here and should be read with care.")
+        out.append(s)
     rm, dr = att["robot_pos_rmse_m"], att["odometry_pos_rmse_m"]
     if rm["physics"] is not None and dr["physics"] is not None and dr["physics"] > 0:
         out.append(
