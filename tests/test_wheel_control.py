@@ -51,9 +51,15 @@ def test_design_step_response_and_margins():
     assert d.rise_time_s < d.settling_time_s
     assert 0.0 < d.overshoot_pct < 20.0     # the PI zero adds overshoot to zeta = 0.9
     assert d.phase_margin_deg > 60.0
-    assert d.gain_margin_db > 10.0
+    # Gain margin at the Nyquist frequency, where the ZOH loop reaches -180 deg:
+    # 1 / |L(-1)|, about (2 J / T) / (Kp + Ki T / 2) for J >> b T.
+    j, t, g = PLANT.inertia_kgm2, PERIOD_S, d.gains
+    assert d.gain_margin_db == pytest.approx(
+        20 * math.log10(2 * j / t / (g.kp_Nms_per_rad + g.ki_Nm_per_rad * t / 2)), abs=0.2)
+    assert d.gain_margin_db > 20.0
     # A fully slipping tyre (wheel inertia alone, ~5x less): the loop still holds.
     assert d.free_wheel_stable and d.free_wheel_phase_margin_deg > 45.0
+    assert 6.0 < d.free_wheel_gain_margin_db < d.gain_margin_db
     info = d.as_dict()
     assert {"settling_time_s", "overshoot_pct", "phase_margin_deg", "gains_kp_Nms_per_rad",
             "plant_inertia_kgm2"} <= set(info)

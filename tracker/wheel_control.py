@@ -169,9 +169,9 @@ def design_wheel_pi(plant: WheelPlant, *, period_s: float, bandwidth_radps: floa
     horizon = max(20.0 / (damping_ratio * bandwidth_radps), 200 * period_s)
     n = int(round(horizon / period_s)) + 1
     info = ct.step_info(closed, timepts=[i * period_s for i in range(n)])
-    gm, pm, _wcg, wcp = ct.margin(loop)
+    gm, pm, wcp = _margins(loop)
     free_loop, free_closed = pi_loop(plant, gains, free_wheel=True)
-    fgm, fpm, _fwcg, _fwcp = ct.margin(free_loop)
+    fgm, fpm, _ = _margins(free_loop)
     return WheelPIDesign(
         gains=gains, plant=plant, bandwidth_radps=bandwidth_radps,
         damping_ratio=damping_ratio, settling_time_s=float(info["SettlingTime"]),
@@ -195,6 +195,26 @@ def pi_step_response(design: WheelPIDesign, duration_s: float | None = None, *,
     _, closed = pi_loop(design.plant, design.gains, free_wheel=free_wheel)
     response = ct.step_response(closed, timepts=timepts)
     return response.time, response.outputs.reshape(-1)
+
+
+def _margins(loop) -> tuple[float, float, float]:
+    """Gain margin (ratio), phase margin (deg) and gain crossover (rad/s) of L(z).
+
+    From ``control.stability_margins(returnall=True)``, with two corrections for a
+    sampled PI loop: a "phase crossover" at 0 rad/s (the integrator's pole at z = 1
+    read through rounding) is not one; and a ZOH first-order plant reaches -180 deg
+    exactly at z = -1, the end of the frequency axis, where the gain margin is
+    1/|L(-1)| but stability_margins does not look.
+    """
+    ct = _require_control()
+    gms, pms, _sms, wpcs, wgcs, _wms = ct.stability_margins(loop, returnall=True)
+    gains = [float(g) for g, w in zip(gms, wpcs, strict=True) if w > 0.0]
+    value = complex(loop(-1.0))
+    if value.real < 0.0 and abs(value.imag) <= 1e-9 * abs(value):
+        gains.append(1.0 / abs(value))
+    phases = [(float(p), float(w)) for p, w in zip(pms, wgcs, strict=True) if w > 0.0]
+    pm, wgc = min(phases) if phases else (math.inf, math.nan)
+    return min(gains, default=math.inf), pm, wgc
 
 
 def _db(gain: float) -> float:
