@@ -138,7 +138,7 @@ def cmd_compare(args) -> int:
                            (lambda name: print(f"running {name} ...", file=sys.stderr)))
     extra_error = None
     try:
-        compare.write_comparison(comp, out, video=args.video, rrd=args.rrd)
+        compare.write_comparison(comp, out, video=args.video, rrd=args.rrd, quiet=args.quiet)
     except Exception as exc:  # video/rrd sinks: the comparison files are already written
         if not (args.video or args.rrd):
             raise

@@ -830,8 +830,13 @@ def _json_ready(data: dict) -> dict:
 
 
 def write_comparison(comp: Comparison, out_dir: Path, *, video: bool = False,
-                     rrd: bool = False) -> Path:
-    """Write every file of the comparison into ``out_dir``; returns report.html's path."""
+                     rrd: bool = False, quiet: bool = False) -> Path:
+    """Write every file of the comparison into ``out_dir``; returns report.html's path.
+
+    ``video`` adds ``video.mp4`` (ideal and physics side by side, tracker.render),
+    ``rrd`` adds ``run.rrd`` (both worlds, tracker.rerun_sink); ``quiet`` hides the
+    renderer's progress bar.
+    """
     from tracker import outputs
 
     out_dir = Path(out_dir)
@@ -852,7 +857,7 @@ def write_comparison(comp: Comparison, out_dir: Path, *, video: bool = False,
         from tracker import render
 
         render.write_video([main["ideal"], main["physics"]], out_dir / "video.mp4",
-                           labels=["ideal", "physics"])
+                           render.VideoConfig(progress=not quiet), labels=["ideal", "physics"])
     if rrd:
         from tracker import rerun_sink
 
