@@ -51,6 +51,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -440,9 +441,22 @@ def _decode_row(line: str) -> dict:
 # ---- executing ------------------------------------------------------------------
 
 
-def _ignore_sigint() -> None:
-    """Pool workers leave Ctrl-C to the parent, which stops the campaign cleanly."""
+def _worker_init() -> None:
+    """Pool workers leave Ctrl-C to the parent, which stops the campaign cleanly, and
+    (Linux) die with it if it is killed outright."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the parent's clean-stop handler
+    if sys.platform == "linux":
+        try:
+            import ctypes
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def _run_serial(todo: Sequence[Trial], on_row: Callable[[dict], None]) -> None:
@@ -464,7 +478,7 @@ def _run_pool(todo: Sequence[Trial], workers: int, on_row: Callable[[dict], None
     _preload(todo)
     pending = iter(todo)
     in_flight: set[cf.Future] = set()
-    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_ignore_sigint)
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
     try:
         for t in itertools.islice(pending, 2 * workers):
             in_flight.add(pool.submit(run_trial, t))
@@ -622,6 +636,9 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None
     interrupted = False
     t0 = time.perf_counter()
     n_start = len(store.rows)
+    old_term = None
+    if threading.current_thread() is threading.main_thread():
+        old_term = signal.signal(signal.SIGTERM, _raise_interrupt)  # kill: a clean stop too
     try:
         if client is not None:
             _run_dask(todo, client, on_row)
@@ -632,6 +649,8 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
         wall = time.perf_counter() - t0
         if bar is not None:
             bar.close()
