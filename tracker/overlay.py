@@ -103,3 +103,42 @@ def decimate(n_rows: int, max_points: int) -> np.ndarray:
     if n_rows <= max_points:
         return np.arange(n_rows)
     return np.unique(np.linspace(0, n_rows - 1, max_points).round().astype(int))
+
+
+def simplify(points_xy: np.ndarray, tolerance_m: float) -> np.ndarray:
+    """Indices of a Douglas-Peucker simplification of a polyline, first and last kept.
+
+    Every dropped point lies within ``tolerance_m`` of the simplified line, so a
+    path drawn from the kept points differs from the full one by less than that.
+
+    Args:
+      points_xy: (n, 2) finite points in metres.
+      tolerance_m: >= 0.
+
+    Returns:
+      (k,) increasing int indices into points_xy, k >= min(n, 2).
+    """
+    p = np.asarray(points_xy, dtype=float)
+    n = len(p)
+    if n <= 2:
+        return np.arange(n)
+    keep = np.zeros(n, dtype=bool)
+    keep[0] = keep[-1] = True
+    stack = [(0, n - 1)]
+    while stack:
+        a, b = stack.pop()
+        if b - a < 2:
+            continue
+        seg = p[b] - p[a]
+        rel = p[a + 1:b] - p[a]
+        length = math.hypot(seg[0], seg[1])
+        if length > 0.0:
+            dist = np.abs(seg[0] * rel[:, 1] - seg[1] * rel[:, 0]) / length
+        else:
+            dist = np.hypot(rel[:, 0], rel[:, 1])
+        j = int(np.argmax(dist))
+        if dist[j] > tolerance_m:
+            m = a + 1 + j
+            keep[m] = True
+            stack.extend(((a, m), (m, b)))
+    return np.flatnonzero(keep)

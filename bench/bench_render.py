@@ -1,0 +1,104 @@
+"""Video pipeline throughput against bare ``mujoco.Renderer.render`` on the same scene.
+
+Usage:
+  /work/venv/bin/python bench/bench_render.py [--frames N] [--repeats R]
+      [--backend ideal|physics] [--size WxH] [--shadows]
+
+One run of a scenario (default the bundled ``pn_straight_target``) is made once;
+then, alternating R times so both see the same machine load:
+
+- bare: ``update_scene`` + ``render`` of the same compiled model, size, camera and
+  render flags, N times, nothing else (the most mujoco can give);
+- pipeline: :func:`tracker.render.write_video` of the first N frames: setting the
+  state, the tracking camera, overlays in the scene, rendering, the caption, and
+  H.264 encoding through imageio-ffmpeg, up to the closed MP4 file.
+
+Prints frames/s of each (median of R), the pipeline's frame loop alone and end to
+end (with its setup: compiling the model, making the GL context), and the ratio
+pipeline/bare; the target is at least 0.8. Shadows and reflections are off unless
+``--shadows``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from tracker import render, runner, scenario  # noqa: E402  (render first: MUJOCO_GL)
+from tracker.cli import SCENARIO_DIR  # noqa: E402
+
+TARGET_RATIO = 0.8
+
+
+def bare_fps(result: runner.RunResult, cfg: render.VideoConfig, n_frames: int) -> float:
+    """update_scene + render only, with the scene the pipeline draws (mid-run state)."""
+    vr = render.VideoRenderer([result], cfg)
+    try:
+        panel = vr.panels[0]
+        rd = vr.renderer(panel)
+        k = vr.n_frames // 2
+        panel.set_state(k)
+        cam = panel.mjv_camera(k, render.mujoco.MjvCamera())
+        rd.update_scene(panel.data, camera=cam)
+        vr._set_flags(rd.scene)
+        rd.render()  # warm up
+        t0 = time.perf_counter()
+        for _ in range(n_frames):
+            rd.update_scene(panel.data, camera=cam)
+            vr._set_flags(rd.scene)
+            rd.render()
+        return n_frames / (time.perf_counter() - t0)
+    finally:
+        vr.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default=str(SCENARIO_DIR / "pn_straight_target.toml"))
+    ap.add_argument("--backend", choices=("ideal", "physics"), default="ideal")
+    ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--size", default="640x480")
+    ap.add_argument("--shadows", action="store_true")
+    args = ap.parse_args(argv)
+    ok, why = render.gl_available()
+    if not ok:
+        print(f"no GL context: {why}")
+        return 1
+    width, height = render.parse_size(args.size)
+    cfg = render.VideoConfig(width=width, height=height, shadows=args.shadows, progress=False)
+    sc = scenario.load(args.scenario)
+    result = runner.run(sc, args.backend)
+    n = min(args.frames, render.frame_count(result, cfg.fps))
+    print(f"{sc.name} [{result.backend}], {width}x{height}, LP_NUM_THREADS="
+          f"{os.environ.get('LP_NUM_THREADS')}, shadows "
+          f"{'on' if args.shadows else 'off'}, {n} frames x {args.repeats} repeats")
+    bare, loop, end_to_end, sizes = [], [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for rep in range(args.repeats):
+            bare.append(bare_fps(result, cfg, n))
+            stats = render.write_video(result, Path(tmp) / "bench.mp4", cfg, n_frames=n)
+            loop.append(stats.fps_frames)
+            end_to_end.append(stats.fps_rendered)
+            sizes.append(stats.size_bytes)
+            print(f"  repeat {rep + 1}: bare {bare[-1]:6.1f} fps   pipeline {loop[-1]:6.1f} fps "
+                  f"(end to end {end_to_end[-1]:6.1f})   ratio {loop[-1] / bare[-1]:.2f}")
+    b, p, e = (statistics.median(v) for v in (bare, loop, end_to_end))
+    print(f"bare Renderer.render      {b:7.1f} frames/s (median)")
+    print(f"video pipeline            {p:7.1f} frames/s (median; render+overlays+caption+H.264)")
+    print(f"  end to end incl. setup  {e:7.1f} frames/s")
+    print(f"ratio pipeline / bare     {p / b:7.2f}   (target >= {TARGET_RATIO})")
+    print(f"MP4 size                  {statistics.median(sizes) / 1e3:7.0f} kB for {n} frames "
+          f"({statistics.median(sizes) / n * cfg.fps / 1e3:.0f} kB per second of video)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

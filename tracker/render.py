@@ -1,0 +1,693 @@
+"""Offscreen MP4 videos of finished runs (``--video``), rendered with ``mujoco.Renderer``.
+
+Both worlds are drawn with the same MuJoCo models (``tracker.world.compile_model``):
+a physics run by setting the ``qpos`` it recorded at every row, the ideal world by
+placing the robot and target free joints at the ideal poses (wheels turned by the
+distance they rolled) — no stepping, ``mj_kinematics`` only. So both halves of a
+comparison look alike. Overlays are drawn into the scene (``mjvScene`` user geoms
+after ``update_scene``): the paths so far (truth, estimates, dead reckoning), the
+95 % error ellipses of the robot and target estimates, the line of sight and the
+latest measurement. A caption (time, range, scenario, world) is drawn into the
+frame with matplotlib's FreeType wrapper (no figure, about a millisecond).
+
+The camera looks straight down and follows the robot and the target, zooming so
+that both stay in frame (``camera="tracking"``); ``"oblique"`` is the same from
+60 degrees; any camera named in the model (``top_down``) can be used as is.
+
+Sinks observe: nothing here changes a run. ``MUJOCO_GL`` is set to ``egl`` before
+mujoco is imported unless the user set it (and ``LP_NUM_THREADS=1`` for Mesa's
+software rasteriser, see below).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+_USER_GL = os.environ.get("MUJOCO_GL") or None  # an empty value counts as unset
+if _USER_GL is None:
+    os.environ["MUJOCO_GL"] = "egl"
+# Mesa's software rasteriser (llvmpipe, what EGL gives on CPU-only machines) starts a
+# thread per core. On the 2-core machines here one render thread, leaving the other
+# core to the H.264 encoder, made the whole pipeline faster than two
+# (bench/bench_render.py). Read when the first GL context is made; the user's wins.
+os.environ.setdefault("LP_NUM_THREADS", "1")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from tracker import overlay  # noqa: E402
+from tracker.runner import RunResult  # noqa: E402
+
+CAMERAS = ("tracking", "oblique")  # and any camera named in the model
+DEFAULT_SIZE = (640, 480)
+DEFAULT_FPS = 30.0
+
+#: Path points kept per body: at most this many, evenly over the run, then those a
+#: Douglas-Peucker simplification to PATH_TOLERANCE_M needs (the current point is added).
+PATH_MAX_POINTS = 400
+PATH_TOLERANCE_M = 0.02
+#: Segments of a drawn error-ellipse outline.
+ELLIPSE_SEGMENTS = 24
+#: How long (s) the latest measurement stays drawn.
+MEASUREMENT_PERSIST_S = 0.4
+
+_RGBA = {
+    "robot": (0.16, 0.35, 0.86, 1.0),
+    "target": (0.88, 0.29, 0.16, 1.0),
+    "robot_estimate": (0.35, 0.65, 1.0, 1.0),
+    "target_estimate": (1.0, 0.62, 0.35, 1.0),
+    "odometry": (0.35, 0.35, 0.35, 1.0),
+    "line_of_sight": (0.12, 0.63, 0.24, 1.0),
+    "accepted": (0.12, 0.63, 0.24, 1.0),
+    "rejected": (0.78, 0.16, 0.78, 1.0),
+}
+_PATH_BODIES = {
+    "robot": ("robot_x_m", "robot_y_m"),
+    "target": ("target_x_m", "target_y_m"),
+    "odometry": ("odo_x_m", "odo_y_m"),
+    "robot_estimate": ("est_robot_x_m", "est_robot_y_m"),
+    "target_estimate": ("est_target_x_m", "est_target_y_m"),
+}
+_LINE_PX = {"robot": 3.0, "target": 3.0, "odometry": 2.0, "robot_estimate": 2.0,
+            "target_estimate": 2.0}
+_Z_PATH_M = 0.004      # paths and line of sight, just above the floor and patches
+_Z_ELLIPSE_M = 0.11    # ellipse outlines above the chassis, so a small one is not hidden
+_Z_FILL_M = 0.003      # ellipse fills on the floor
+
+
+class RenderError(RuntimeError):
+    """No video can be made here (no GL context, no models); the message says why."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class VideoConfig:
+    """How a video is made.
+
+    Attributes:
+      width, height: pixels of one panel (a comparison puts panels side by side);
+        even numbers (H.264 with yuv420p).
+      fps: frames per second of video; the video plays in real time.
+      camera: "tracking" (top-down, following both bodies), "oblique", or the name
+        of a camera in the model.
+      shadows: shadows and reflections (about 5x slower in software rendering).
+      progress: show a progress bar on stderr.
+      crf: x264 constant rate factor (lower = better and bigger).
+      preset: x264 preset; "superfast" costs about a tenth of a software-rendered
+        frame, "veryfast" makes files 2-3x smaller for about twice the encoding work.
+    """
+
+    width: int = DEFAULT_SIZE[0]
+    height: int = DEFAULT_SIZE[1]
+    fps: float = DEFAULT_FPS
+    camera: str = "tracking"
+    shadows: bool = False
+    progress: bool = True
+    crf: int = 23
+    preset: str = "superfast"
+
+    def __post_init__(self):
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 16 or v % 2:
+                raise ValueError(f"video {name} must be an even integer >= 16, got {v!r}")
+        if not (isinstance(self.fps, int | float) and 1.0 <= self.fps <= 240.0):
+            raise ValueError(f"video fps must be in [1, 240], got {self.fps!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class VideoStats:
+    """What :func:`write_video` made: frames, seconds of wall time, file size."""
+
+    path: Path
+    n_frames: int
+    width: int
+    height: int
+    wall_time_s: float
+    size_bytes: int
+    setup_time_s: float = 0.0
+
+    @property
+    def fps_frames(self) -> float:
+        """Frames per second of the frame loop alone (render, overlays, caption, encode)."""
+        loop = self.wall_time_s - self.setup_time_s
+        return self.n_frames / loop if loop > 0 else math.inf
+
+    @property
+    def fps_rendered(self) -> float:
+        return self.n_frames / self.wall_time_s if self.wall_time_s > 0 else math.inf
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """"WxH" -> (width, height).
+
+    Raises:
+      ValueError: not two positive even integers joined by 'x'.
+    """
+    parts = text.lower().split("x")
+    try:
+        w, h = (int(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--video-size {text!r}: expected WIDTHxHEIGHT such as 640x480") from None
+    if w < 16 or h < 16 or w % 2 or h % 2 or w > 3840 or h > 2160:
+        raise ValueError(f"--video-size {text!r}: width and height must be even, "
+                         "between 16 and 3840x2160")
+    return w, h
+
+
+# ---- GL ----------------------------------------------------------------------------
+
+
+def _gl_context_class():
+    """The GL context class mujoco.Renderer will use, switched to EGL if need be.
+
+    If mujoco was imported before this module (the physics world imports it) and the
+    user did not set MUJOCO_GL, mujoco chose GLFW, which needs a display; then use
+    EGL, as setting MUJOCO_GL=egl before the import would have.
+    """
+    from mujoco.rendering.classic import gl_context
+
+    chosen = getattr(gl_context, "_MUJOCO_GL", "egl")
+    if _USER_GL is None and chosen == "" and sys.platform.startswith("linux"):
+        try:
+            from mujoco.egl import GLContext
+        except (ImportError, AttributeError, OSError):
+            return getattr(gl_context, "GLContext", None)
+        gl_context.GLContext = GLContext
+    return getattr(gl_context, "GLContext", None)
+
+
+def make_renderer(model: mujoco.MjModel, width: int, height: int, *,
+                  max_geom: int = 10000) -> mujoco.Renderer:
+    """A ``mujoco.Renderer``, or RenderError saying why no GL context could be made."""
+    _gl_context_class()
+    if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+        raise RenderError(
+            f"video size {width}x{height} exceeds the model's offscreen buffer "
+            f"{model.vis.global_.offwidth}x{model.vis.global_.offheight} "
+            "(<visual><global offwidth offheight> in models/scene.xml)")
+    try:
+        return mujoco.Renderer(model, height, width, max_geom=max_geom)
+    except Exception as exc:  # noqa: BLE001 - EGL/GLFW raise many types
+        raise RenderError(
+            f"no OpenGL context for offscreen rendering (MUJOCO_GL="
+            f"{os.environ.get('MUJOCO_GL')!r}): {exc}. On a headless Linux machine "
+            "install EGL (Mesa: libegl1, libgl1) or set MUJOCO_GL=osmesa") from exc
+
+
+def gl_available() -> tuple[bool, str]:
+    """(True, "") if an offscreen GL context can be made here, else (False, why)."""
+    try:
+        model = mujoco.MjModel.from_xml_string("<mujoco><worldbody/></mujoco>")
+        r = make_renderer(model, 32, 32)
+        r.close()
+        return True, ""
+    except RenderError as exc:
+        return False, str(exc)
+
+
+# ---- text ----------------------------------------------------------------------------
+
+
+class _Text:
+    """Monospace text as an alpha mask, from a glyph atlas drawn once with FreeType.
+
+    matplotlib's FreeType wrapper renders each printable ASCII glyph once into a
+    cell of the font's advance width; a caption is then a row of cells (tens of
+    microseconds, against a millisecond for laying out the string each frame).
+    """
+
+    _FIRST, _LAST = 32, 126
+    _PAD = 4  # glyphs may overhang their cell; cells overlap by this much
+
+    def __init__(self, size_px: float):
+        from matplotlib import font_manager, ft2font
+
+        path = font_manager.findfont(font_manager.FontProperties(family="DejaVu Sans Mono"))
+        font = ft2font.FT2Font(path)
+        size = round(size_px)
+        font.set_size(size, 72)
+        asc = math.ceil(font.ascender * size / font.units_per_EM)
+        desc = math.ceil(-font.descender * size / font.units_per_EM)
+        self.advance = max(1, round(font.load_char(ord("M")).horiAdvance / 64))
+        self.height = asc + desc
+        n = self._LAST - self._FIRST + 1
+        atlas = np.zeros((n, self.height, self.advance + 2 * self._PAD), np.uint8)
+        for k in range(n):
+            glyph = font.load_char(self._FIRST + k)
+            top = max(0, asc - round(glyph.horiBearingY / 64))
+            font.draw_glyph_to_bitmap(atlas[k], self._PAD, top, glyph)
+        self._atlas = atlas.astype(np.float32) * (1.0 / 255.0)
+
+    def mask(self, text: str) -> np.ndarray:
+        """(height, width) float32 alpha in [0, 1] of ``text`` (non-ASCII shown as '?')."""
+        codes = np.frombuffer(text.encode("ascii", "replace"), np.uint8).astype(int)
+        codes = np.clip(codes, self._FIRST, self._LAST) - self._FIRST
+        adv, pad = self.advance, self._PAD
+        out = np.zeros((self.height, adv * len(codes) + 2 * pad), np.float32)
+        for j, c in enumerate(codes):
+            cell = out[:, j * adv:j * adv + adv + 2 * pad]
+            np.maximum(cell, self._atlas[c], out=cell)
+        return out
+
+
+def _blit(frame: np.ndarray, mask: np.ndarray, x: int, y: int, rgb) -> None:
+    """Composite ``mask`` (alpha) of colour ``rgb`` into ``frame`` at (x, y), clipped."""
+    h = min(mask.shape[0], frame.shape[0] - y)
+    w = min(mask.shape[1], frame.shape[1] - x)
+    if h <= 0 or w <= 0:
+        return
+    a = mask[:h, :w, None]
+    region = frame[y:y + h, x:x + w]
+    region[:] = (region * (1.0 - a) + np.asarray(rgb, np.float32) * a).astype(np.uint8)
+
+
+# ---- one panel: one world's run --------------------------------------------------
+
+
+def _yaw_quat_wxyz(theta: np.ndarray) -> np.ndarray:
+    h = 0.5 * theta
+    z = np.zeros_like(h)
+    return np.stack([np.cos(h), z, z, np.sin(h)], axis=-1)
+
+
+def _moving(values: np.ndarray, half: int, fn) -> np.ndarray:
+    """Centred moving ``fn`` (np.max or np.mean) over +-half samples, edges clamped."""
+    if half <= 0 or values.size == 0:
+        return values.copy()
+    padded = np.concatenate([np.full(half, values[0]), values, np.full(half, values[-1])])
+    windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1)
+    return fn(windows, axis=-1)
+
+
+def ideal_qpos(model: mujoco.MjModel, result: RunResult) -> np.ndarray:
+    """qpos per table row placing the model's robot and target at the run's poses.
+
+    Free joints take the true planar poses (height from the model's ``qpos0``);
+    wheels turn by the distance each rolled (from the pose increments). Nothing
+    is stepped.
+
+    Returns:
+      (n_rows, nq) array.
+    """
+    from tracker import world
+
+    t = result.table
+    n = t["t_s"].size
+    q = np.tile(model.qpos0, (n, 1))
+    base = result.scenario.robot.wheelbase_m
+    radius = result.scenario.robot.wheel_radius_m
+    for prefix, body in ((world.ROBOT_PREFIX, "robot"), (world.TARGET_PREFIX, "target")):
+        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, prefix + world.ROOT_JOINT)
+        a = int(model.jnt_qposadr[jid])
+        x, y, th = t[f"{body}_x_m"], t[f"{body}_y_m"], t[f"{body}_theta_rad"]
+        q[:, a], q[:, a + 1] = x, y
+        q[:, a + 3:a + 7] = _yaw_quat_wxyz(th)
+        # wheel angles from the increments: forward travel and turn of each step
+        dx, dy = np.diff(x, prepend=x[0]), np.diff(y, prepend=y[0])
+        ds = dx * np.cos(th) + dy * np.sin(th)
+        dth = np.mod(np.diff(th, prepend=th[0]) + np.pi, 2 * np.pi) - np.pi
+        for joint, sign in ((world.LEFT_WHEEL_JOINT, -1.0), (world.RIGHT_WHEEL_JOINT, 1.0)):
+            wid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, prefix + joint)
+            travel = np.cumsum(ds + sign * 0.5 * base * dth)
+            q[:, int(model.jnt_qposadr[wid])] = travel / radius
+    return q
+
+
+class _Panel:
+    """One world's run, ready to be drawn frame by frame."""
+
+    def __init__(self, result: RunResult, model: mujoco.MjModel, cfg: VideoConfig,
+                 frame_times: np.ndarray, label: str):
+        self.result, self.model, self.cfg, self.label = result, model, cfg, label
+        self.data = mujoco.MjData(model)
+        t = result.table
+        self.table = t
+        n = t["t_s"].size
+        dt = result.scenario.sim.control_dt_s
+        self.rows = np.minimum(np.round(frame_times / dt).astype(int), n - 1)
+        if result.qpos is not None:
+            qpos = np.asarray(result.qpos, dtype=float)
+            if qpos.shape != (n, model.nq):
+                raise RenderError(f"{label}: recorded qpos has shape {qpos.shape}, the "
+                                  f"model needs ({n}, {model.nq})")
+            self.qpos = qpos
+        else:
+            self.qpos = ideal_qpos(model, result)
+        # overlay geometry, precomputed for the whole run
+        self.paths = {b: _fill_gaps(np.stack([t[cx], t[cy], np.full(n, _Z_PATH_M)], axis=-1))
+                      for b, (cx, cy) in _PATH_BODIES.items()}
+        self._path_segments()
+        self._base = -1      # scene.ngeom after update_scene, when the cache was made
+        self._written = 0    # path segments already in the scene's spare geoms
+        self.ellipses = {b: overlay.ellipse_axes(t, b) for b in ("robot", "target")}
+        self.meas = overlay.measured_points(t, result.scenario.sensor.bearing_frame)
+        self.meas_rows = np.flatnonzero(np.all(np.isfinite(self.meas), axis=1))
+        self.meas_persist = max(1, round(MEASUREMENT_PERSIST_S / dt))
+        self.ellipse_unit = np.linspace(0.0, 2.0 * math.pi, ELLIPSE_SEGMENTS + 1)
+        self.camera = self._camera()
+        self.named_camera = None
+        if cfg.camera not in CAMERAS:
+            cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cfg.camera)
+            if cid < 0:
+                names = [model.camera(i).name for i in range(model.ncam)]
+                raise ValueError(f"--camera {cfg.camera!r}: not one of {CAMERAS} nor a camera "
+                                 f"in the model ({', '.join(names) or 'none'})")
+            self.named_camera = cid
+        self.captured_at = result.metrics.get("capture_time_s")
+
+    def _camera(self) -> dict[str, np.ndarray]:
+        """Per-frame look-at point and distance keeping robot and target in frame."""
+        t, rows, cfg = self.table, self.rows, self.cfg
+        rx, ry = t["robot_x_m"][rows], t["robot_y_m"][rows]
+        gx, gy = t["target_x_m"][rows], t["target_y_m"][rows]
+        half_s = max(1, round(1.0 * cfg.fps))
+        cx = _moving(0.5 * (rx + gx), half_s, np.mean)
+        cy = _moving(0.5 * (ry + gy), half_s, np.mean)
+        aspect = cfg.width / cfg.height
+        margin = 1.2
+        need_y = np.maximum(np.abs(ry - cy), np.abs(gy - cy))
+        need_x = np.maximum(np.abs(rx - cx), np.abs(gx - cx))
+        half_h = 1.12 * np.maximum(need_y, need_x / aspect) + margin
+        half_h = _moving(_moving(half_h, half_s, np.max), half_s, np.mean)
+        fovy = math.radians(self.model.vis.global_.fovy)
+        dist = half_h / math.tan(0.5 * fovy)
+        if cfg.camera == "oblique":
+            dist = dist * 1.25
+        return {"x": cx, "y": cy, "distance": dist}
+
+    # -- per frame ---------------------------------------------------------------
+
+    def set_state(self, k: int) -> int:
+        """Put the model at frame k's row; returns the row."""
+        i = int(self.rows[k])
+        self.data.qpos[:] = self.qpos[i]
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+        return i
+
+    def mjv_camera(self, k: int, cam: mujoco.MjvCamera) -> mujoco.MjvCamera | int:
+        if self.named_camera is not None:
+            return self.named_camera
+        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        cam.lookat[:] = (self.camera["x"][k], self.camera["y"][k], 0.0)
+        cam.distance = float(self.camera["distance"][k])
+        cam.azimuth = 90.0
+        cam.elevation = -90.0 if self.cfg.camera == "tracking" else -60.0
+        return cam
+
+    def _path_segments(self) -> None:
+        """Each body's simplified path as segments, all bodies in one order of completion.
+
+        Segment (a, b) of a body is drawn once row b has passed; sorting every
+        body's segments by b makes the set drawn at any row a prefix of one list.
+        """
+        n = self.table["t_s"].size
+        rows = overlay.decimate(n, PATH_MAX_POINTS)
+        self.vertices: dict[str, np.ndarray] = {}
+        seg_a, seg_b, seg_body = [], [], []
+        for k, (body, pts) in enumerate(self.paths.items()):
+            v = rows[overlay.simplify(pts[rows, :2], PATH_TOLERANCE_M)]
+            self.vertices[body] = v
+            seg_a.append(v[:-1])
+            seg_b.append(v[1:])
+            seg_body.append(np.full(len(v) - 1, k))
+        a, b, body = (np.concatenate(x) for x in (seg_a, seg_b, seg_body))
+        order = np.argsort(b, kind="stable")
+        self.seg_a, self.seg_b, self.seg_body = a[order], b[order], body[order]
+
+    def add_overlays(self, scene: mujoco.MjvScene, i: int) -> None:
+        """Append this frame's overlays to ``scene`` (after update_scene) for row ``i``.
+
+        After the model's own geoms come the finished path segments, then the geoms
+        redrawn every frame (line of sight, path tails, ellipses, markers). A path
+        segment never changes once drawn and update_scene leaves the geoms past its
+        own untouched, so each is written once: this panel owns its scene.
+        """
+        base = scene.ngeom
+        if base != self._base:
+            self._base, self._written = base, 0
+        needed = int(np.searchsorted(self.seg_b, i, side="right"))  # segments ending <= i
+        if base + needed + 3 * ELLIPSE_SEGMENTS + 16 > scene.maxgeom:
+            raise RenderError(f"scene has room for {scene.maxgeom} geoms, overlays need more")
+        if needed > self._written:
+            seg = _GeomWriter(scene, base + self._written)
+            bodies = list(self.paths.items())
+            for s_ in range(self._written, needed):
+                body, pts = bodies[self.seg_body[s_]]
+                seg.segment(pts[self.seg_a[s_]], pts[self.seg_b[s_]], _RGBA[body],
+                            _LINE_PX[body])
+            self._written = needed
+        t = self.table
+        dyn = _GeomWriter(scene, base + needed)
+        # line of sight
+        a = np.array([t["robot_x_m"][i], t["robot_y_m"][i], _Z_PATH_M + 0.002])
+        b = np.array([t["target_x_m"][i], t["target_y_m"][i], _Z_PATH_M + 0.002])
+        dyn.segment(a, b, _RGBA["line_of_sight"], 2.0)
+        # path tails: from the last vertex passed to now
+        for body, pts in self.paths.items():
+            v = self.vertices[body]
+            last = v[max(int(np.searchsorted(v, i, side="right")) - 1, 0)]
+            if last != i:
+                dyn.segment(pts[last], pts[i], _RGBA[body], _LINE_PX[body])
+        # 95 % ellipses (outline, light fill, centre marker)
+        for body in ("robot", "target"):
+            cx, cy, sa, sb, ang = self.ellipses[body][i]
+            if not math.isfinite(cx):
+                continue
+            rgba = _RGBA[f"{body}_estimate"]
+            u = self.ellipse_unit
+            ca, sn = math.cos(ang), math.sin(ang)
+            ex, ey = sa * np.cos(u), sb * np.sin(u)
+            outline = np.stack([cx + ca * ex - sn * ey, cy + sn * ex + ca * ey,
+                                np.full(u.size, _Z_ELLIPSE_M)], axis=-1)
+            for k in range(ELLIPSE_SEGMENTS):
+                dyn.segment(outline[k], outline[k + 1], rgba, 2.0)
+            # the fill lies on the floor, under the bodies, so it does not tint them
+            dyn.disc(cx, cy, sa, sb, ang, _Z_FILL_M, (*rgba[:3], 0.18))
+            dyn.sphere((cx, cy, _Z_ELLIPSE_M), 0.04, rgba)
+        # the latest measurement, for a moment
+        j = np.searchsorted(self.meas_rows, i, side="right") - 1
+        if j >= 0 and i - self.meas_rows[j] < self.meas_persist:
+            r = self.meas_rows[j]
+            ok = t["gate_accepted"][r] != 0.0
+            dyn.sphere((self.meas[r, 0], self.meas[r, 1], 0.06), 0.07,
+                       _RGBA["accepted" if ok else "rejected"])
+        scene.ngeom = dyn.slot
+
+    def caption(self, i: int) -> tuple[str, str]:
+        t = self.table
+        top = (f"t = {t['t_s'][i]:6.2f} s   range {t['range_m'][i]:6.2f} m   "
+               f"{self.result.scenario.name} [{self.label}]")
+        cap = self.captured_at
+        if cap is not None and t["t_s"][i] >= cap - 1e-9:
+            status = f"captured at {cap:.2f} s"
+        elif i == t["t_s"].size - 1:
+            status = (f"run failed: {self.result.failure}" if self.result.failure else
+                      f"end of run, not captured (min range {np.min(t['range_m']):.2f} m)")
+        else:
+            status = f"v {t['cmd_v_mps'][i]:+.2f} m/s  w {t['cmd_omega_radps'][i]:+.2f} rad/s"
+        if "slip_left" in t and math.isfinite(t["slip_left"][i]):
+            status += f"   slip L {t['slip_left'][i]:+.2f} R {t['slip_right'][i]:+.2f}"
+        return top, status
+
+
+def _fill_gaps(points: np.ndarray) -> np.ndarray:
+    """Rows with NaN take the previous finite row (the first finite one at the start)."""
+    out = points.copy()
+    ok = np.all(np.isfinite(out), axis=1)
+    if not np.any(ok):
+        return np.zeros_like(out)
+    idx = np.where(ok, np.arange(len(out)), 0)
+    np.maximum.accumulate(idx, out=idx)
+    idx[: int(np.argmax(ok))] = int(np.argmax(ok))
+    return out[idx]
+
+
+class _GeomWriter:
+    """Writes user geoms into an mjvScene from slot ``start`` on, one after another."""
+
+    _EYE = np.eye(3).ravel()
+    _ZERO = np.zeros(3)
+
+    def __init__(self, scene: mujoco.MjvScene, start: int):
+        self.scene, self.slot = scene, start
+
+    def _next(self, kind, size, pos, mat, rgba) -> mujoco.MjvGeom:
+        g = self.scene.geoms[self.slot]
+        mujoco.mjv_initGeom(g, kind, size, pos, mat, np.asarray(rgba, np.float32))
+        self.slot += 1
+        return g
+
+    def segment(self, a, b, rgba, width_px: float) -> None:
+        g = self._next(mujoco.mjtGeom.mjGEOM_LINE, self._ZERO, self._ZERO, self._EYE, rgba)
+        mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_LINE, width_px, a, b)
+
+    def sphere(self, pos, radius: float, rgba) -> None:
+        self._next(mujoco.mjtGeom.mjGEOM_SPHERE, np.array([radius, 0.0, 0.0]),
+                   np.asarray(pos, float), self._EYE, rgba)
+
+    def disc(self, cx, cy, a, b, angle, z, rgba) -> None:
+        c, s = math.cos(angle), math.sin(angle)
+        mat = np.array([c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0])
+        self._next(mujoco.mjtGeom.mjGEOM_ELLIPSOID, np.array([max(a, 1e-3), max(b, 1e-3), 1e-3]),
+                   np.array([cx, cy, z]), mat, rgba)
+
+
+# ---- the video -------------------------------------------------------------------
+
+
+def _frame_times(results: list[RunResult], fps: float) -> np.ndarray:
+    end = max(float(r.table["t_s"][-1]) for r in results)
+    n = int(math.ceil(end * fps - 1e-9)) + 1  # the last frame shows the end of the run
+    return np.minimum(np.arange(n) / fps, end)
+
+
+def frame_count(results: list[RunResult] | RunResult, fps: float = DEFAULT_FPS) -> int:
+    """Frames :func:`write_video` makes: one per 1/fps of the longest run, t = 0 included."""
+    results = [results] if isinstance(results, RunResult) else list(results)
+    return int(_frame_times(results, fps).size)
+
+
+class VideoRenderer:
+    """Draws frames of one or more runs side by side (all panels the same size).
+
+    Made once, then :meth:`frame` (an (H, W * n_panels, 3) uint8 image) for
+    k in range(n_frames). :func:`write_video` is the usual entry point.
+    """
+
+    def __init__(self, results: list[RunResult], config: VideoConfig,
+                 labels: list[str] | None = None):
+        from tracker import world
+
+        if not results:
+            raise ValueError("a video needs at least one run")
+        self.cfg = config
+        self.times = _frame_times(results, config.fps)
+        labels = labels or [r.backend for r in results]
+        models: list[tuple] = []  # (scenario, compiled model): one model per scenario
+        self.panels = []
+        for r, label in zip(results, labels, strict=True):
+            model = next((m for sc, m in models if sc == r.scenario), None)
+            if model is None:
+                model = world.compile_model(r.scenario)
+                # This copy only draws. A headlight on a top-down camera adds a
+                # camera-aligned specular glare on top of the scene's own lights and
+                # washes colours out (white frames with shadows on): switch it off.
+                model.vis.headlight.active = 0
+                models.append((r.scenario, model))
+            self.panels.append(_Panel(r, model, config, self.times, label))
+        # one renderer per panel: each keeps its overlays in its own scene
+        self._renderers = [make_renderer(p.model, config.width, config.height)
+                           for p in self.panels]
+        for rd in self._renderers:
+            self._set_flags(rd.scene)
+        self._cam = mujoco.MjvCamera()
+        self._opt = mujoco.MjvOption()
+        self._text = _Text(max(9.0, config.height / 34.0))
+        self._band = 2 * self._text.height + 8
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.times.size)
+
+    def renderer(self, panel: _Panel) -> mujoco.Renderer:
+        return self._renderers[self.panels.index(panel)]
+
+    def _set_flags(self, scene: mujoco.MjvScene) -> None:
+        on = 1 if self.cfg.shadows else 0
+        scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = on
+        scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = on
+
+    def panel_image(self, panel: _Panel, k: int) -> np.ndarray:
+        i = panel.set_state(k)
+        rd = self.renderer(panel)
+        rd.update_scene(panel.data, camera=panel.mjv_camera(k, self._cam),
+                        scene_option=self._opt)
+        self._set_flags(rd.scene)
+        panel.add_overlays(rd.scene, i)
+        img = rd.render()
+        self._draw_caption(img, panel, i)
+        return img
+
+    def _draw_caption(self, img: np.ndarray, panel: _Panel, i: int) -> None:
+        band = self._band
+        img[:band] >>= 2  # darken the caption band to a quarter
+        top, status = panel.caption(i)
+        pad = 6
+        _blit(img, self._text.mask(top), pad, 3, (255, 255, 255))
+        if status:
+            _blit(img, self._text.mask(status), pad, 5 + self._text.height, (215, 215, 215))
+
+    def frame(self, k: int) -> np.ndarray:
+        imgs = [self.panel_image(p, k) for p in self.panels]
+        if len(imgs) == 1:
+            return imgs[0]
+        for img in imgs[1:]:
+            img[:, :2] = 0  # a thin divider
+        return np.concatenate(imgs, axis=1)
+
+    def close(self) -> None:
+        for rd in self._renderers:
+            rd.close()
+        self._renderers = []
+
+
+def write_video(results: list[RunResult] | RunResult, path: str | os.PathLike,
+                config: VideoConfig | None = None, *, labels: list[str] | None = None,
+                n_frames: int | None = None) -> VideoStats:
+    """Render one run, or runs side by side (``[ideal, physics]``), to an H.264 MP4.
+
+    Args:
+      results: a finished run, or a list of them (one panel each, left to right).
+      path: the ``.mp4`` to write; written to a temporary file and renamed.
+      config: size (of one panel), fps, camera, shadows, progress bar.
+      labels: panel labels in the caption; default the runs' backends.
+      n_frames: render only the first n frames (benchmarks, tests).
+
+    Returns:
+      VideoStats (frames, size, wall time).
+
+    Raises:
+      RenderError: no GL context, or a size beyond the model's offscreen buffer.
+      ValueError: a camera the model does not have.
+    """
+    import time
+
+    import imageio.v2 as imageio
+    from tqdm import tqdm
+
+    config = config or VideoConfig()
+    results = [results] if isinstance(results, RunResult) else list(results)
+    path = Path(path)
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    t0 = time.perf_counter()
+    vr = VideoRenderer(results, config, labels)
+    total = vr.n_frames if n_frames is None else min(n_frames, vr.n_frames)
+    setup = time.perf_counter() - t0
+    writer = imageio.get_writer(
+        tmp, format="FFMPEG", mode="I", fps=config.fps, codec="libx264",
+        pixelformat="yuv420p", macro_block_size=2, quality=None, ffmpeg_log_level="error",
+        output_params=["-crf", str(config.crf), "-preset", config.preset, "-threads", "1"])
+    try:
+        bar = tqdm(total=total, unit="frame", desc=f"video {path.name}",
+                   disable=not config.progress, leave=False)
+        with bar:
+            for k in range(total):
+                writer.append_data(vr.frame(k))
+                bar.update()
+    except BaseException:
+        writer.close()
+        tmp.unlink(missing_ok=True)
+        raise
+    finally:
+        vr.close()
+    writer.close()
+    os.replace(tmp, path)
+    wall = time.perf_counter() - t0
+    return VideoStats(path=path, n_frames=total, width=config.width * len(results),
+                      height=config.height, wall_time_s=wall, size_bytes=path.stat().st_size,
+                      setup_time_s=setup)
