@@ -200,7 +200,11 @@ def plot_nees(summary: dict, plots: Path, who: str) -> Path | None:
         ax.plot(t, mean, color="tab:blue", lw=1, label="averaged NEES")
         ax.axhline(d["dof"], color="k", lw=0.7, ls="--", label=f"dof = {d['dof']}")
         ax.set_yscale("log")
-        ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        finite = mean[np.isfinite(mean) & (mean > 0)]
+        span = (max(finite.max(), np.nanmax(hi)) / min(finite.min(), np.nanmin(lo))
+                if finite.size else 10.0)
+        ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0,) if span > 100 else
+                                              (1.0, 2.0, 5.0)))
         ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
         ax.yaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("t (s)")
