@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -226,16 +227,10 @@ def test_more_trials_run_only_the_new_ones_and_other_scenario_is_refused(base, t
     more = campaign(base, vary=("guidance.N=1,3",), trials=3)
     got = sweep.run_campaign(more, tmp_path, workers=1, progress=False, report=False)
     assert (got.n_done_before, got.n_run, got.n_done) == (4, 2, 6)
-    other = dataclasses_replace(base, duration_s=4.0)
+    other = dataclasses.replace(base, duration_s=4.0)
     with pytest.raises(sweep.SweepInputError, match="another scenario"):
         sweep.run_campaign(campaign(other, vary=("guidance.N=1,3",), trials=2), tmp_path,
                            workers=1, progress=False)
-
-
-def dataclasses_replace(sc, **kw):
-    import dataclasses
-
-    return dataclasses.replace(sc, **kw)
 
 
 # ---- statistics with known answers ----------------------------------------------
