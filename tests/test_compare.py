@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,18 +21,21 @@ SHORT = {
 }
 
 
-@pytest.fixture(scope="module")
-def compared(tmp_path_factory):
-    out = tmp_path_factory.mktemp("cmp") / "out"
-    path = out.parent / "short.toml"
+def test_compare_end_to_end(tmp_path):
+    # One compare for every end-to-end check: a module-scoped fixture would run once
+    # per xdist worker, and the compare (5 runs, 2 run reports, 6 figures) is the
+    # costly part.
+    out = tmp_path / "out"
+    path = tmp_path / "short.toml"
     path.write_text(scenario.dumps(scenario.from_dict(SHORT)))
-    code = cli.main(["compare", str(path), "--out", str(out), "--quiet"])
-    return code, out
+    assert cli.main(["compare", str(path), "--out", str(out), "--quiet"]) == 0
+    _check_files_and_divergence(out)
+    _check_attribution_chain(out)
+    _check_slip_aware_and_slip(out)
+    _check_report(out)
 
 
-def test_compare_writes_both_worlds_and_the_comparison(compared):
-    code, out = compared
-    assert code == 0
+def _check_files_and_divergence(out):
     for world in ("ideal", "physics"):
         for name in ("trajectory.csv", "metrics.json", "scenario.toml", "report.html"):
             assert (out / world / name).is_file(), f"{world}/{name}"
@@ -50,8 +54,7 @@ def test_compare_writes_both_worlds_and_the_comparison(compared):
     assert div["summary"]["robot"]["max_m"] == pytest.approx(max(div["robot_pos_diff_m"]))
 
 
-def test_attribution_chain_adds_up(compared):
-    _, out = compared
+def _check_attribution_chain(out):
     att = json.loads((out / "comparison.json").read_text())["attribution"]
     assert set(att) >= {"capture_time_s", "min_range_m", "path_length_m", "robot_pos_rmse_m",
                         "odometry_final_error_m", "nees_robot_mean"}
@@ -62,8 +65,7 @@ def test_attribution_chain_adds_up(compared):
         assert row["total"] == pytest.approx(row["physics"] - row["ideal"]), key
 
 
-def test_slip_aware_runs_are_reported_in_both_worlds(compared):
-    _, out = compared
+def _check_slip_aware_and_slip(out):
     data = json.loads((out / "comparison.json").read_text())
     sa = data["slip_aware_odometry"]
     for world in ("ideal", "physics"):
@@ -80,8 +82,7 @@ def test_slip_aware_runs_are_reported_in_both_worlds(compared):
     assert wc["phase_margin_deg"] > 30 and np.isfinite(wc["settling_time_s"])
 
 
-def test_report_is_self_contained_and_has_every_section(compared):
-    _, out = compared
+def _check_report(out):
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 6
     assert "src=\"http" not in html and "src='http" not in html
@@ -115,6 +116,16 @@ def test_diverging_physics_keeps_its_files_and_exits_1(tmp_path, capsys, monkeyp
             return super().step(command)
 
     monkeypatch.setattr(world, "MujocoBackend", Breaks)
+    # The figures are checked end to end above; here only what a failure keeps.
+    import tracker.report as report
+
+    def stub_report(result, out_dir):
+        page = report.status_banner(result)
+        (Path(out_dir) / "report.html").write_text(page, encoding="utf-8")
+
+    monkeypatch.setattr(report, "write_run_report", stub_report)
+    monkeypatch.setattr(compare, "write_figures",
+                        lambda comp, out_dir: {n: "skipped in this test" for n, *_ in compare.FIGURES})
     sc = tmp_path / "boom.toml"
     sc.write_text(scenario.dumps(scenario.from_dict({"duration_s": 1.0})))
     out = tmp_path / "out"
@@ -124,7 +135,8 @@ def test_diverging_physics_keeps_its_files_and_exits_1(tmp_path, capsys, monkeyp
     assert len(rows) == 1 + 11  # header, the initial state and 10 steps
     data = json.loads((out / "comparison.json").read_text())
     assert "physics" in data["failures"]
-    assert "The run failed" in (out / "report.html").read_text()
+    assert "The run failed" in (out / "physics" / "report.html").read_text()
+    assert "Variant runs that failed" in (out / "report.html").read_text()
 
 
 def test_variant_plan_follows_the_scenario():
