@@ -326,7 +326,8 @@ class MujocoBackend:
     Slip, per wheel: (rim speed - hub speed) / max(|rim|, |hub|) along the chassis'
     forward axis, clipped to [-1, 1]: 0 rolling, 1 spinning in place, -1 locked and
     sliding (0 when both speeds are below 1 cm/s). It is longitudinal slip only: a
-    tyre skidding sideways in a turn shows as gyro against encoder yaw rate instead.
+    robot skidding sideways in a turn shows in ``lateral_velocity_mps`` and as gyro
+    against encoder yaw rate.
 
     Attributes:
       model, data: the compiled model and its state (the renderer reads them).
