@@ -49,7 +49,8 @@ def bench_scenario(n_steps: int) -> scenario.Scenario:
         "sim": {"control_dt_s": dt, "stop_on_capture": False},
         # A weaving target far enough and fast enough not to be caught: every step is
         # a full step (no post-capture orbiting, where the gate rejects most updates).
-        "target": {"maneuver": "weave", "x_m": 60.0, "y_m": 40.0, "speed_mps": 0.9},
+        "target": {"maneuver": "weave", "x_m": 60.0, "y_m": 40.0, "speed_mps": 0.95,
+                   "theta_rad": 0.588},  # moving away from the robot
         "estimation": {"landmarks": [{"x_m": 5.0, "y_m": 0.0}, {"x_m": 0.0, "y_m": 8.0}]},
     }, "bench")
 
