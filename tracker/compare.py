@@ -18,8 +18,11 @@ The attribution splits the physics-minus-ideal gap of each metric along the chai
 ``ideal -> physics on a floor that does not slip -> physics``: the first link is
 what actuator limits and lag (motor torque limits, the wheel PI's response, contact
 compliance) cost, the second what slip costs. The floor that does not slip is
-:func:`tracker.world.no_slip_variant` (friction 5 on the floor and every patch: the
-motors cannot exceed mu N r_w). Estimation is separated by two more comparisons: the
+:func:`tracker.world.no_slip_variant` at :func:`no_slip_friction`: floor and patches
+raised to 1.5 times the friction the motors need to break traction (mu N r_w above the
+torque limit), and no higher, since a grippier contact also changes how the tyres
+scrub in turns. Where the floor already grips that well, the variant is the physics
+run itself and the slip link is zero. Estimation is separated by two more comparisons: the
 same physics run steered on the truth instead of the estimate (when the scenario
 steers on the estimate), and the filter's robot error against dead reckoning's.
 
@@ -90,14 +93,41 @@ def flipped_slip_name(scenario: Scenario) -> str:
     return "nominal_odometry" if scenario.odometry.slip_aware else "slip_aware"
 
 
+#: Traction margin of the floor that does not slip: mu N r_w = this x the torque limit.
+NO_SLIP_MARGIN = 1.5
+
+
+def no_slip_friction(scenario: Scenario) -> float:
+    """The least friction at which the motors cannot break traction, with a margin.
+
+    A wheel slips once its torque exceeds mu N r_w (N its share of the robot's weight,
+    half of it here); ``NO_SLIP_MARGIN`` covers load transfer and the casters' share.
+    The least such friction, not a huge one, so that the variant changes slip and as
+    little else as possible (a grippier contact also scrubs harder in turns).
+    """
+    import mujoco
+
+    from tracker.world import ROBOT_PREFIX, compile_model
+
+    model = compile_model(scenario)
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, ROBOT_PREFIX + "chassis")
+    weight_per_wheel = 0.5 * float(model.body_subtreemass[body]) * abs(float(model.opt.gravity[2]))
+    radius = scenario.robot.wheel_radius_m
+    return NO_SLIP_MARGIN * scenario.physics.motor_torque_limit_Nm / (weight_per_wheel * radius)
+
+
 def variant_scenarios(scenario: Scenario) -> dict[str, tuple[Scenario, str, str]]:
     """name -> (scenario, backend, what changed) for every run of a comparison."""
     from tracker.world import no_slip_variant
 
     out = {"ideal": (scenario, "ideal", "the scenario as given"),
            "physics": (scenario, "physics", "the scenario as given")}
-    out["physics_no_slip"] = (no_slip_variant(scenario), "physics",
-                              "floor and patches at friction >= 5: the wheels cannot slip")
+    mu = no_slip_friction(scenario)
+    out["physics_no_slip"] = (
+        no_slip_variant(scenario, friction=mu), "physics",
+        f"floor and patches at friction >= {mu:.3g}, {NO_SLIP_MARGIN:g} x what the "
+        f"{scenario.physics.motor_torque_limit_Nm:g} N m motors need to break traction: "
+        "the wheels cannot slip")
     sa = not scenario.odometry.slip_aware
     flipped = scenario_mod.with_overrides(scenario, {"odometry.slip_aware": sa},
                                           source="compare")
