@@ -96,6 +96,7 @@ def cmd_run(args) -> int:
     sc = load_scenario(args.scenario, _overrides(args))
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-{args.backend}"
     check_out_dir(out)
+    video_cfg = _video_config(args, sc)  # checked before the run: bad flags write nothing
     from tracker import outputs, runner
 
     result = runner.run(sc, args.backend)
@@ -105,11 +106,67 @@ def cmd_run(args) -> int:
     print(f"{sc.name} [{result.backend}]: {cap}; min range {m['min_range_m']:.2f} m; "
           f"robot RMSE {m['robot_pos_rmse_m']:.3f} m; {m['realtime_factor']:.0f}x real time")
     print(f"wrote {out}/ (trajectory.csv, metrics.json, scenario.toml, report.html, plots/)")
+    if not _write_sinks(result, out, video_cfg, args.rrd):
+        return EXIT_FAILED
     if result.failure:
         print(f"error: run failed: {result.failure} (files keep every step up to it)",
               file=sys.stderr)
         return EXIT_FAILED
     return EXIT_OK
+
+
+def _video_config(args, sc):
+    """The --video settings as a tracker.render.VideoConfig (None without --video).
+
+    Raises:
+      BadInput: --video-size/--fps/--camera bad, or any of them without --video.
+      _NoVideo: no offscreen GL context can be made here.
+    """
+    given = [f for f, v in (("--video-size", args.video_size), ("--fps", args.fps),
+                            ("--camera", args.camera), ("--shadows", args.shadows or None))
+             if v is not None]
+    if not args.video:
+        if given:
+            raise BadInput(f"{', '.join(given)}: only with --video")
+        return None
+    from tracker import render  # sets MUJOCO_GL before anything imports mujoco
+
+    try:
+        width, height = render.parse_size(args.video_size or "640x480")
+        cfg = render.VideoConfig(width=width, height=height,
+                                 fps=render.DEFAULT_FPS if args.fps is None else args.fps,
+                                 camera=args.camera or "tracking", shadows=args.shadows)
+        render.check_camera(cfg, sc)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    ok, why = render.gl_available()
+    if not ok:
+        raise _NoVideo(why)
+    return cfg
+
+
+class _NoVideo(Exception):
+    """--video asked for where no offscreen GL context can be made (exit 1)."""
+
+
+def _write_sinks(result, out: Path, video_cfg, rrd: bool) -> bool:
+    """D/video.mp4 and D/run.rrd after the run's files; False (with a message) on failure."""
+    try:
+        if video_cfg is not None:
+            from tracker import render
+
+            stats = render.write_video(result, out / "video.mp4", video_cfg)
+            print(f"wrote {stats.path} ({stats.n_frames} frames, {stats.width}x{stats.height}, "
+                  f"{stats.size_bytes / 1e6:.1f} MB, {stats.fps_rendered:.0f} frames/s)")
+        if rrd:
+            from tracker import rerun_sink
+
+            path = rerun_sink.write_run_recording(result, out / "run.rrd")
+            print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB; open with: rerun {path})")
+    except Exception as exc:  # the run's own files are already written and stay
+        print(f"error: writing --video/--rrd failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return False
+    return True
 
 
 def _check_optional(flag: str, module: str, what: str) -> None:
@@ -267,6 +324,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--backend", choices=("ideal", "physics"), default="ideal")
     s.add_argument("--seed", type=int, help="override the scenario's seed")
     s.add_argument("--duration", type=float, help="override duration_s")
+    s.add_argument("--video", action="store_true",
+                   help="also write DIR/video.mp4 (offscreen MuJoCo rendering, H.264)")
+    s.add_argument("--video-size", metavar="WxH", help="video size (default 640x480)")
+    s.add_argument("--fps", type=float, help="video frames per second (default 30)")
+    s.add_argument("--camera", help="tracking (default: top-down, follows both), oblique, "
+                   "or a camera named in the model (top_down)")
+    s.add_argument("--shadows", action="store_true",
+                   help="shadows and reflections in the video (about 5x slower)")
+    s.add_argument("--rrd", action="store_true",
+                   help="also write DIR/run.rrd, a rerun recording (open: rerun DIR/run.rrd)")
     s.set_defaults(func=cmd_run)
 
     s = sub.add_parser("compare", help="ideal and physics worlds side by side, with an "
@@ -329,6 +396,9 @@ def main(argv: list[str] | None = None) -> int:
     except (BadInput, scenario_mod.ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except _NoVideo as exc:
+        print(f"error: --video: {exc}; nothing written", file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

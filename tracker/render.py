@@ -113,9 +113,10 @@ class VideoConfig:
         for name in ("width", "height"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 16 or v % 2:
-                raise ValueError(f"video {name} must be an even integer >= 16, got {v!r}")
+                raise ValueError(f"--video-size: {name} must be an even integer >= 16, "
+                                 f"got {v!r}")
         if not (isinstance(self.fps, int | float) and 1.0 <= self.fps <= 240.0):
-            raise ValueError(f"video fps must be in [1, 240], got {self.fps!r}")
+            raise ValueError(f"--fps {self.fps!r}: must be between 1 and 240 frames per second")
 
 
 @dataclass(frozen=True, slots=True)
@@ -156,6 +157,19 @@ def parse_size(text: str) -> tuple[int, int]:
         raise ValueError(f"--video-size {text!r}: width and height must be even, "
                          "between 16 and 3840x2160")
     return w, h
+
+
+def check_camera(config: VideoConfig, scenario) -> None:
+    """Raise ValueError unless ``config.camera`` is a mode or a camera in the scenario's model."""
+    if config.camera in CAMERAS:
+        return
+    from tracker import world
+
+    model = world.compile_model(scenario)
+    names = [model.camera(i).name for i in range(model.ncam)]
+    if config.camera not in names:
+        raise ValueError(f"--camera {config.camera!r}: must be one of {', '.join(CAMERAS)} or a "
+                         f"camera in the model ({', '.join(names) or 'none'})")
 
 
 # ---- GL ----------------------------------------------------------------------------
@@ -574,10 +588,6 @@ class VideoRenderer:
             model = next((m for sc, m in models if sc == r.scenario), None)
             if model is None:
                 model = world.compile_model(r.scenario)
-                # This copy only draws. A headlight on a top-down camera adds a
-                # camera-aligned specular glare on top of the scene's own lights and
-                # washes colours out (white frames with shadows on): switch it off.
-                model.vis.headlight.active = 0
                 models.append((r.scenario, model))
             self.panels.append(_Panel(r, model, config, self.times, label))
         # one renderer per panel: each keeps its overlays in its own scene
@@ -674,7 +684,8 @@ def write_video(results: list[RunResult] | RunResult, path: str | os.PathLike,
         output_params=["-crf", str(config.crf), "-preset", config.preset, "-threads", "1"])
     try:
         bar = tqdm(total=total, unit="frame", desc=f"video {path.name}",
-                   disable=not config.progress, leave=False)
+                   disable=not config.progress, leave=False,
+                   mininterval=0.2 if sys.stderr.isatty() else 10.0)
         with bar:
             for k in range(total):
                 writer.append_data(vr.frame(k))
