@@ -129,7 +129,10 @@ def _video_config(args, sc):
         if given:
             raise BadInput(f"{', '.join(given)}: only with --video")
         return None
-    from tracker import render  # sets MUJOCO_GL before anything imports mujoco
+    try:
+        from tracker import render  # sets MUJOCO_GL before anything imports mujoco
+    except ImportError as exc:
+        raise _NoVideo(str(exc)) from None
 
     try:
         width, height = render.parse_size(args.video_size or "640x480")
@@ -205,10 +208,15 @@ def cmd_compare(args) -> int:
     def cap(m):
         return f"{m['capture_time_s']:.2f} s" if m["captured"] else "no capture"
 
-    print(f"{sc.name}: capture ideal {cap(mi)}, physics {cap(mp)}; robot NEES mean ideal "
-          f"{mi['nees_robot_mean'] if mi['nees_robot_mean'] is not None else float('nan'):.2f}, "
-          f"physics "
-          f"{mp['nees_robot_mean'] if mp['nees_robot_mean'] is not None else float('nan'):.2f}")
+    def num(v):
+        return "n/a" if v is None else f"{v:.2f}"
+
+    sa = comp.data["slip_aware_odometry"]
+    print(f"{sc.name}: capture ideal {cap(mi)}, physics {cap(mp)}; robot NEES mean "
+          f"(nominal / slip-aware odometry) ideal {num(sa['ideal']['off']['nees_robot_mean'])}"
+          f" / {num(sa['ideal']['on']['nees_robot_mean'])}, physics "
+          f"{num(sa['physics']['off']['nees_robot_mean'])} / "
+          f"{num(sa['physics']['on']['nees_robot_mean'])}")
     print(f"wrote {out}/ (ideal/, physics/, variants/, comparison.json, report.html)")
     status = EXIT_OK
     for name, why in comp.failed.items():

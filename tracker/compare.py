@@ -573,9 +573,10 @@ def figure_nees(comp: Comparison):
             t, v = r.table["t_s"], r.table["nees_robot"]
             ax.semilogy(t, np.clip(v, 1e-3, None), color=color, lw=0.4, alpha=0.35)
             tm, vm = report.moving_mean(t, v, window)
+            finite = v[np.isfinite(v)]
+            mean = f"run mean {finite.mean():.2f}" if finite.size else "no estimate"
             ax.semilogy(tm, np.clip(vm, 1e-3, None), color=color, lw=1.6,
-                        label=f"{label}: {report.WINDOW_S:g} s mean "
-                              f"(run mean {np.nanmean(v):.2f})")
+                        label=f"{label}: {report.WINDOW_S:g} s mean ({mean})")
         ax.axhline(lo, color="#1b7a3a", ls="--", lw=0.8, label="95 % bounds, one sample")
         ax.axhline(hi, color="#1b7a3a", ls="--", lw=0.8)
         ax.axhline(wlo, color="#7b3294", ls=":", lw=1.0, label="95 % bounds, window mean")
