@@ -703,6 +703,10 @@ def attribution_table(data: dict) -> str:
     return "<table class='metrics'>" + "".join(rows) + "</table>"
 
 
+def _pct(share) -> str:
+    return "—" if share is None else f"{100 * share:.1f} %"
+
+
 def slip_aware_table(data: dict) -> str:
     rows = ["<tr><th>world</th><th>odometry</th><th>robot NEES mean</th><th>95 % bounds of the "
             "mean</th><th>steps inside one-sample bounds</th><th>95 % ellipse coverage</th>"
@@ -722,8 +726,8 @@ def slip_aware_table(data: dict) -> str:
             rows.append(
                 f"<tr><td>{world}</td><td>{'slip-aware' if which == 'on' else 'nominal'}</td>"
                 f"<td class='val'>{_cell(s['nees_robot_mean'])}{badge}</td><td>{bounds}</td>"
-                f"<td class='val'>{_cell(100 * share if share is not None else None, '%')}</td>"
-                f"<td class='val'>{_cell(s['ellipse95_coverage_robot'])}</td>"
+                f"<td class='val'>{_pct(share)}</td>"
+                f"<td class='val'>{_pct(s['ellipse95_coverage_robot'])}</td>"
                 f"<td class='val'>{_cell(s['robot_pos_rmse_m'], 'm')}</td><td>{infl}</td></tr>")
     return "<table class='metrics'>" + "".join(rows) + "</table>"
 
