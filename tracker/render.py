@@ -36,7 +36,13 @@ if _USER_GL is None:
 # (bench/bench_render.py). Read when the first GL context is made; the user's wins.
 os.environ.setdefault("LP_NUM_THREADS", "1")
 
-import mujoco  # noqa: E402
+try:
+    import mujoco  # noqa: E402
+except Exception as _exc:  # a GL platform that cannot load fails inside mujoco's import
+    raise ImportError(
+        f"no OpenGL context for offscreen rendering: mujoco could not be imported with "
+        f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} ({type(_exc).__name__}: {_exc}); "
+        "unset MUJOCO_GL to use EGL, or install the platform's GL libraries") from _exc
 import numpy as np  # noqa: E402
 
 from tracker import overlay  # noqa: E402

@@ -1,0 +1,187 @@
+"""Offscreen video: decodes with the right frames and size, not blank, moving; never changes a run.
+
+Video tests skip only where no OpenGL context can be made (the skip reason says why).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tracker import cli, runner, scenario
+from tracker.cli import SCENARIO_DIR
+
+try:  # sets MUJOCO_GL=egl before mujoco loads
+    from tracker import render
+except ImportError as exc:  # its message says why no GL context can be made
+    pytest.skip(str(exc), allow_module_level=True)
+import imageio.v3 as iio  # noqa: E402
+import mujoco  # noqa: E402
+
+_GL_OK, _GL_WHY = render.gl_available()
+needs_gl = pytest.mark.skipif(not _GL_OK, reason=f"no OpenGL context can be made: {_GL_WHY}")
+
+SMALL = dict(width=160, height=120, fps=10.0, progress=False)
+
+
+def _short(duration_s: float = 2.0, seed: int = 1) -> scenario.Scenario:
+    sc = scenario.load(SCENARIO_DIR / "pn_straight_target.toml")
+    return scenario.with_overrides(sc, {"duration_s": duration_s, "seed": seed}, source="test")
+
+
+@pytest.fixture(scope="module")
+def ideal() -> runner.RunResult:
+    return runner.run(_short())
+
+
+@pytest.fixture(scope="module")
+def physics() -> runner.RunResult:
+    return runner.run(_short(), "physics")
+
+
+def _assert_watchable(frames: np.ndarray, n: int, width: int, height: int) -> None:
+    assert frames.shape == (n, height, width, 3)
+    assert frames.dtype == np.uint8
+    for f in (frames[0], frames[-1]):
+        assert f.std() > 10.0, "a blank frame"
+    change = np.abs(frames[-1].astype(float) - frames[0].astype(float)).mean()
+    assert change > 1.0, f"frames do not change over time (mean abs diff {change:.2f})"
+
+
+@needs_gl
+def test_video_decodes_with_expected_frames_and_size(ideal, tmp_path):
+    cfg = render.VideoConfig(**SMALL)
+    stats = render.write_video(ideal, tmp_path / "v.mp4", cfg)
+    n = math.ceil(float(ideal.table["t_s"][-1]) * cfg.fps - 1e-9) + 1
+    assert stats.n_frames == n == render.frame_count(ideal, cfg.fps) == 21
+    assert stats.path.exists() and not list(tmp_path.glob("*.tmp*"))
+    frames = iio.imread(stats.path, index=None)
+    _assert_watchable(frames, n, 160, 120)
+    assert stats.size_bytes == stats.path.stat().st_size > 0
+
+
+@needs_gl
+def test_side_by_side_ideal_and_physics(ideal, physics, tmp_path):
+    cfg = render.VideoConfig(**SMALL)
+    stats = render.write_video([ideal, physics], tmp_path / "c.mp4", cfg,
+                               labels=["ideal", "physics"])
+    frames = iio.imread(stats.path, index=None)
+    n = render.frame_count([ideal, physics], cfg.fps)
+    _assert_watchable(frames, n, 320, 120)
+    # both halves are drawn (neither blank)
+    assert frames[-1, :, :160].std() > 10.0 and frames[-1, :, 160:].std() > 10.0
+
+
+@needs_gl
+def test_shadows_and_named_camera(ideal, tmp_path):
+    cfg = render.VideoConfig(**SMALL, shadows=True, camera="top_down")
+    stats = render.write_video(ideal, tmp_path / "s.mp4", cfg, n_frames=3)
+    frames = iio.imread(stats.path, index=None)
+    assert frames.shape == (3, 120, 160, 3) and frames[0].std() > 10.0
+
+
+def test_ideal_world_is_posed_not_stepped(ideal):
+    from tracker import world
+
+    model = world.compile_model(ideal.scenario)
+    q = render.ideal_qpos(model, ideal)
+    data = mujoco.MjData(model)
+    t = ideal.table
+    for i in (0, len(q) // 2, len(q) - 1):
+        data.qpos[:] = q[i]
+        mujoco.mj_kinematics(model, data)
+        for prefix, body in (("robot_", "robot"), ("target_", "target")):
+            xpos = data.body(prefix + world.CHASSIS_BODY).xpos
+            np.testing.assert_allclose(xpos[:2], [t[f"{body}_x_m"][i], t[f"{body}_y_m"][i]],
+                                       atol=1e-12)
+            quat = data.body(prefix + world.CHASSIS_BODY).xquat
+            assert world.yaw_from_quat(*quat) == pytest.approx(
+                math.remainder(t[f"{body}_theta_rad"][i], 2 * math.pi), abs=1e-9)
+
+
+def test_physics_panel_uses_the_recorded_qpos(physics):
+    from tracker import world
+
+    model = world.compile_model(physics.scenario)
+    cfg = render.VideoConfig(**SMALL)
+    panel = render._Panel(physics, model, cfg, render._frame_times([physics], cfg.fps), "physics")
+    assert panel.qpos is physics.qpos or np.array_equal(panel.qpos, physics.qpos)
+    k = len(panel.rows) - 1
+    i = panel.set_state(k)
+    np.testing.assert_array_equal(panel.data.qpos, physics.qpos[i])
+
+
+def test_tracking_camera_keeps_robot_and_target_in_frame():
+    from tracker import world
+
+    res = runner.run(_short(duration_s=12.0))
+    model = world.compile_model(res.scenario)
+    cfg = render.VideoConfig(**SMALL)
+    panel = render._Panel(res, model, cfg, render._frame_times([res], cfg.fps), "ideal")
+    cam = panel.camera
+    half_h = cam["distance"] * math.tan(math.radians(model.vis.global_.fovy) / 2)
+    half_w = half_h * cfg.width / cfg.height
+    t = res.table
+    for body in ("robot", "target"):
+        x, y = t[f"{body}_x_m"][panel.rows], t[f"{body}_y_m"][panel.rows]
+        assert np.all(np.abs(x - cam["x"]) < half_w), body
+        assert np.all(np.abs(y - cam["y"]) < half_h), body
+
+
+@needs_gl
+def test_video_never_changes_the_run(tmp_path):
+    plain = runner.run(_short())
+    rendered = runner.run(_short())
+    render.write_video(rendered, tmp_path / "v.mp4", render.VideoConfig(**SMALL), n_frames=4)
+    assert plain.table.keys() == rendered.table.keys()
+    for k in plain.table:
+        np.testing.assert_array_equal(rendered.table[k], plain.table[k], err_msg=k)
+
+
+def test_caption_text_is_drawn():
+    text = render._Text(14)
+    m = text.mask("t = 1.00 s")
+    assert m.shape[0] == text.height and m.shape[1] >= 10 * text.advance
+    assert 0.0 <= m.min() and m.max() > 0.9
+
+
+@pytest.mark.parametrize("text", ["640", "640x", "axb", "641x480", "8x8", "640x-480"])
+def test_bad_video_size_is_refused(text):
+    with pytest.raises(ValueError, match="--video-size"):
+        render.parse_size(text)
+
+
+def test_bad_fps_and_camera_are_refused(ideal):
+    with pytest.raises(ValueError, match="--fps"):
+        render.VideoConfig(fps=0)
+    with pytest.raises(ValueError, match="--camera 'nope'"):
+        render.check_camera(render.VideoConfig(camera="nope"), ideal.scenario)
+
+
+@pytest.mark.parametrize("argv", [
+    ["--video", "--video-size", "641x480"],
+    ["--video", "--fps", "0"],
+    ["--video", "--camera", "nope"],
+    ["--fps", "10"],
+])
+def test_cli_bad_video_flags_exit_2_and_write_nothing(tmp_path, capsys, argv):
+    out = tmp_path / "run"
+    rc = cli.main(["run", "pn_straight_target", "--duration", "1", "--out", str(out), *argv])
+    assert rc == cli.EXIT_BAD_INPUT
+    assert not out.exists()
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1
+
+
+@needs_gl
+def test_cli_run_writes_video_and_recording(tmp_path):
+    out = tmp_path / "run"
+    rc = cli.main(["run", "pn_straight_target", "--duration", "1.5", "--out", str(out),
+                   "--video", "--video-size", "160x120", "--fps", "10", "--rrd"])
+    assert rc == cli.EXIT_OK
+    frames = iio.imread(out / "video.mp4", index=None)
+    assert frames.shape == (16, 120, 160, 3)
+    assert (out / "run.rrd").stat().st_size > 0
+    assert (out / "trajectory.csv").exists()
