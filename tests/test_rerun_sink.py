@@ -108,3 +108,15 @@ def test_recording_never_changes_the_run(tmp_path):
     for k in plain.table:
         np.testing.assert_array_equal(recorded.table[k], plain.table[k], err_msg=k)
         np.testing.assert_array_equal(recorded.table[k], before[k], err_msg=k)
+
+
+def test_physics_run_adds_slip_and_torque(tmp_path):
+    pytest.importorskip("tracker.world")
+    physics = runner.run(_short(duration_s=1.0), "physics")
+    path = rerun_sink.write_run_recording(physics, tmp_path / "p.rrd")
+    indexes, entities, chunks = _read(path)
+    assert sorted(indexes) == ["sim_time", "step"]
+    for leaf in ("slip/left", "slip/right", "torque/left_Nm", "torque/right_Nm"):
+        assert f"/physics/signals/{leaf}" in entities
+    steps, torque = _column(chunks["/physics/signals/torque/left_Nm"], "Scalars:scalars")
+    np.testing.assert_array_equal(torque, physics.table["torque_left_Nm"][steps])
