@@ -341,7 +341,7 @@ class _Panel:
     """One world's run, ready to be drawn frame by frame."""
 
     def __init__(self, result: RunResult, model: mujoco.MjModel, cfg: VideoConfig,
-                 frame_times: np.ndarray, label: str):
+                 frame_times: np.ndarray, label: str, caption_px: int = 0):
         self.result, self.model, self.cfg, self.label = result, model, cfg, label
         self.data = mujoco.MjData(model)
         t = result.table
@@ -368,6 +368,7 @@ class _Panel:
         self.meas_rows = np.flatnonzero(np.all(np.isfinite(self.meas), axis=1))
         self.meas_persist = max(1, round(MEASUREMENT_PERSIST_S / dt))
         self.ellipse_unit = np.linspace(0.0, 2.0 * math.pi, ELLIPSE_SEGMENTS + 1)
+        self.caption_px = caption_px
         self.camera = self._camera()
         self.named_camera = None
         if cfg.camera not in CAMERAS:
@@ -380,18 +381,29 @@ class _Panel:
         self.captured_at = result.metrics.get("capture_time_s")
 
     def _camera(self) -> dict[str, np.ndarray]:
-        """Per-frame look-at point and distance keeping robot and target in frame."""
+        """Per-frame look-at point and distance keeping robot and target in frame.
+
+        Frames the true robot and target and their estimates (where there are any),
+        below the caption band, with a margin; centre and zoom are smoothed over
+        +-1 s (the zoom as a moving mean of a moving max, so it never cuts a body).
+        """
         t, rows, cfg = self.table, self.rows, self.cfg
-        rx, ry = t["robot_x_m"][rows], t["robot_y_m"][rows]
-        gx, gy = t["target_x_m"][rows], t["target_y_m"][rows]
+        xs = np.stack([t[c][rows] for c in ("robot_x_m", "target_x_m", "est_robot_x_m",
+                                            "est_target_x_m")])
+        ys = np.stack([t[c][rows] for c in ("robot_y_m", "target_y_m", "est_robot_y_m",
+                                            "est_target_y_m")])
+        with np.errstate(invalid="ignore"):
+            lo_x, hi_x = np.nanmin(xs, axis=0), np.nanmax(xs, axis=0)
+            lo_y, hi_y = np.nanmin(ys, axis=0), np.nanmax(ys, axis=0)
         half_s = max(1, round(1.0 * cfg.fps))
-        cx = _moving(0.5 * (rx + gx), half_s, np.mean)
-        cy = _moving(0.5 * (ry + gy), half_s, np.mean)
+        cx = _moving(0.5 * (lo_x + hi_x), half_s, np.mean)
+        cy = _moving(0.5 * (lo_y + hi_y), half_s, np.mean)
         aspect = cfg.width / cfg.height
         margin = 1.2
-        need_y = np.maximum(np.abs(ry - cy), np.abs(gy - cy))
-        need_x = np.maximum(np.abs(rx - cx), np.abs(gx - cx))
-        half_h = 1.12 * np.maximum(need_y, need_x / aspect) + margin
+        need_x = np.maximum(hi_x - cx, cx - lo_x)
+        need_y = np.maximum(hi_y - cy, cy - lo_y)
+        caption = cfg.height / max(cfg.height - 2 * self.caption_px, 1)
+        half_h = 1.1 * caption * np.maximum(need_y, need_x / aspect) + margin
         half_h = _moving(_moving(half_h, half_s, np.max), half_s, np.mean)
         fovy = math.radians(self.model.vis.global_.fovy)
         dist = half_h / math.tan(0.5 * fovy)
@@ -588,6 +600,8 @@ class VideoRenderer:
         self.cfg = config
         self.times = _frame_times(results, config.fps)
         labels = labels or [r.backend for r in results]
+        self._text = _Text(max(9.0, config.height / 34.0))
+        self._band = band = 2 * self._text.height + 8  # the caption's height in pixels
         models: list[tuple] = []  # (scenario, compiled model): one model per scenario
         self.panels = []
         for r, label in zip(results, labels, strict=True):
@@ -595,7 +609,7 @@ class VideoRenderer:
             if model is None:
                 model = world.compile_model(r.scenario)
                 models.append((r.scenario, model))
-            self.panels.append(_Panel(r, model, config, self.times, label))
+            self.panels.append(_Panel(r, model, config, self.times, label, caption_px=band))
         # one renderer per panel: each keeps its overlays in its own scene
         self._renderers = [make_renderer(p.model, config.width, config.height)
                            for p in self.panels]
@@ -603,8 +617,6 @@ class VideoRenderer:
             self._set_flags(rd.scene)
         self._cam = mujoco.MjvCamera()
         self._opt = mujoco.MjvOption()
-        self._text = _Text(max(9.0, config.height / 34.0))
-        self._band = 2 * self._text.height + 8
 
     @property
     def n_frames(self) -> int:
