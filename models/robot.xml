@@ -8,9 +8,10 @@
 
      Body frame (REP-103): x forward, y left, z up; the chassis origin is on the
      wheel axle, so it sits one wheel radius above the floor. Each wheel turns about
-     +y: a positive wheel speed rolls the robot forward. Collision bits: robot geoms
-     have contype 2 / conaffinity 1, so they touch the floor (contype 1 /
-     conaffinity 2) but never each other, or the other robot. -->
+     +y: a positive wheel speed rolls the robot forward. Each wheel has a visual
+     tyre (a cylinder, no contacts) and a contact sphere (one contact point under the
+     hub). Collision bits: robot geoms have contype 2 / conaffinity 1, so they touch
+     the floor (contype 1 / conaffinity 2) but never each other, or the other robot. -->
 <mujoco model="robot">
   <compiler angle="radian" autolimits="true"/>
 
@@ -18,13 +19,24 @@
     <default class="robot">
       <geom contype="2" conaffinity="1"/>
       <default class="wheel">
-        <!-- Wheel friction is tiny on purpose: a contact takes the larger friction of
-             its two geoms, so the floor or patch under the wheel decides. -->
-        <geom type="cylinder" quat="0.70710678 0.70710678 0 0" friction="1e-6 1e-6 1e-7"
-              material="tyre_rubber"/>
         <!-- damping: motor back-EMF and bearing losses; armature: the motor rotor
              seen through its gearbox. Both enter the wheel-speed PI design. -->
         <joint type="hinge" axis="0 1 0" damping="0.005" armature="0.0005"/>
+        <!-- The tyre you see: 25 mm wide, it carries the wheel's mass and inertia but
+             touches nothing (a cylinder on its side touches the floor at both edges,
+             and the two points scrub against each other in every turn). -->
+        <geom type="cylinder" quat="0.70710678 0.70710678 0 0" contype="0" conaffinity="0"
+              material="tyre_rubber"/>
+        <default class="tyre_contact">
+          <!-- What touches the floor: a sphere of the wheel's radius on the hub, so one
+               contact point right under the hub, the rolling radius is the wheel radius
+               and the wheelbase is the distance between the two contact points. Massless
+               and invisible (alpha 0, group 3). Friction is tiny on purpose: a contact
+               takes the larger friction of its two geoms, so the floor or patch under the
+               wheel decides. condim 3: no torsional friction at a point contact. -->
+          <geom type="sphere" quat="1 0 0 0" contype="2" conaffinity="1" condim="3"
+                friction="1e-6 1e-6 1e-7" mass="0" group="3" rgba="0 0 0 0" material=""/>
+        </default>
       </default>
       <default class="caster">
         <!-- Frictionless whatever the floor: condim 1 and a higher priority. -->
@@ -61,10 +73,12 @@
       <body name="left_wheel" pos="0 0.15 0">
         <joint name="left_wheel_joint" class="wheel"/>
         <geom name="left_tyre" class="wheel" size="0.05 0.0125" mass="0.2"/>
+        <geom name="left_tyre_contact" class="tyre_contact" size="0.05"/>
       </body>
       <body name="right_wheel" pos="0 -0.15 0">
         <joint name="right_wheel_joint" class="wheel"/>
         <geom name="right_tyre" class="wheel" size="0.05 0.0125" mass="0.2"/>
+        <geom name="right_tyre_contact" class="tyre_contact" size="0.05"/>
       </body>
     </body>
   </worldbody>

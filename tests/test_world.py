@@ -37,12 +37,13 @@ def _drive(backend, wheels, n_steps):
 
 def test_model_object_counts():
     m = world.compile_model(scenario.Scenario())
-    # Two robots, each: free joint (7 qpos, 6 dof) + two wheel hinges.
+    # Two robots, each: free joint (7 qpos, 6 dof) + two wheel hinges; geoms: floor +
+    # per robot chassis, heading arrow, 2 casters, 2 visual tyres, 2 contact spheres.
     assert (m.nq, m.nv, m.nu, m.na) == (18, 16, 4, 0)
-    assert (m.nbody, m.njnt, m.ngeom, m.nsite, m.nsensor) == (7, 6, 13, 6, 14)
+    assert (m.nbody, m.njnt, m.ngeom, m.nsite, m.nsensor) == (7, 6, 17, 6, 14)
     assert (m.ncam, m.nlight) == (3, 2)
     with_patches = world.compile_model(scenario.from_dict({"physics": {"patches": [ICE, CARPET]}}))
-    assert with_patches.ngeom == 15
+    assert with_patches.ngeom == 19
 
 
 def test_every_element_named_snake_case_and_unique():
@@ -102,7 +103,29 @@ def test_casters_frictionless_wheels_take_the_floor_friction():
         g = m.geom(name)
         assert g.condim[0] == 1 and g.priority[0] == 1
     assert m.geom(world.FLOOR_GEOM).friction[0] == 0.7
-    assert m.geom("robot_left_tyre").friction[0] < 1e-3
+    assert m.geom("robot_left_tyre_contact").friction[0] < 1e-3
+
+
+def test_each_tyre_touches_the_floor_at_one_point_under_its_hub():
+    # The wide visual tyre touches nothing; the contact sphere, of the wheel's radius on
+    # the hub, touches the floor once, straight below the hub: no scrub in turns.
+    b = _backend({"robot": {"wheel_radius_m": 0.06, "wheelbase_m": 0.4}})
+    m = b.model
+    for side in ("left", "right"):
+        vis, contact = m.geom(f"robot_{side}_tyre"), m.geom(f"robot_{side}_tyre_contact")
+        assert vis.contype[0] == 0 and vis.conaffinity[0] == 0
+        assert vis.size[:2] == pytest.approx([0.06, world.TYRE_HALF_WIDTH_M])
+        assert contact.type[0] == mujoco.mjtGeom.mjGEOM_SPHERE and contact.size[0] == 0.06
+        assert contact.rgba[3] == 0.0 and m.body(contact.bodyid[0]).mass[0] > 0.1  # vis mass
+    _drive(b, STILL, 25)
+    d = b.data
+    tyres = {m.geom(f"robot_{s}_tyre_contact").id: s for s in ("left", "right")}
+    touching = [(tyres[int(c.geom[i])], c.pos.copy()) for c in d.contact[:d.ncon]
+                for i in (0, 1) if int(c.geom[i]) in tyres]
+    assert sorted(s for s, _ in touching) == ["left", "right"]
+    for side, pos in touching:
+        assert pos[1] == pytest.approx(0.2 if side == "left" else -0.2, abs=1e-4)
+        assert pos[0] == pytest.approx(0.0, abs=1e-4)
 
 
 def test_patches_are_boxes_of_their_friction_on_the_floor():
@@ -221,12 +244,13 @@ def test_wheel_speed_step_in_mujoco_matches_the_pi_design():
 
 
 def test_gyro_and_wheel_speeds_report_a_spin():
-    # Pivoting, the 25 mm wide tyres scrub: wheel speeds jitter by a few percent.
-    b = _backend({})
+    # Pivoting on point contacts: the chassis yaws as the wheel speeds say, within
+    # the rolling radius under load (~0.2 %), even on a very grippy floor.
+    b = _backend({"physics": {"floor_friction": 5.0}})
     _drive(b, WheelSpeeds(-6.0, 6.0), 25)
     steps = [b.step(WheelCommand(robot=WheelSpeeds(-6.0, 6.0), target=STILL)) for _ in range(25)]
     step = steps[-1]
-    assert np.mean([s.gyro_z_radps for s in steps]) == pytest.approx(0.05 * 12 / 0.3, rel=0.03)
+    assert np.mean([s.gyro_z_radps for s in steps]) == pytest.approx(0.05 * 12 / 0.3, rel=0.01)
     assert np.mean([s.wheel_speed_left_radps for s in steps]) == pytest.approx(-6.0, abs=0.05)
     assert np.mean([s.wheel_speed_right_radps for s in steps]) == pytest.approx(6.0, abs=0.05)
     assert step.qpos.shape == (b.model.nq,) and step.qpos is not b.data.qpos
@@ -250,5 +274,5 @@ def test_lateral_velocity_shows_a_skid_on_ice():
         return max(abs(b.step(WheelCommand(robot=WheelSpeeds(10.0, 30.0), target=STILL))
                        .lateral_velocity_mps) for _ in range(25))
 
-    grippy, ice = peak_skid(1.0), peak_skid(0.05)
-    assert grippy < 0.08 and ice > 0.2 and ice > 3 * grippy
+    grippy, ice = peak_skid(1.0), peak_skid(0.05)  # 0.034 and 0.19 m/s
+    assert grippy < 0.05 and ice > 0.15 and ice > 4 * grippy

@@ -58,8 +58,10 @@ LEFT_WHEEL_BODY = "left_wheel"
 RIGHT_WHEEL_BODY = "right_wheel"
 LEFT_WHEEL_JOINT = "left_wheel_joint"
 RIGHT_WHEEL_JOINT = "right_wheel_joint"
-LEFT_TYRE_GEOM = "left_tyre"
+LEFT_TYRE_GEOM = "left_tyre"    # visual only (contype = conaffinity = 0): mass, inertia, looks
 RIGHT_TYRE_GEOM = "right_tyre"
+LEFT_TYRE_CONTACT_GEOM = "left_tyre_contact"   # the sphere that touches the floor
+RIGHT_TYRE_CONTACT_GEOM = "right_tyre_contact"
 LEFT_MOTOR = "left_motor"
 RIGHT_MOTOR = "right_motor"
 LEFT_ENCODER_SENSOR = "left_encoder"
@@ -95,7 +97,7 @@ PATCH_EXTENT_LIMIT_M = 1e3  # infinite patch bounds are clipped to this
 CASTER_RADIUS_M = 0.02
 SLIP_SPEED_FLOOR_MPS = 0.01  # below this rim and hub speed, slip is reported as 0
 WHEEL_RADIUS_RANGE_M = (0.025, 0.3)
-TYRE_HALF_WIDTH_M = 0.0125
+TYRE_HALF_WIDTH_M = 0.0125  # the visual tyre's; the contact is a point under the hub
 MIN_CHASSIS_HALF_WIDTH_M = 0.03
 
 def _yaw_quat(theta_rad: float) -> list[float]:
@@ -109,7 +111,13 @@ def yaw_from_quat(w: float, x: float, y: float, z: float) -> float:
 
 def _robot_spec(radius_left_m: float, radius_right_m: float, wheelbase_m: float,
                 torque_limit_Nm: float, rgba: tuple[float, ...] | None) -> mujoco.MjSpec:
-    """models/robot.xml, its wheels sized and its motors limited (sizes checked)."""
+    """models/robot.xml, its wheels sized and its motors limited (sizes checked).
+
+    Each wheel's contact sphere has the wheel's radius, centred on the hub: one contact
+    point right under the hub, so the rolling radius is the wheel radius, the
+    wheelbase is the distance between the two contact points, and a turn does not
+    scrub (a cylinder on its side touches at both edges, which fight in a turn).
+    """
     spec = mujoco.MjSpec.from_file(str(ROBOT_XML))
     chassis = spec.body(CHASSIS_BODY)
     half_y = 0.5 * wheelbase_m
@@ -122,12 +130,14 @@ def _robot_spec(radius_left_m: float, radius_right_m: float, wheelbase_m: float,
         caster.size = [CASTER_RADIUS_M, 0.0, 0.0]
         caster.pos = [caster.pos[0], 0.0, CASTER_RADIUS_M - axle_z]
     for side, radius in ((1.0, radius_left_m), (-1.0, radius_right_m)):
-        body, geom, site = ((LEFT_WHEEL_BODY, LEFT_TYRE_GEOM, LEFT_HUB_SITE) if side > 0
-                            else (RIGHT_WHEEL_BODY, RIGHT_TYRE_GEOM, RIGHT_HUB_SITE))
+        body, geom, contact, site = (
+            (LEFT_WHEEL_BODY, LEFT_TYRE_GEOM, LEFT_TYRE_CONTACT_GEOM, LEFT_HUB_SITE) if side > 0
+            else (RIGHT_WHEEL_BODY, RIGHT_TYRE_GEOM, RIGHT_TYRE_CONTACT_GEOM, RIGHT_HUB_SITE))
         # Unequal radii tilt the axle slightly; the hub sits on its own tyre.
         spec.body(body).pos = [0.0, side * half_y, radius - axle_z]
         spec.site(site).pos = [0.0, side * half_y, radius - axle_z]
         spec.geom(geom).size = [radius, TYRE_HALF_WIDTH_M, 0.0]
+        spec.geom(contact).size = [radius, 0.0, 0.0]
     for name in (LEFT_MOTOR, RIGHT_MOTOR):
         motor = spec.actuator(name)
         motor.ctrlrange = [-torque_limit_Nm, torque_limit_Nm]
@@ -245,7 +255,7 @@ class _RobotIds:
     gyro: int
     hub_velocity: tuple[int, int]
     wheel_speed: tuple[int, int]
-    tyres: tuple[int, int]
+    tyres: tuple[int, int]  # the contact spheres: their radius is the rolling radius
     wheel_bodies: tuple[int, int]
     chassis: int
 
@@ -274,7 +284,7 @@ def _ids(model: mujoco.MjModel, prefix: str) -> _RobotIds:
                      int(model.sensor_adr[obj(s, RIGHT_WHEEL_SPEED_SENSOR)])),
         hub_velocity=(int(model.sensor_adr[obj(s, LEFT_HUB_VELOCITY_SENSOR)]),
                       int(model.sensor_adr[obj(s, RIGHT_HUB_VELOCITY_SENSOR)])),
-        tyres=(obj(g, LEFT_TYRE_GEOM), obj(g, RIGHT_TYRE_GEOM)),
+        tyres=(obj(g, LEFT_TYRE_CONTACT_GEOM), obj(g, RIGHT_TYRE_CONTACT_GEOM)),
         wheel_bodies=(obj(b, LEFT_WHEEL_BODY), obj(b, RIGHT_WHEEL_BODY)),
         chassis=obj(b, CHASSIS_BODY),
     )
