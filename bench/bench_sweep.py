@@ -15,6 +15,11 @@ and the best round of each is reported (the median too). Ratios are against 1 wo
 the issue's target is >= 1.8 on 2 workers. Parallel efficiency = ratio / workers.
 Every executor's rows are checked equal to the first's (wall-clock columns aside).
 
+Each round also measures the machine's own ceiling: a pure-Python busy loop run once
+in one process, then twice at the same time in two processes; ``2 t1 / t2`` is the
+most any 2-worker executor could gain at that moment (2.0 on two idle cores, less
+when other jobs share them).
+
   /work/venv/bin/python bench/bench_sweep.py [--trials 8] [--rounds 3] [--no-dask]
 """
 
@@ -56,6 +61,24 @@ def timed(campaign: sweep.Campaign, root: Path, name: str, **kw) -> tuple[float,
     return wall, c1[0] - c0[0], c1[1] - c0[1], rows
 
 
+def _spin(n: int) -> int:
+    x = 0
+    for i in range(n):
+        x = (x + i * i) % 1000003
+    return x
+
+
+def ceiling(pool, n: int = 3_000_000) -> float:
+    """2 t(one loop) / t(two loops in two processes at once): the machine's 2-core gain."""
+    t0 = time.perf_counter()
+    pool.apply(_spin, (n,))
+    t1 = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pool.map(_spin, [n, n], chunksize=1)
+    t2 = time.perf_counter() - t0
+    return 2.0 * t1 / t2
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenario", nargs="?", default=str(DEFAULT))
@@ -86,6 +109,10 @@ def main() -> None:
               f"{time.perf_counter() - t0:.1f} s at {cluster.scheduler_address}")
         executors["dask 2 workers"] = {"client": client}
 
+    import multiprocessing
+
+    spin_pool = multiprocessing.get_context("fork").Pool(2)
+    ceilings: list[float] = []
     walls: dict[str, list[float]] = {k: [] for k in executors}
     cpus: dict[str, list[tuple[float, float]]] = {k: [] for k in executors}
     reference = None
@@ -100,8 +127,11 @@ def main() -> None:
                 if reference is None:
                     reference = rows
                 assert rows == reference, f"{name}: rows differ from the first executor's"
-            print(f"round {r + 1}: " + ", ".join(f"{k} {v[-1]:.2f} s" for k, v in walls.items()))
+            ceilings.append(ceiling(spin_pool))
+            print(f"round {r + 1}: " + ", ".join(f"{k} {v[-1]:.2f} s" for k, v in walls.items())
+                  + f"; machine 2-process ceiling {ceilings[-1]:.2f}x")
     finally:
+        spin_pool.close()
         shutil.rmtree(root, ignore_errors=True)
         if client is not None:
             client.close()
@@ -120,6 +150,8 @@ def main() -> None:
         print(f"{name:<16}{min(w):>8.2f}{statistics.median(w):>10.2f}{n / min(w):>10.2f}"
               f"{ratio:>8.2f}{ratio / workers:>12.0%}{cpu:>28}")
     print("rows identical across executors: yes (wall-clock columns aside)")
+    print(f"machine 2-process ceiling (busy loop): best {max(ceilings):.2f}x, median "
+          f"{statistics.median(ceilings):.2f}x")
     print(f"target: 2 workers >= 1.8x 1 worker -> "
           f"{'met' if best1 / min(walls['2 workers']) >= 1.8 else 'NOT met'}; load average after "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
