@@ -10,6 +10,7 @@ from scipy.stats import chi2
 
 from tracker import estimation, odometry, runner, scenario
 from tracker.backend import EncoderModel
+from tracker.estimation import JointEstimator
 from tracker.sensing import Observation
 from tracker.state import Pose2D, wrap_angle
 
@@ -433,3 +434,26 @@ def test_landmarks_bound_the_drift():
     rmse_fixed = np.sqrt(fixed["robot_pos_err2"][:, -50:].mean(axis=1))
     assert np.all(rmse_fixed < rmse_free / 5), (rmse_fixed, rmse_free)
     assert np.all(rmse_fixed < 0.3)
+
+
+def test_a_lost_target_track_is_restarted_from_the_observation():
+    sc = scenario.from_dict({"estimation": {"reinit_after_rejections": 3},
+                             "sensor": {"bearing_frame": "robot"}})
+    robot0, target0 = Pose2D(0.0, 0.0, 0.5), Pose2D(10.0, 0.0, 0.0)
+    est = JointEstimator(sc, robot0, target0, 0.5, np.random.default_rng(0))
+    # The target is really at (0, 8): range 8, bearing pi/2 - 0.5 in the robot frame.
+    obs = Observation(range_m=8.0, bearing_rad=math.pi / 2 - est.x[2])
+    for i in range(3):
+        ok, _ = est.update(obs)
+        assert not ok
+        assert est.n_reinitialised == (1 if i == 2 else 0)
+    assert est.x[3:5] == pytest.approx([est.x[0], est.x[1] + 8.0], abs=1e-12)
+    assert est.x[5:7] == pytest.approx([0.0, 0.0])
+    # The new target block is consistent with the robot's: P stays symmetric PSD and the
+    # cross-covariance is J_robot P_rr.
+    p = est.P
+    assert np.allclose(p, p.T)
+    assert np.linalg.eigvalsh(p).min() > 0
+    assert p[3, 2] == pytest.approx(-8.0 * p[2, 2], rel=1e-9)  # d x_T / d theta_R = -r sin(phi)
+    ok, _ = est.update(obs)
+    assert ok and est.n_accepted == 1

@@ -89,12 +89,29 @@ def test_capture_stops_the_run_or_not():
     res = _run(data)
     t, m = res.table, res.metrics
     assert m["captured"] and t["range_m"][-1] <= 0.5 < t["range_m"][-2]
-    assert m["capture_time_s"] == pytest.approx(t["t_s"][-1])
-    assert m["final_range_m"] == t["range_m"][-1] and m["min_range_m"] == t["range_m"].min()
+    # Capture is found within the step: the range crosses the radius between the rows.
+    assert t["t_s"][-2] < m["capture_time_s"] <= t["t_s"][-1]
+    assert m["final_range_m"] == t["range_m"][-1]
+    assert m["min_range_m"] <= t["range_m"].min()
     cont = _run({**data, "sim": {"stop_on_capture": False}})
     assert cont.metrics["capture_time_s"] == m["capture_time_s"]
     assert cont.table["t_s"].size == 60.0 / 0.02 + 1
     assert cont.metrics["path_length_m"] == pytest.approx(60.0 * 1.0, rel=1e-3)
+
+
+def test_a_pass_between_two_steps_is_a_capture():
+    # 1 m/s and 0.2 s steps: 0.2 m a step against a 0.05 m capture radius, aimed so that
+    # no row lands inside the circle.
+    data = {"duration_s": 10.0, "sim": {"control_dt_s": 0.2, "capture_radius_m": 0.05},
+            "robot": {"x_m": 0.0, "y_m": 0.0, "theta_rad": 0.0, "speed_mps": 1.0,
+                      "max_turn_rate_radps": 1e-6},
+            "target": {"x_m": 3.1, "y_m": 0.0, "theta_rad": 0.0, "speed_mps": 1e-6},
+            "estimation": {"enabled": False}, "sensor": {"enabled": False, "rate_hz": 5.0}}
+    res = _run(data)
+    assert res.table["range_m"].min() > 0.05
+    assert res.metrics["captured"]
+    assert res.metrics["capture_time_s"] == pytest.approx(3.05, abs=1e-4)
+    assert res.metrics["min_range_m"] <= 0.05
 
 
 def test_dead_reckoning_is_the_encoder_ticks_through_odometry_propagate():

@@ -265,8 +265,12 @@ class JointEstimator:
         self._ekf = _JointEKF(n, self._step)
         self._ekf.x = x0
         self._ekf.P = np.diag(sig**2)
+        self._init_vel_sigma = ts
+        self._reinit_after = est.reinit_after_rejections
+        self._consecutive_rejections = 0
         self.n_accepted = 0
         self.n_rejected = 0
+        self.n_reinitialised = 0
         self.n_landmark_accepted = 0
         self.n_landmark_rejected = 0
 
@@ -359,6 +363,46 @@ class JointEstimator:
             ekf.x[5] = wrap_angle(ekf.x[5])
         return True, nis
 
+    def reinitialise_target(self, z: np.ndarray) -> None:
+        """Restart a lost target track from one range/bearing observation.
+
+        After ``reinit_after_rejections`` observations in a row fall outside the gate
+        the track is lost (e.g. after a close pass, where the bearing swings faster
+        than the filter can follow). The target position becomes the robot estimate
+        plus the observation, with the covariance of that transformation and its
+        cross-covariance with the robot; the velocity is reset to the prior
+        (zero mean, ``init_target_vel_sigma_mps``), uncorrelated with the rest.
+        """
+        ekf = self._ekf
+        x, p = ekf.x, ekf.P
+        r, b = float(z[0]), float(z[1])
+        phi = x[2] + b if self._robot_frame else b
+        c, s = math.cos(phi), math.sin(phi)
+        j_robot = np.array([[1.0, 0.0, -r * s if self._robot_frame else 0.0],
+                            [0.0, 1.0, r * c if self._robot_frame else 0.0]])
+        j_z = np.array([[c, -r * s], [s, r * c]])
+        p_rr = p[:3, :3]
+        n = self.dim_x
+        new_p = np.zeros((n, n))
+        new_p[:3, :3] = p_rr
+        new_p[3:5, 3:5] = j_robot @ p_rr @ j_robot.T + j_z @ self._R @ j_z.T
+        new_p[3:5, :3] = j_robot @ p_rr
+        new_p[:3, 3:5] = new_p[3:5, :3].T
+        sv = self._init_vel_sigma
+        x = x.copy()
+        x[3], x[4] = x[0] + r * c, x[1] + r * s
+        if self.ctrv:
+            # Heading unknown: aim it along the line of sight, with a wide prior.
+            x[5], x[6], x[7] = wrap_angle(phi), 0.0, 0.0
+            new_p[5, 5], new_p[6, 6], new_p[7, 7] = (math.pi / 2) ** 2, sv**2, 0.3**2
+        else:
+            x[5] = x[6] = 0.0
+            new_p[5, 5] = new_p[6, 6] = sv**2
+        ekf.x = x
+        ekf.P = new_p
+        self._consecutive_rejections = 0
+        self.n_reinitialised += 1
+
     def update(self, obs: Observation) -> tuple[bool, float]:
         """Gate and apply one observation; returns (accepted, NIS before the update)."""
         z = np.array([obs.range_m, obs.bearing_rad])
@@ -366,8 +410,12 @@ class JointEstimator:
             ok, nis = self._update(z, None)
             if ok:
                 self.n_accepted += 1
+                self._consecutive_rejections = 0
             else:
                 self.n_rejected += 1
+                self._consecutive_rejections += 1
+                if 0 < self._reinit_after <= self._consecutive_rejections:
+                    self.reinitialise_target(z)
         else:
             ok, nis = self._update(z, self._landmarks[obs.landmark])
             if ok:

@@ -34,12 +34,12 @@ def integrate_unicycle(pose_world: Pose2D, twist_body: Twist2D, duration_s: floa
         thm = th + 0.5 * dth
         return Pose2D(pose_world.x_m + ds * math.cos(thm), pose_world.y_m + ds * math.sin(thm),
                       wrap_angle(th + dth))
-    radius = v / w
-    return Pose2D(
-        pose_world.x_m + radius * (math.sin(th + dth) - math.sin(th)),
-        pose_world.y_m - radius * (math.cos(th + dth) - math.cos(th)),
-        wrap_angle(th + dth),
-    )
+    # Chord of the arc: length 2 (v/w) sin(dth/2) along the mid heading. (The same
+    # as the difference-of-sines form, without its cancellation at small turns.)
+    chord = 2.0 * (v / w) * math.sin(0.5 * dth)
+    thm = th + 0.5 * dth
+    return Pose2D(pose_world.x_m + chord * math.cos(thm), pose_world.y_m + chord * math.sin(thm),
+                  wrap_angle(th + dth))
 
 
 def integrate_seed(pose_world: Pose2D, twist_body: Twist2D, duration_s: float) -> Pose2D:
@@ -80,3 +80,28 @@ def los_rate(range_m: float, psi_rad: float, robot_vel: tuple[float, float],
     rvx = target_vel[0] - robot_vel[0]
     rvy = target_vel[1] - robot_vel[1]
     return (-rvx * math.sin(psi_rad) + rvy * math.cos(psi_rad)) / range_m
+
+
+def capture_fraction(rel0: tuple[float, float], rel1: tuple[float, float],
+                     radius_m: float) -> float | None:
+    """First fraction s in (0, 1] of a step at which the range reaches ``radius_m``.
+
+    The relative position target - robot is taken to move on a straight line from
+    ``rel0`` to ``rel1`` over the step, so a robot that passes through the capture
+    circle between two control steps is still caught (and the capture time is not
+    rounded up to the step). None if the range stays above the radius.
+    """
+    x0, y0 = rel0
+    dx, dy = rel1[0] - x0, rel1[1] - y0
+    c = x0 * x0 + y0 * y0 - radius_m * radius_m
+    if c <= 0.0:
+        return 0.0
+    a = dx * dx + dy * dy
+    if a == 0.0:
+        return None
+    b = 2.0 * (x0 * dx + y0 * dy)
+    disc = b * b - 4.0 * a * c
+    if disc < 0.0:
+        return None
+    s = (-b - math.sqrt(disc)) / (2.0 * a)
+    return s if 0.0 < s <= 1.0 else None

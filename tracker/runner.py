@@ -154,6 +154,7 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
         odo_pose = estimator.x[:3].copy()
 
     chi2_95 = float(chi2.ppf(0.95, 2))
+    capture_radius = scenario.sim.capture_radius_m
     qpos_rows = [] if s0.qpos is not None else None
     n_physics = 0
     failure = None
@@ -297,10 +298,17 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
             qpos_rows.append(step.qpos)
         if failure is not None:
             break
-        if captured_at is None and cols["range_m"][i] <= scenario.sim.capture_radius_m:
-            captured_at = i * dt
-            if scenario.sim.stop_on_capture:
-                break
+        if captured_at is None:
+            frac = kinematics.capture_fraction(
+                (cols["target_x_m"][k] - cols["robot_x_m"][k],
+                 cols["target_y_m"][k] - cols["robot_y_m"][k]),
+                (cols["target_x_m"][i] - cols["robot_x_m"][i],
+                 cols["target_y_m"][i] - cols["robot_y_m"][i]),
+                capture_radius)
+            if frac is not None:
+                captured_at = (k + frac) * dt
+                if scenario.sim.stop_on_capture:
+                    break
 
     if estimator is not None:
         n = tab.n
@@ -312,6 +320,7 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
     if estimator is not None:
         extras.update(n_target_accepted=estimator.n_accepted,
                       n_target_rejected=estimator.n_rejected,
+                      n_target_reinitialised=estimator.n_reinitialised,
                       n_landmark_accepted=estimator.n_landmark_accepted,
                       n_landmark_rejected=estimator.n_landmark_rejected)
         if hasattr(k_scale_fn, "n_gyro_steps"):
@@ -334,6 +343,23 @@ def _batched_nees(errors: np.ndarray, covs: np.ndarray) -> np.ndarray:
     return (errors[:, None, :] @ sol)[:, 0, 0]
 
 
+def _min_range_between_steps(table: dict[str, np.ndarray]) -> float:
+    """Closest approach, with the relative position moving linearly within each step
+    (so a pass between two rows counts, as it does for capture)."""
+    rx = table["target_x_m"] - table["robot_x_m"]
+    ry = table["target_y_m"] - table["robot_y_m"]
+    best = float(np.min(np.hypot(rx, ry)))
+    if rx.size < 2:
+        return best
+    dx, dy = np.diff(rx), np.diff(ry)
+    a = dx * dx + dy * dy
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.clip(-(rx[:-1] * dx + ry[:-1] * dy) / a, 0.0, 1.0)
+    s = np.where(a > 0, s, 0.0)
+    inner = np.hypot(rx[:-1] + s * dx, ry[:-1] + s * dy)
+    return float(min(best, np.nanmin(inner)))
+
+
 def _nanmean_or_none(values: np.ndarray) -> float | None:
     finite = values[np.isfinite(values)]
     return float(finite.mean()) if finite.size else None
@@ -351,7 +377,7 @@ def compute_metrics(scenario: Scenario, table: dict[str, np.ndarray], *,
     m: dict = {
         "captured": captured_at is not None,
         "capture_time_s": captured_at,
-        "min_range_m": float(np.min(table["range_m"])),
+        "min_range_m": _min_range_between_steps(table),
         "final_range_m": float(table["range_m"][-1]),
         "path_length_m": path,
         "robot_pos_rmse_m": None,

@@ -142,6 +142,9 @@ class EstimationConfig:
     target_turn_accel_sigma_radps2: float = _f(
         0.1, "ctrv: white yaw acceleration, std of the turn-rate change over 1 s", ge=0.0)
     gate_probability: float = _f(0.999, "chi-square gate probability", gt=0.0, lt=1.0)
+    reinit_after_rejections: int = _f(
+        5, "restart the target track after this many gated-out observations in a row; 0 never",
+        ge=0, integer=True)
     init_robot_pos_sigma_m: float = _f(0.02, gt=0.0)
     init_robot_theta_sigma_rad: float = _f(0.01, gt=0.0)
     init_target_pos_sigma_m: float = _f(1.0, gt=0.0)
