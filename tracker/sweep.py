@@ -510,22 +510,30 @@ def connect(scheduler: str):
 
 
 def _run_dask(todo: Sequence[Trial], client, on_row: Callable[[dict], None]) -> None:
+    """Keep the cluster busy (4 trials a worker thread in flight, at least 32; workers
+    may join during the run) and hand back rows as they finish."""
     from distributed import as_completed
 
-    n_workers = max(1, sum(w.get("nthreads", 1)
-                           for w in client.scheduler_info().get("workers", {}).values()))
+    def threads() -> int:
+        info = client.scheduler_info().get("workers", {})
+        return sum(int(w.get("nthreads", 1)) for w in info.values())
+
     pending = iter(todo)
-    first = [client.submit(run_trial, t, key=f"trial-{t.seed}-{t.backend}-{t.order}", pure=False)
-             for t in itertools.islice(pending, 2 * n_workers)]
-    ac = as_completed(first)
+    ac = as_completed()
+
+    def fill() -> None:
+        while ac.count() < max(32, 4 * threads()):
+            t = next(pending, None)
+            if t is None:
+                return
+            ac.add(client.submit(run_trial, t, pure=False))
+
+    fill()
     try:
         for f in ac:
             on_row(f.result())
             f.release()
-            nxt = next(pending, None)
-            if nxt is not None:
-                ac.add(client.submit(run_trial, nxt, key=f"trial-{nxt.seed}-{nxt.backend}-{nxt.order}",
-                                     pure=False))
+            fill()
     except KeyboardInterrupt:
         client.cancel(list(ac.futures))
         raise
