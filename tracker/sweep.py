@@ -265,6 +265,16 @@ def scenario_hash(sc: Scenario) -> str:
     return hashlib.sha256(scenario_mod.dumps(sc).encode("utf-8")).hexdigest()
 
 
+def code_hash() -> str:
+    """A fingerprint of the tracker package's source (resuming with other code mixes rows)."""
+    h = hashlib.sha256()
+    pkg = Path(__file__).resolve().parent
+    for p in sorted(pkg.glob("*.py")):
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
 # ---- one trial ------------------------------------------------------------------
 
 
@@ -617,7 +627,15 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None
     out_dir.mkdir(parents=True, exist_ok=True)
     from tracker import outputs
 
-    outputs.write_json(out_dir / CAMPAIGN_FILE, campaign.to_json())
+    record = out_dir / CAMPAIGN_FILE
+    code = code_hash()
+    if n_before and record.exists():
+        old_code = json.loads(record.read_text(encoding="utf-8")).get("code_sha256")
+        if old_code not in (None, code):
+            print(f"warning: {out_dir} holds trials made by other tracker code; the new trials "
+                  "use this code, so the campaign mixes both (use a new --out for a clean one)",
+                  file=stream)
+    outputs.write_json(record, {**campaign.to_json(), "code_sha256": code})
     scenario_mod.dump(campaign.base, out_dir / "scenario.toml")
     if n_before:
         store.flush(order, force=True)
