@@ -16,13 +16,17 @@ then, alternating R times so both see the same machine load:
 Prints frames/s of each (median of R), the pipeline's frame loop alone and end to
 end (with its setup: compiling the model, making the GL context), and the ratio
 pipeline/bare; the target is at least 0.8. Shadows and reflections are off unless
-``--shadows``.
+``--shadows``. On a shared machine wall-clock rates move with the load, so it also
+prints CPU milliseconds per frame (this process and its threads, plus the ffmpeg
+child for the pipeline): their ratio is what the pipeline costs on a machine with no
+idle core.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import sys
 import tempfile
@@ -37,8 +41,18 @@ from tracker.cli import SCENARIO_DIR  # noqa: E402
 TARGET_RATIO = 0.8
 
 
-def bare_fps(result: runner.RunResult, cfg: render.VideoConfig, n_frames: int) -> float:
-    """update_scene + render only, with the scene the pipeline draws (mid-run state)."""
+def _cpu_s() -> float:
+    """CPU seconds of this process (all threads) and its finished children (ffmpeg)."""
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + ch.ru_utime + ch.ru_stime
+
+
+def bare_fps(result: runner.RunResult, cfg: render.VideoConfig, n_frames: int
+             ) -> tuple[float, float]:
+    """update_scene + render only, with the scene the pipeline draws (mid-run state).
+
+    Returns (frames per wall second, CPU ms per frame).
+    """
     vr = render.VideoRenderer([result], cfg)
     try:
         panel = vr.panels[0]
@@ -49,12 +63,12 @@ def bare_fps(result: runner.RunResult, cfg: render.VideoConfig, n_frames: int) -
         rd.update_scene(panel.data, camera=cam)
         vr._set_flags(rd.scene)
         rd.render()  # warm up
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_s()
         for _ in range(n_frames):
             rd.update_scene(panel.data, camera=cam)
             vr._set_flags(rd.scene)
             rd.render()
-        return n_frames / (time.perf_counter() - t0)
+        return n_frames / (time.perf_counter() - t0), 1e3 * (_cpu_s() - c0) / n_frames
     finally:
         vr.close()
 
@@ -80,21 +94,29 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{sc.name} [{result.backend}], {width}x{height}, LP_NUM_THREADS="
           f"{os.environ.get('LP_NUM_THREADS')}, shadows "
           f"{'on' if args.shadows else 'off'}, {n} frames x {args.repeats} repeats")
-    bare, loop, end_to_end, sizes = [], [], [], []
+    bare, loop, end_to_end, sizes, bare_cpu, pipe_cpu = [], [], [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for rep in range(args.repeats):
-            bare.append(bare_fps(result, cfg, n))
+            fps, cpu = bare_fps(result, cfg, n)
+            bare.append(fps)
+            bare_cpu.append(cpu)
+            c0 = _cpu_s()
             stats = render.write_video(result, Path(tmp) / "bench.mp4", cfg, n_frames=n)
+            pipe_cpu.append(1e3 * (_cpu_s() - c0) / n)
             loop.append(stats.fps_frames)
             end_to_end.append(stats.fps_rendered)
             sizes.append(stats.size_bytes)
             print(f"  repeat {rep + 1}: bare {bare[-1]:6.1f} fps   pipeline {loop[-1]:6.1f} fps "
-                  f"(end to end {end_to_end[-1]:6.1f})   ratio {loop[-1] / bare[-1]:.2f}")
+                  f"(end to end {end_to_end[-1]:6.1f})   ratio {loop[-1] / bare[-1]:.2f}   "
+                  f"CPU ms/frame {bare_cpu[-1]:.1f} vs {pipe_cpu[-1]:.1f}")
     b, p, e = (statistics.median(v) for v in (bare, loop, end_to_end))
+    bc, pc = statistics.median(bare_cpu), statistics.median(pipe_cpu)
     print(f"bare Renderer.render      {b:7.1f} frames/s (median)")
     print(f"video pipeline            {p:7.1f} frames/s (median; render+overlays+caption+H.264)")
     print(f"  end to end incl. setup  {e:7.1f} frames/s")
     print(f"ratio pipeline / bare     {p / b:7.2f}   (target >= {TARGET_RATIO})")
+    print(f"CPU per frame             {bc:7.1f} ms bare, {pc:.1f} ms pipeline (setup included) "
+          f"-> ratio {bc / pc:.2f} on a machine with no idle core")
     print(f"MP4 size                  {statistics.median(sizes) / 1e3:7.0f} kB for {n} frames "
           f"({statistics.median(sizes) / n * cfg.fps / 1e3:.0f} kB per second of video)")
     return 0

@@ -144,7 +144,7 @@ def test_caption_text_is_drawn():
     text = render._Text(14)
     m = text.mask("t = 1.00 s")
     assert m.shape[0] == text.height and m.shape[1] >= 10 * text.advance
-    assert 0.0 <= m.min() and m.max() > 0.9
+    assert m.min() >= 0 and m.max() > 230
 
 
 @pytest.mark.parametrize("text", ["640", "640x", "axb", "641x480", "8x8", "640x-480"])

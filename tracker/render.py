@@ -55,9 +55,11 @@ DEFAULT_FPS = 30.0
 #: Path points kept per body: at most this many, evenly over the run, then those a
 #: Douglas-Peucker simplification to PATH_TOLERANCE_M needs (the current point is added).
 PATH_MAX_POINTS = 400
-PATH_TOLERANCE_M = 0.02
+PATH_TOLERANCE_M = {"robot": 0.01, "target": 0.01, "odometry": 0.01,
+                    # estimates jump at each update: 4 cm keeps their look, not every jump
+                    "robot_estimate": 0.04, "target_estimate": 0.04}
 #: Segments of a drawn error-ellipse outline.
-ELLIPSE_SEGMENTS = 24
+ELLIPSE_SEGMENTS = 20
 #: How long (s) the latest measurement stays drawn.
 MEASUREMENT_PERSIST_S = 0.4
 
@@ -260,14 +262,14 @@ class _Text:
             glyph = font.load_char(self._FIRST + k)
             top = max(0, asc - round(glyph.horiBearingY / 64))
             font.draw_glyph_to_bitmap(atlas[k], self._PAD, top, glyph)
-        self._atlas = atlas.astype(np.float32) * (1.0 / 255.0)
+        self._atlas = atlas.astype(np.uint16)
 
     def mask(self, text: str) -> np.ndarray:
-        """(height, width) float32 alpha in [0, 1] of ``text`` (non-ASCII shown as '?')."""
+        """(height, width) uint16 alpha in 0..255 of ``text`` (non-ASCII shown as '?')."""
         codes = np.frombuffer(text.encode("ascii", "replace"), np.uint8).astype(int)
         codes = np.clip(codes, self._FIRST, self._LAST) - self._FIRST
         adv, pad = self.advance, self._PAD
-        out = np.zeros((self.height, adv * len(codes) + 2 * pad), np.float32)
+        out = np.zeros((self.height, adv * len(codes) + 2 * pad), np.uint16)
         for j, c in enumerate(codes):
             cell = out[:, j * adv:j * adv + adv + 2 * pad]
             np.maximum(cell, self._atlas[c], out=cell)
@@ -275,14 +277,15 @@ class _Text:
 
 
 def _blit(frame: np.ndarray, mask: np.ndarray, x: int, y: int, rgb) -> None:
-    """Composite ``mask`` (alpha) of colour ``rgb`` into ``frame`` at (x, y), clipped."""
+    """Composite ``mask`` (alpha 0..255, uint16) of colour ``rgb`` into ``frame`` at (x, y)."""
     h = min(mask.shape[0], frame.shape[0] - y)
     w = min(mask.shape[1], frame.shape[1] - x)
     if h <= 0 or w <= 0:
         return
     a = mask[:h, :w, None]
     region = frame[y:y + h, x:x + w]
-    region[:] = (region * (1.0 - a) + np.asarray(rgb, np.float32) * a).astype(np.uint8)
+    blend = region * (255 - a) + np.asarray(rgb, np.uint16) * a
+    region[:] = (blend // 255).astype(np.uint8)
 
 
 # ---- one panel: one world's run --------------------------------------------------
@@ -442,7 +445,7 @@ class _Panel:
         self.vertices: dict[str, np.ndarray] = {}
         seg_a, seg_b, seg_body = [], [], []
         for k, (body, pts) in enumerate(self.paths.items()):
-            v = rows[overlay.simplify(pts[rows, :2], PATH_TOLERANCE_M)]
+            v = rows[overlay.simplify(pts[rows, :2], PATH_TOLERANCE_M[body])]
             self.vertices[body] = v
             seg_a.append(v[:-1])
             seg_b.append(v[1:])
