@@ -146,8 +146,8 @@ def test_variant_plan_follows_the_scenario():
     assert "physics_nominal_odometry" in plan and "physics_truth_guided" in plan
     assert plan["physics_nominal_odometry"][0].odometry.slip_aware is False
     assert plan["physics_truth_guided"][0].estimation.guidance_uses_estimate is False
-    # The floor that does not slip: 1.5 x the traction the motors can break, no more.
+    # The floor that does not slip: 5 x the traction the motors can break.
     mu = compare.no_slip_friction(sc)
     weight = 0.5 * 2.501 * 9.81  # the default robot's chassis subtree, per wheel
-    assert mu == pytest.approx(1.5 * sc.physics.motor_torque_limit_Nm / (weight * 0.05), rel=0.01)
+    assert mu == pytest.approx(5.0 * sc.physics.motor_torque_limit_Nm / (weight * 0.05), rel=0.01)
     assert plan["physics_no_slip"][0].physics.floor_friction == max(mu, sc.physics.floor_friction)

@@ -92,7 +92,7 @@ def test_physics_world_calibration_shrinks_the_return_error():
     assert not res.failures
     data = umbmark.result_data(res)
     assert res.estimate.Ed == pytest.approx(res.injected["Ed"], abs=1e-3)
-    assert res.estimate.Eb > 1.0  # the wheelbase error (and tyre scrub) under-turns
+    assert res.estimate.Eb > 1.0  # the wheelbase error (and rolling radius under load) under-turns
     assert data["after"]["e_max_syst_m"] < data["before"]["e_max_syst_m"] / 10
 
 

@@ -19,10 +19,11 @@ The attribution splits the physics-minus-ideal gap of each metric along the chai
 what actuator limits and lag (motor torque limits, the wheel PI's response, contact
 compliance) cost, the second what slip costs. The floor that does not slip is
 :func:`tracker.world.no_slip_variant` at :func:`no_slip_friction`: floor and patches
-raised to 1.5 times the friction the motors need to break traction (mu N r_w above the
-torque limit), and no higher, since a grippier contact also changes how the tyres
-scrub in turns. Where the floor already grips that well, the variant is the physics
-run itself and the slip link is zero. Estimation is separated by two more comparisons: the
+raised to 5 times the friction the motors need to break traction (mu N r_w above the
+torque limit). The tyres touch the floor at one point each, so a grippier floor changes
+slip and nothing else (grippy-floor runs at mu 2, 5 and 10 agree to the millimetre).
+Where the floor already grips that well, the variant is the physics run itself and the
+slip link is zero. Estimation is separated by two more comparisons: the
 same physics run steered on the truth instead of the estimate (when the scenario
 steers on the estimate), and the filter's robot error against dead reckoning's.
 
@@ -93,17 +94,17 @@ def flipped_slip_name(scenario: Scenario) -> str:
     return "nominal_odometry" if scenario.odometry.slip_aware else "slip_aware"
 
 
-#: Traction margin of the floor that does not slip: mu N r_w = this x the torque limit.
-NO_SLIP_MARGIN = 1.5
+#: Traction margin of the floor that does not slip: mu N r_w = this x the torque limit
+#: (physics_spinout, 1.2 N m motors, still slips at 3x in its launch turn; 4x is clean).
+NO_SLIP_MARGIN = 5.0
 
 
 def no_slip_friction(scenario: Scenario) -> float:
     """The least friction at which the motors cannot break traction, with a margin.
 
     A wheel slips once its torque exceeds mu N r_w (N its share of the robot's weight,
-    half of it here); ``NO_SLIP_MARGIN`` covers load transfer and the casters' share.
-    The least such friction, not a huge one, so that the variant changes slip and as
-    little else as possible (a grippier contact also scrubs harder in turns).
+    half of it here); ``NO_SLIP_MARGIN`` covers load transfer in hard launches and
+    turns and the casters' share.
     """
     import mujoco
 
@@ -358,9 +359,8 @@ def attribution_prose(data: dict) -> list[str]:
             s += (f": slip adds {od['slip']:+.3g} m{_share(od['slip'], od['total'])}, the rest "
                   "is the physical robot without slip (rolling radius under load, lag, contact).")
         else:
-            s += (". The floor that does not slip does worse than the real one: raising the "
-                  "friction changed more than slip (a tyre that touches the floor across its "
-                  "width scrubs harder in turns, which a hub-slip ratio does not show), so the "
+            s += (". The floor that does not slip does worse than the real one: without slip "
+                  "the robot drove a different course (its errors are path-dependent), so the "
                   "slip link of this table is not slip alone here and should be read with care.")
         out.append(s)
     rm, dr = att["robot_pos_rmse_m"], att["odometry_pos_rmse_m"]

@@ -547,9 +547,10 @@ def report_html(res: UmbmarkResult, data: dict, plot: Path | str) -> str:
     if res.world == "physics":
         table.append("<p class='sub'>In the physics world the effective values differ from the "
                      "built-in ones: the tyre's rolling radius under load is a little smaller "
-                     "than its geometric radius, and a tyre that touches the floor across its "
-                     "width scrubs in a turn-in-place, which UMBmark sees as a wheelbase "
-                     "error. The estimate calibrates what the robot really does.</p>")
+                     "than its geometric radius (about 0.2 %), so the robot turns a little "
+                     "less than its encoders say, which UMBmark sees as a wheelbase error "
+                     "(Eb = 1.0015 on an error-free robot). The estimate calibrates what the "
+                     "robot really does.</p>")
     cal = data["corrected_odometry"]
     calib = ""
     if cal:
