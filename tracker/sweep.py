@@ -23,7 +23,8 @@ Files in the output directory:
   stored value is still the NEES of one time step; element ``j`` is at
   ``t = j * nees_dt_s``. Rows are sorted by grid position, backend and trial.
 - ``results.journal.jsonl``: every finished trial is appended there at once as a JSON
-  line, so a crash, kill or Ctrl-C loses at most the trials in flight;
+  line, so a crash or kill loses at most the trials in flight (Ctrl-C lets the
+  running ones finish and keeps them);
   ``results.parquet`` is replaced atomically (temp file + rename) from memory every
   ten seconds or so and at the end, after which the journal is removed.
 - ``sweep.json`` (the campaign), ``scenario.toml`` (the resolved base scenario),
@@ -69,7 +70,7 @@ NEES_GRID_DT_S = 0.1
 #: Columns that measure the machine, not the trial: excluded from equality checks.
 WALL_CLOCK_COLUMNS = ("loop_wall_time_s", "realtime_factor")
 SERIES_COLUMNS = ("nees_robot_series", "nees_target_series")
-#: Identity columns every row starts with.
+#: Identity columns of every row (the varied values come between cell and backend).
 ID_COLUMNS = ("trial_id", "cell", "backend", "trial", "seed")
 RESULTS_FILE = "results.parquet"
 JOURNAL_FILE = "results.journal.jsonl"
@@ -502,6 +503,10 @@ def _run_pool(todo: Sequence[Trial], workers: int, on_row: Callable[[dict], None
     except KeyboardInterrupt:
         for f in in_flight:
             f.cancel()
+        pool.shutdown(wait=True)  # the trials already running finish: keep them
+        for f in in_flight:
+            if f.done() and not f.cancelled() and f.exception() is None:
+                on_row(f.result())
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
