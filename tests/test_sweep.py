@@ -329,3 +329,16 @@ def test_physics_and_ideal_trials_are_paired(base, tmp_path):
     assert [r["seed"] for r in rows[:2]] == [r["seed"] for r in rows[2:]]
     assert rows[2]["n_physics_steps"] > rows[2]["n_control_steps"]
     assert {c["backend"] for c in got.summary["cells"]} == {"ideal", "physics"}
+
+
+def test_campaign_without_a_filter_has_no_nees_but_a_report(base, tmp_path):
+    blind = scenario_mod.with_overrides(base, {"estimation.guidance_uses_estimate": False,
+                                               "estimation.enabled": False})
+    c = sweep.Campaign(base=blind, axes=sweep.parse_vary(["guidance.N=1,3"], blind), trials=2,
+                       backends=("ideal",))
+    got = sweep.run_campaign(c, tmp_path, workers=1, progress=False, report=True)
+    assert got.n_done == 4
+    for cell in got.summary["cells"]:
+        assert cell["nees"] == {"robot": None, "target": None}
+        assert cell["capture"]["n"] == 2
+    assert "Answers" in (tmp_path / "report.html").read_text()
