@@ -360,8 +360,9 @@ def attribution_prose(data: dict) -> list[str]:
                   "is the physical robot without slip (rolling radius under load, lag, contact).")
         else:
             s += (". The floor that does not slip does worse than the real one: without slip "
-                  "the robot drove a different course (its errors are path-dependent), so the "
-                  "slip link of this table is not slip alone here and should be read with care.")
+                  "the robot drove a slightly different course, and dead reckoning's error "
+                  "(encoder noise integrated along it) changes with the course, so the slip "
+                  "link here is not slip alone and should be read with care.")
         out.append(s)
     rm, dr = att["robot_pos_rmse_m"], att["odometry_pos_rmse_m"]
     if rm["physics"] is not None and dr["physics"] is not None and dr["physics"] > 0:
