@@ -128,8 +128,10 @@ def main() -> None:
                     reference = rows
                 assert rows == reference, f"{name}: rows differ from the first executor's"
             ceilings.append(ceiling(spin_pool))
-            print(f"round {r + 1}: " + ", ".join(f"{k} {v[-1]:.2f} s" for k, v in walls.items())
-                  + f"; machine 2-process ceiling {ceilings[-1]:.2f}x")
+            one = walls["1 worker"][-1]
+            print(f"round {r + 1}: " + ", ".join(
+                f"{k} {v[-1]:.2f} s" + ("" if k == "1 worker" else f" ({one / v[-1]:.2f}x)")
+                for k, v in walls.items()) + f"; machine 2-process ceiling {ceilings[-1]:.2f}x")
     finally:
         spin_pool.close()
         shutil.rmtree(root, ignore_errors=True)
@@ -152,6 +154,16 @@ def main() -> None:
     print("rows identical across executors: yes (wall-clock columns aside)")
     print(f"machine 2-process ceiling (busy loop): best {max(ceilings):.2f}x, median "
           f"{statistics.median(ceilings):.2f}x")
+    quiet = [r for r, c in enumerate(ceilings) if c >= 1.8]
+    if quiet:
+        for name in executors:
+            if name != "1 worker":
+                ratios = [walls["1 worker"][r] / walls[name][r] for r in quiet]
+                print(f"rounds with the ceiling >= 1.8x ({len(quiet)}): {name} "
+                      f"{statistics.median(ratios):.2f}x median, {max(ratios):.2f}x best")
+    else:
+        print("no round had the machine's 2-process ceiling >= 1.8x: other jobs share the cores, "
+              "so the ratios above understate what two free cores give")
     print(f"target: 2 workers >= 1.8x 1 worker -> "
           f"{'met' if best1 / min(walls['2 workers']) >= 1.8 else 'NOT met'}; load average after "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
