@@ -73,27 +73,74 @@ def bare_fps(result: runner.RunResult, cfg: render.VideoConfig, n_frames: int
         vr.close()
 
 
+def interleaved_cpu(result: runner.RunResult, cfg: render.VideoConfig, n_frames: int,
+                    path: Path) -> tuple[float, float]:
+    """CPU ms per frame of bare rendering and of the pipeline, alternating frame by frame.
+
+    Both renderers are made first (setup excluded); each frame is rendered bare, then
+    by the pipeline (state, overlays, caption) and handed to the H.264 writer. The
+    encoder's CPU (the ffmpeg child) is added when it has finished.
+    """
+    import imageio.v2 as imageio
+    import mujoco
+
+    bare_vr = render.VideoRenderer([result], cfg)
+    vr = render.VideoRenderer([result], cfg)
+    panel = bare_vr.panels[0]
+    rd = bare_vr.renderer(panel)
+    cam = mujoco.MjvCamera()
+    writer = imageio.get_writer(
+        path, format="FFMPEG", mode="I", fps=cfg.fps, codec="libx264", pixelformat="yuv420p",
+        macro_block_size=2, quality=None, ffmpeg_log_level="error",
+        output_params=["-crf", str(cfg.crf), "-preset", cfg.preset, "-threads", "1"])
+    bare_s = pipe_s = 0.0
+    ch0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    try:
+        for k in range(n_frames):
+            panel.set_state(k)  # bare draws the same state, without overlays or caption
+            c = time.process_time()
+            rd.update_scene(panel.data, camera=panel.mjv_camera(k, cam))
+            bare_vr._set_flags(rd.scene)
+            rd.render()
+            bare_s += time.process_time() - c
+            c = time.process_time()
+            writer.append_data(vr.frame(k))
+            pipe_s += time.process_time() - c
+    finally:
+        c = time.process_time()
+        writer.close()
+        pipe_s += time.process_time() - c
+        bare_vr.close()
+        vr.close()
+    ch1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    pipe_s += (ch1.ru_utime + ch1.ru_stime) - (ch0.ru_utime + ch0.ru_stime)
+    return 1e3 * bare_s / n_frames, 1e3 * pipe_s / n_frames
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default=str(SCENARIO_DIR / "pn_straight_target.toml"))
     ap.add_argument("--backend", choices=("ideal", "physics"), default="ideal")
-    ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--size", default="640x480")
     ap.add_argument("--shadows", action="store_true")
+    ap.add_argument("--preset", default=render.VideoConfig().preset, help="x264 preset")
     args = ap.parse_args(argv)
     ok, why = render.gl_available()
     if not ok:
         print(f"no GL context: {why}")
         return 1
     width, height = render.parse_size(args.size)
-    cfg = render.VideoConfig(width=width, height=height, shadows=args.shadows, progress=False)
+    cfg = render.VideoConfig(width=width, height=height, shadows=args.shadows, progress=False,
+                             preset=args.preset)
     sc = scenario.load(args.scenario)
     result = runner.run(sc, args.backend)
     n = min(args.frames, render.frame_count(result, cfg.fps))
     print(f"{sc.name} [{result.backend}], {width}x{height}, LP_NUM_THREADS="
           f"{os.environ.get('LP_NUM_THREADS')}, shadows "
-          f"{'on' if args.shadows else 'off'}, {n} frames x {args.repeats} repeats")
+          f"{'on' if args.shadows else 'off'}, x264 {cfg.preset}, {n} frames x {args.repeats} "
+          "repeats")
     bare, loop, end_to_end, sizes, bare_cpu, pipe_cpu = [], [], [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for rep in range(args.repeats):
@@ -109,14 +156,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  repeat {rep + 1}: bare {bare[-1]:6.1f} fps   pipeline {loop[-1]:6.1f} fps "
                   f"(end to end {end_to_end[-1]:6.1f})   ratio {loop[-1] / bare[-1]:.2f}   "
                   f"CPU ms/frame {bare_cpu[-1]:.1f} vs {pipe_cpu[-1]:.1f}")
+        ibare, ipipe = interleaved_cpu(result, cfg, n, Path(tmp) / "interleaved.mp4")
     b, p, e = (statistics.median(v) for v in (bare, loop, end_to_end))
     bc, pc = statistics.median(bare_cpu), statistics.median(pipe_cpu)
     print(f"bare Renderer.render      {b:7.1f} frames/s (median)")
     print(f"video pipeline            {p:7.1f} frames/s (median; render+overlays+caption+H.264)")
     print(f"  end to end incl. setup  {e:7.1f} frames/s")
     print(f"ratio pipeline / bare     {p / b:7.2f}   (target >= {TARGET_RATIO})")
-    print(f"CPU per frame             {bc:7.1f} ms bare, {pc:.1f} ms pipeline (setup included) "
-          f"-> ratio {bc / pc:.2f} on a machine with no idle core")
+    print(f"CPU per frame (blocks)    {bc:7.1f} ms bare, {pc:.1f} ms pipeline (setup included) "
+          f"-> ratio {bc / pc:.2f}")
+    print(f"CPU per frame (interleaved, frame by frame, setup excluded) {ibare:.1f} ms bare, "
+          f"{ipipe:.1f} ms pipeline incl. encoder -> ratio {ibare / ipipe:.2f} on a machine "
+          "with no idle core")
     print(f"MP4 size                  {statistics.median(sizes) / 1e3:7.0f} kB for {n} frames "
           f"({statistics.median(sizes) / n * cfg.fps / 1e3:.0f} kB per second of video)")
     return 0

@@ -55,11 +55,13 @@ DEFAULT_FPS = 30.0
 #: Path points kept per body: at most this many, evenly over the run, then those a
 #: Douglas-Peucker simplification to PATH_TOLERANCE_M needs (the current point is added).
 PATH_MAX_POINTS = 400
-PATH_TOLERANCE_M = {"robot": 0.01, "target": 0.01, "odometry": 0.01,
-                    # estimates jump at each update: 4 cm keeps their look, not every jump
-                    "robot_estimate": 0.04, "target_estimate": 0.04}
-#: Segments of a drawn error-ellipse outline.
-ELLIPSE_SEGMENTS = 20
+PATH_TOLERANCE_M = {"robot": 0.015, "target": 0.015, "odometry": 0.015,
+                    # estimates jump at each update: 6 cm keeps their look, not every jump
+                    "robot_estimate": 0.06, "target_estimate": 0.06}
+#: Segments of a drawn error-ellipse outline: about one per 6 pixels of its perimeter,
+#: between these bounds (each segment is a draw call, and software GL pays per draw).
+ELLIPSE_SEGMENTS = 24
+ELLIPSE_MIN_SEGMENTS = 8
 #: How long (s) the latest measurement stays drawn.
 MEASUREMENT_PERSIST_S = 0.4
 
@@ -370,7 +372,8 @@ class _Panel:
         self.meas = overlay.measured_points(t, result.scenario.sensor.bearing_frame)
         self.meas_rows = np.flatnonzero(np.all(np.isfinite(self.meas), axis=1))
         self.meas_persist = max(1, round(MEASUREMENT_PERSIST_S / dt))
-        self.ellipse_unit = np.linspace(0.0, 2.0 * math.pi, ELLIPSE_SEGMENTS + 1)
+        self.ellipse_units = {n: np.linspace(0.0, 2.0 * math.pi, n + 1)
+                              for n in range(ELLIPSE_MIN_SEGMENTS, ELLIPSE_SEGMENTS + 1)}
         self.caption_px = caption_px
         self.camera = self._camera()
         self.named_camera = None
@@ -454,7 +457,15 @@ class _Panel:
         order = np.argsort(b, kind="stable")
         self.seg_a, self.seg_b, self.seg_body = a[order], b[order], body[order]
 
-    def add_overlays(self, scene: mujoco.MjvScene, i: int) -> None:
+    def pixels_per_metre(self, k: int) -> float:
+        """On-floor scale of frame k (inf for a named camera: draw at full detail)."""
+        if self.named_camera is not None:
+            return math.inf
+        half_h = self.camera["distance"][k] * math.tan(
+            0.5 * math.radians(self.model.vis.global_.fovy))
+        return 0.5 * self.cfg.height / half_h
+
+    def add_overlays(self, scene: mujoco.MjvScene, i: int, px_per_m: float = math.inf) -> None:
         """Append this frame's overlays to ``scene`` (after update_scene) for row ``i``.
 
         After the model's own geoms come the finished path segments, then the geoms
@@ -494,12 +505,15 @@ class _Panel:
             if not math.isfinite(cx):
                 continue
             rgba = _RGBA[f"{body}_estimate"]
-            u = self.ellipse_unit
+            perimeter_px = math.pi * (sa + sb) * min(px_per_m, 1e6)
+            n_seg = int(np.clip(round(perimeter_px / 6.0), ELLIPSE_MIN_SEGMENTS,
+                                ELLIPSE_SEGMENTS))
+            u = self.ellipse_units[n_seg]
             ca, sn = math.cos(ang), math.sin(ang)
             ex, ey = sa * np.cos(u), sb * np.sin(u)
             outline = np.stack([cx + ca * ex - sn * ey, cy + sn * ex + ca * ey,
                                 np.full(u.size, _Z_ELLIPSE_M)], axis=-1)
-            for k in range(ELLIPSE_SEGMENTS):
+            for k in range(n_seg):
                 dyn.segment(outline[k], outline[k + 1], rgba, 2.0)
             # the fill lies on the floor, under the bodies, so it does not tint them
             dyn.disc(cx, cy, sa, sb, ang, _Z_FILL_M, (*rgba[:3], 0.18))
@@ -639,7 +653,7 @@ class VideoRenderer:
         rd.update_scene(panel.data, camera=panel.mjv_camera(k, self._cam),
                         scene_option=self._opt)
         self._set_flags(rd.scene)
-        panel.add_overlays(rd.scene, i)
+        panel.add_overlays(rd.scene, i, panel.pixels_per_metre(k))
         img = rd.render()
         self._draw_caption(img, panel, i)
         return img
