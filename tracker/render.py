@@ -681,6 +681,52 @@ class VideoRenderer:
         self._renderers = []
 
 
+class _BackgroundWriter:
+    """Feeds frames to an imageio writer from a thread, a few frames behind the renderer.
+
+    Handing a frame to ffmpeg blocks until ffmpeg has read it, and ffmpeg reads the
+    next frame only when it has encoded the last: written inline, rendering and
+    encoding take turns. From a thread (the pipe write releases the GIL) the
+    encoder works on frame k while frame k + 1 is rendered, each on its own core.
+    """
+
+    def __init__(self, writer, depth: int = 4):
+        import queue
+        import threading
+
+        self._writer = writer
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="video-encoder", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            frame = self._queue.get()
+            if frame is None:
+                return
+            if self._error is None:
+                try:
+                    self._writer.append_data(frame)
+                except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
+                    self._error = exc
+
+    def append(self, frame: np.ndarray) -> None:
+        if self._error is not None:
+            raise self._error
+        self._queue.put(frame)
+
+    def close(self, abort: bool = False) -> None:
+        """Wait for every frame to be written and close the file (abort: drop the rest)."""
+        if abort:
+            self._error = self._error or RuntimeError("aborted")
+        self._queue.put(None)
+        self._thread.join()
+        self._writer.close()
+        if self._error is not None and not abort:
+            raise self._error
+
+
 def write_video(results: list[RunResult] | RunResult, path: str | os.PathLike,
                 config: VideoConfig | None = None, *, labels: list[str] | None = None,
                 n_frames: int | None = None) -> VideoStats:
@@ -713,25 +759,25 @@ def write_video(results: list[RunResult] | RunResult, path: str | os.PathLike,
     vr = VideoRenderer(results, config, labels)
     total = vr.n_frames if n_frames is None else min(n_frames, vr.n_frames)
     setup = time.perf_counter() - t0
-    writer = imageio.get_writer(
+    writer = _BackgroundWriter(imageio.get_writer(
         tmp, format="FFMPEG", mode="I", fps=config.fps, codec="libx264",
         pixelformat="yuv420p", macro_block_size=2, quality=None, ffmpeg_log_level="error",
-        output_params=["-crf", str(config.crf), "-preset", config.preset, "-threads", "1"])
+        output_params=["-crf", str(config.crf), "-preset", config.preset, "-threads", "1"]))
     try:
         bar = tqdm(total=total, unit="frame", desc=f"video {path.name}",
                    disable=not config.progress, leave=False,
                    mininterval=0.2 if sys.stderr.isatty() else 10.0)
         with bar:
             for k in range(total):
-                writer.append_data(vr.frame(k))
+                writer.append(vr.frame(k))
                 bar.update()
-    except BaseException:
         writer.close()
+    except BaseException:
+        writer.close(abort=True)
         tmp.unlink(missing_ok=True)
         raise
     finally:
         vr.close()
-    writer.close()
     os.replace(tmp, path)
     wall = time.perf_counter() - t0
     return VideoStats(path=path, n_frames=total, width=config.width * len(results),
