@@ -337,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--video-size", metavar="WxH", help="video size (default 640x480)")
     s.add_argument("--fps", type=float, help="video frames per second (default 30)")
     s.add_argument("--camera", help="tracking (default: top-down, follows both), oblique, "
-                   "or a camera named in the model (top_down)")
+                   "or a camera of the model (top_down, robot_follow, target_follow)")
     s.add_argument("--shadows", action="store_true",
                    help="shadows and reflections in the video (about 5x slower)")
     s.add_argument("--rrd", action="store_true",
