@@ -81,7 +81,7 @@ def interleaved_cpu(result: runner.RunResult, cfg: render.VideoConfig, n_frames:
     by the pipeline (state, overlays, caption) and handed to the H.264 writer. The
     encoder's CPU (the ffmpeg child) is added when it has finished.
     """
-    import imageio.v2 as imageio
+    import imageio_ffmpeg
     import mujoco
 
     bare_vr = render.VideoRenderer([result], cfg)
@@ -89,10 +89,11 @@ def interleaved_cpu(result: runner.RunResult, cfg: render.VideoConfig, n_frames:
     panel = bare_vr.panels[0]
     rd = bare_vr.renderer(panel)
     cam = mujoco.MjvCamera()
-    writer = imageio.get_writer(
-        path, format="FFMPEG", mode="I", fps=cfg.fps, codec="libx264", pixelformat="yuv420p",
-        macro_block_size=2, quality=None, ffmpeg_log_level="error",
+    writer = imageio_ffmpeg.write_frames(
+        str(path), (cfg.width, cfg.height), fps=cfg.fps, codec="libx264", quality=None,
+        macro_block_size=2, ffmpeg_log_level="error",
         output_params=["-crf", str(cfg.crf), "-preset", cfg.preset, "-threads", "1"])
+    writer.send(None)
     bare_s = pipe_s = 0.0
     ch0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
@@ -104,7 +105,7 @@ def interleaved_cpu(result: runner.RunResult, cfg: render.VideoConfig, n_frames:
             rd.render()
             bare_s += time.process_time() - c
             c = time.process_time()
-            writer.append_data(vr.frame(k))
+            writer.send(vr.frame(k))
             pipe_s += time.process_time() - c
     finally:
         c = time.process_time()
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     result = runner.run(sc, args.backend)
     n = min(args.frames, render.frame_count(result, cfg.fps))
     print(f"{sc.name} [{result.backend}], {width}x{height}, LP_NUM_THREADS="
-          f"{os.environ.get('LP_NUM_THREADS')}, shadows "
+          f"{os.environ.get('LP_NUM_THREADS', 'Mesa default')}, shadows "
           f"{'on' if args.shadows else 'off'}, x264 {cfg.preset}, {n} frames x {args.repeats} "
           "repeats")
     bare, loop, end_to_end, sizes, bare_cpu, pipe_cpu = [], [], [], [], [], []

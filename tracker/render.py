@@ -15,8 +15,7 @@ that both stay in frame (``camera="tracking"``); ``"oblique"`` is the same from
 60 degrees; any camera named in the model (``top_down``) can be used as is.
 
 Sinks observe: nothing here changes a run. ``MUJOCO_GL`` is set to ``egl`` before
-mujoco is imported unless the user set it (and ``LP_NUM_THREADS=1`` for Mesa's
-software rasteriser, see below).
+mujoco is imported unless the user set it.
 """
 
 from __future__ import annotations
@@ -30,11 +29,6 @@ from pathlib import Path
 _USER_GL = os.environ.get("MUJOCO_GL") or None  # an empty value counts as unset
 if _USER_GL is None:
     os.environ["MUJOCO_GL"] = "egl"
-# Mesa's software rasteriser (llvmpipe, what EGL gives on CPU-only machines) starts a
-# thread per core. On the 2-core machines here one render thread, leaving the other
-# core to the H.264 encoder, made the whole pipeline faster than two
-# (bench/bench_render.py). Read when the first GL context is made; the user's wins.
-os.environ.setdefault("LP_NUM_THREADS", "1")
 
 try:
     import mujoco  # noqa: E402
@@ -647,16 +641,15 @@ class VideoRenderer:
         scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = on
         scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = on
 
-    def panel_image(self, panel: _Panel, k: int) -> np.ndarray:
+    def panel_image(self, panel: _Panel, k: int) -> tuple[np.ndarray, int]:
+        """Frame k of one panel without its caption, and the table row it shows."""
         i = panel.set_state(k)
         rd = self.renderer(panel)
         rd.update_scene(panel.data, camera=panel.mjv_camera(k, self._cam),
                         scene_option=self._opt)
         self._set_flags(rd.scene)
         panel.add_overlays(rd.scene, i, panel.pixels_per_metre(k))
-        img = rd.render()
-        self._draw_caption(img, panel, i)
-        return img
+        return rd.render(), i
 
     def _draw_caption(self, img: np.ndarray, panel: _Panel, i: int) -> None:
         band = self._band
@@ -667,13 +660,28 @@ class VideoRenderer:
         if status:
             _blit(img, self._text.mask(status), pad, 5 + self._text.height, (215, 215, 215))
 
-    def frame(self, k: int) -> np.ndarray:
-        imgs = [self.panel_image(p, k) for p in self.panels]
+    def render_frame(self, k: int) -> tuple[list[np.ndarray], list[int]]:
+        """The rendered panels of frame k (no captions yet) and their rows.
+
+        Rendering needs the GL contexts, so it runs where they were made;
+        :meth:`finish_frame` (captions, side by side) can run on another thread.
+        """
+        rendered = [self.panel_image(p, k) for p in self.panels]
+        return [img for img, _ in rendered], [i for _, i in rendered]
+
+    def finish_frame(self, imgs: list[np.ndarray], rows: list[int]) -> np.ndarray:
+        """Captions on each panel, panels side by side: the (H, W * n, 3) frame."""
+        for img, panel, i in zip(imgs, self.panels, rows, strict=True):
+            self._draw_caption(img, panel, i)
         if len(imgs) == 1:
             return imgs[0]
         for img in imgs[1:]:
             img[:, :2] = 0  # a thin divider
         return np.concatenate(imgs, axis=1)
+
+    def frame(self, k: int) -> np.ndarray:
+        """Frame k, finished: an (H, W * n_panels, 3) uint8 image."""
+        return self.finish_frame(*self.render_frame(k))
 
     def close(self) -> None:
         for rd in self._renderers:
@@ -682,19 +690,22 @@ class VideoRenderer:
 
 
 class _BackgroundWriter:
-    """Feeds frames to an imageio writer from a thread, a few frames behind the renderer.
+    """Feeds frames to imageio-ffmpeg's frame writer from a thread, a few frames behind.
 
     Handing a frame to ffmpeg blocks until ffmpeg has read it, and ffmpeg reads the
     next frame only when it has encoded the last: written inline, rendering and
-    encoding take turns. From a thread (the pipe write releases the GIL) the
-    encoder works on frame k while frame k + 1 is rendered, each on its own core.
+    encoding take turns. From a thread (the pipe write releases the GIL, and a
+    C-contiguous frame is written without a copy) the encoder works on frame k
+    while frame k + 1 is rendered; ``finish`` (the captions) runs there too.
     """
 
-    def __init__(self, writer, depth: int = 4):
+    def __init__(self, frames_gen, finish=None, depth: int = 4):
         import queue
         import threading
 
-        self._writer = writer
+        self._gen = frames_gen
+        self._finish = finish
+        self._gen.send(None)  # starts ffmpeg
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="video-encoder", daemon=True)
@@ -707,11 +718,14 @@ class _BackgroundWriter:
                 return
             if self._error is None:
                 try:
-                    self._writer.append_data(frame)
+                    if self._finish is not None:
+                        frame = self._finish(*frame)
+                    self._gen.send(np.ascontiguousarray(frame))
                 except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
                     self._error = exc
 
-    def append(self, frame: np.ndarray) -> None:
+    def append(self, frame) -> None:
+        """Queue a frame (or the arguments of ``finish``, which makes one on the thread)."""
         if self._error is not None:
             raise self._error
         self._queue.put(frame)
@@ -722,7 +736,7 @@ class _BackgroundWriter:
             self._error = self._error or RuntimeError("aborted")
         self._queue.put(None)
         self._thread.join()
-        self._writer.close()
+        self._gen.close()  # closes ffmpeg's input and waits for it to finish the file
         if self._error is not None and not abort:
             raise self._error
 
@@ -748,7 +762,7 @@ def write_video(results: list[RunResult] | RunResult, path: str | os.PathLike,
     """
     import time
 
-    import imageio.v2 as imageio
+    import imageio_ffmpeg
     from tqdm import tqdm
 
     config = config or VideoConfig()
@@ -759,17 +773,19 @@ def write_video(results: list[RunResult] | RunResult, path: str | os.PathLike,
     vr = VideoRenderer(results, config, labels)
     total = vr.n_frames if n_frames is None else min(n_frames, vr.n_frames)
     setup = time.perf_counter() - t0
-    writer = _BackgroundWriter(imageio.get_writer(
-        tmp, format="FFMPEG", mode="I", fps=config.fps, codec="libx264",
-        pixelformat="yuv420p", macro_block_size=2, quality=None, ffmpeg_log_level="error",
-        output_params=["-crf", str(config.crf), "-preset", config.preset, "-threads", "1"]))
+    writer = _BackgroundWriter(imageio_ffmpeg.write_frames(
+        str(tmp), (config.width * len(results), config.height), pix_fmt_in="rgb24",
+        pix_fmt_out="yuv420p", fps=config.fps, codec="libx264", quality=None,
+        macro_block_size=2, ffmpeg_log_level="error",
+        output_params=["-crf", str(config.crf), "-preset", config.preset, "-threads", "1"]),
+        finish=vr.finish_frame)
     try:
         bar = tqdm(total=total, unit="frame", desc=f"video {path.name}",
                    disable=not config.progress, leave=False,
                    mininterval=0.2 if sys.stderr.isatty() else 10.0)
         with bar:
             for k in range(total):
-                writer.append(vr.frame(k))
+                writer.append(vr.render_frame(k))  # captions are drawn on the thread
                 bar.update()
         writer.close()
     except BaseException:
