@@ -8,14 +8,17 @@ comparison look alike. Overlays are drawn into the scene (``mjvScene`` user geom
 after ``update_scene``): the paths so far (truth, estimates, dead reckoning), the
 95 % error ellipses of the robot and target estimates, the line of sight and the
 latest measurement. A caption (time, range, scenario, world) is drawn into the
-frame with matplotlib's FreeType wrapper (no figure, about a millisecond).
+frame from a glyph atlas made once with matplotlib's FreeType wrapper (well under a
+millisecond a frame).
 
-The camera looks straight down and follows the robot and the target, zooming so
-that both stay in frame (``camera="tracking"``); ``"oblique"`` is the same from
-60 degrees; any camera named in the model (``top_down``) can be used as is.
+The camera looks straight down and follows the robot and the target (and their
+estimates), zooming so that all stay in frame (``camera="tracking"``); ``"oblique"``
+is the same from 60 degrees; a camera of the model (``top_down``, ``robot_follow``,
+``target_follow``) can be used as is.
 
-Sinks observe: nothing here changes a run. ``MUJOCO_GL`` is set to ``egl`` before
-mujoco is imported unless the user set it.
+Frames go to ffmpeg (imageio-ffmpeg, libx264) from a writer thread, so encoding
+overlaps rendering. Sinks observe: nothing here changes a run. ``MUJOCO_GL`` is set
+to ``egl`` before mujoco is imported unless the user set it.
 """
 
 from __future__ import annotations
