@@ -15,6 +15,9 @@ and the best round of each is reported (the median too). Ratios are against 1 wo
 the issue's target is >= 1.8 on 2 workers. Parallel efficiency = ratio / workers.
 Every executor's rows are checked equal to the first's (wall-clock columns aside).
 
+Each local run also reports how many cores other jobs on the machine used meanwhile
+(/proc/stat busy time minus this process's and its workers' CPU time, over the wall
+time), and the ratios over the rounds where that was ~0 are printed apart.
 Each round also measures the machine's own ceiling: a pure-Python busy loop run once
 in one process, then twice at the same time in two processes; ``2 t1 / t2`` is the
 most any 2-worker executor could gain at that moment (2.0 on two idle cores, less
@@ -26,6 +29,7 @@ when other jobs share them).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import resource
 import shutil
@@ -41,6 +45,17 @@ DEFAULT = Path(__file__).resolve().parent.parent / "scenarios" / "sweep_pn_rando
 VARY = ["guidance.N=1,3", "guidance.c_rad=-0.5,0,0.5"]
 
 
+def machine_busy_s() -> float:
+    """CPU seconds all processes on the machine have used since boot (/proc/stat)."""
+    try:
+        with open("/proc/stat", encoding="ascii") as fh:
+            f = [int(x) for x in fh.readline().split()[1:]]
+    except OSError:
+        return math.nan
+    idle = f[3] + (f[4] if len(f) > 4 else 0)
+    return (sum(f[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
 def cpu_s() -> tuple[float, float]:
     """CPU seconds (user + system) of this process and of its reaped children."""
     me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -51,14 +66,16 @@ def timed(campaign: sweep.Campaign, root: Path, name: str, **kw) -> tuple[float,
     """Wall seconds, CPU seconds of this process and of the pool's workers, the rows."""
     out = root / name
     shutil.rmtree(out, ignore_errors=True)
-    c0 = cpu_s()
+    c0, b0 = cpu_s(), machine_busy_s()
     t0 = time.perf_counter()
     outcome = sweep.run_campaign(campaign, out, progress=False, report=False, **kw)
     wall = time.perf_counter() - t0
-    c1 = cpu_s()
+    c1, b1 = cpu_s(), machine_busy_s()
     assert outcome.n_run == outcome.n_planned and outcome.n_failed == 0, outcome
     rows = sweep.comparable(sweep.read_results(out / sweep.RESULTS_FILE))
-    return wall, c1[0] - c0[0], c1[1] - c0[1], rows
+    mine = (c1[0] - c0[0]) + (c1[1] - c0[1])
+    others_cores = ((b1 - b0) - mine) / wall if "client" not in kw else math.nan
+    return wall, c1[0] - c0[0], c1[1] - c0[1], others_cores, rows
 
 
 def _spin(n: int) -> int:
@@ -115,15 +132,17 @@ def main() -> None:
     ceilings: list[float] = []
     walls: dict[str, list[float]] = {k: [] for k in executors}
     cpus: dict[str, list[tuple[float, float]]] = {k: [] for k in executors}
+    other_load: dict[str, list[float]] = {k: [] for k in executors}
     reference = None
     root = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
     try:
         for r in range(args.rounds):
             for name, kw in executors.items():
-                wall, cpu_main, cpu_workers, rows = timed(campaign, root, name.replace(" ", "_"),
-                                                          **kw)
+                wall, cpu_main, cpu_workers, others, rows = timed(
+                    campaign, root, name.replace(" ", "_"), **kw)
                 walls[name].append(wall)
                 cpus[name].append((cpu_main, cpu_workers))
+                other_load[name].append(others)
                 if reference is None:
                     reference = rows
                 assert rows == reference, f"{name}: rows differ from the first executor's"
@@ -131,6 +150,8 @@ def main() -> None:
             one = walls["1 worker"][-1]
             print(f"round {r + 1}: " + ", ".join(
                 f"{k} {v[-1]:.2f} s" + ("" if k == "1 worker" else f" ({one / v[-1]:.2f}x)")
+                + ("" if math.isnan(other_load[k][-1]) else
+                   f" [others {max(0.0, other_load[k][-1]):.1f} cores]")
                 for k, v in walls.items()) + f"; machine 2-process ceiling {ceilings[-1]:.2f}x")
     finally:
         spin_pool.close()
@@ -154,6 +175,13 @@ def main() -> None:
     print("rows identical across executors: yes (wall-clock columns aside)")
     print(f"machine 2-process ceiling (busy loop): best {max(ceilings):.2f}x, median "
           f"{statistics.median(ceilings):.2f}x")
+    calm = [r for r in range(len(ceilings))
+            if max(other_load["1 worker"][r], other_load["2 workers"][r]) < 0.1]
+    if calm:
+        ratios = [walls["1 worker"][r] / walls["2 workers"][r] for r in calm]
+        print(f"rounds where other jobs used < 0.1 core during both local runs ({len(calm)}): "
+              f"2 workers {statistics.median(ratios):.2f}x median, {max(ratios):.2f}x best, "
+              f"{min(ratios):.2f}x worst")
     quiet = [r for r, c in enumerate(ceilings) if c >= 1.8]
     if quiet:
         for name in executors:
