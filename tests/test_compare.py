@@ -151,3 +151,13 @@ def test_variant_plan_follows_the_scenario():
     weight = 0.5 * 2.501 * 9.81  # the default robot's chassis subtree, per wheel
     assert mu == pytest.approx(5.0 * sc.physics.motor_torque_limit_Nm / (weight * 0.05), rel=0.01)
     assert plan["physics_no_slip"][0].physics.floor_friction == max(mu, sc.physics.floor_friction)
+
+
+@pytest.mark.parametrize("flags", [["--fps", "10"], ["--video", "--video-size", "64x"],
+                                   ["--video", "--camera", "nowhere"]])
+def test_bad_video_flags_on_compare_are_exit_2_before_any_run(tmp_path, capsys, flags):
+    out = tmp_path / "cmp"
+    assert cli.main(["compare", "physics_grippy_floor", "--out", str(out), *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1
+    assert not out.exists()

@@ -184,8 +184,7 @@ def cmd_compare(args) -> int:
     sc = load_scenario(args.scenario, _overrides(args))
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-compare"
     check_out_dir(out)
-    if args.video:
-        _check_optional("--video", "tracker.render", "video rendering")
+    video_cfg = _video_config(args, sc)
     if args.rrd:
         _check_optional("--rrd", "tracker.rerun_sink", "the rerun recording")
     from tracker import compare, world
@@ -198,7 +197,7 @@ def cmd_compare(args) -> int:
                            (lambda name: print(f"running {name} ...", file=sys.stderr)))
     extra_error = None
     try:
-        compare.write_comparison(comp, out, video=args.video, rrd=args.rrd, quiet=args.quiet)
+        compare.write_comparison(comp, out, video=video_cfg, rrd=args.rrd, quiet=args.quiet)
     except Exception as exc:  # video/rrd sinks: the comparison files are already written
         if not (args.video or args.rrd):
             raise
@@ -322,6 +321,16 @@ def cmd_sweep(args) -> int:
     return EXIT_OK
 
 
+def _add_video_args(s: argparse.ArgumentParser, video_help: str) -> None:
+    s.add_argument("--video", action="store_true", help=video_help)
+    s.add_argument("--video-size", metavar="WxH", help="video size (default 640x480)")
+    s.add_argument("--fps", type=float, help="video frames per second (default 30)")
+    s.add_argument("--camera", help="tracking (default: top-down, follows both), oblique, "
+                   "or a camera of the model (top_down, robot_follow, target_follow)")
+    s.add_argument("--shadows", action="store_true",
+                   help="shadows and reflections in the video (about 5x slower)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tracker", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -332,14 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--backend", choices=("ideal", "physics"), default="ideal")
     s.add_argument("--seed", type=int, help="override the scenario's seed")
     s.add_argument("--duration", type=float, help="override duration_s")
-    s.add_argument("--video", action="store_true",
-                   help="also write DIR/video.mp4 (offscreen MuJoCo rendering, H.264)")
-    s.add_argument("--video-size", metavar="WxH", help="video size (default 640x480)")
-    s.add_argument("--fps", type=float, help="video frames per second (default 30)")
-    s.add_argument("--camera", help="tracking (default: top-down, follows both), oblique, "
-                   "or a camera of the model (top_down, robot_follow, target_follow)")
-    s.add_argument("--shadows", action="store_true",
-                   help="shadows and reflections in the video (about 5x slower)")
+    _add_video_args(s, "also write DIR/video.mp4 (offscreen MuJoCo rendering, H.264)")
     s.add_argument("--rrd", action="store_true",
                    help="also write DIR/run.rrd, a rerun recording (open: rerun DIR/run.rrd)")
     s.set_defaults(func=cmd_run)
@@ -350,8 +352,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="output directory (default runs/NAME-compare)")
     s.add_argument("--seed", type=int, help="override the scenario's seed")
     s.add_argument("--duration", type=float, help="override duration_s")
-    s.add_argument("--video", action="store_true", help="also write DIR/video.mp4 (side by side)")
-    s.add_argument("--rrd", action="store_true", help="also write DIR/run.rrd (rerun)")
+    _add_video_args(s, "also write DIR/video.mp4 (ideal | physics side by side, each half WxH)")
+    s.add_argument("--rrd", action="store_true",
+                   help="also write DIR/run.rrd, both worlds in one rerun recording")
     s.add_argument("--quiet", action="store_true", help="no progress lines")
     s.set_defaults(func=cmd_compare)
 

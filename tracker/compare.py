@@ -34,6 +34,7 @@ reported in both worlds.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -865,11 +866,12 @@ def _json_ready(data: dict) -> dict:
     return conv(data)
 
 
-def write_comparison(comp: Comparison, out_dir: Path, *, video: bool = False,
+def write_comparison(comp: Comparison, out_dir: Path, *, video=False,
                      rrd: bool = False, quiet: bool = False) -> Path:
     """Write every file of the comparison into ``out_dir``; returns report.html's path.
 
-    ``video`` adds ``video.mp4`` (ideal and physics side by side, tracker.render),
+    ``video`` (True, or a ``tracker.render.VideoConfig``) adds ``video.mp4`` (ideal
+    and physics side by side, tracker.render),
     ``rrd`` adds ``run.rrd`` (both worlds, tracker.rerun_sink); ``quiet`` hides the
     renderer's progress bar.
     """
@@ -892,8 +894,10 @@ def write_comparison(comp: Comparison, out_dir: Path, *, video: bool = False,
     if video:
         from tracker import render
 
-        render.write_video([main["ideal"], main["physics"]], out_dir / "video.mp4",
-                           render.VideoConfig(progress=not quiet), labels=["ideal", "physics"])
+        cfg = video if isinstance(video, render.VideoConfig) else render.VideoConfig()
+        cfg = dataclasses.replace(cfg, progress=not quiet)
+        render.write_video([main["ideal"], main["physics"]], out_dir / "video.mp4", cfg,
+                           labels=["ideal", "physics"])
     if rrd:
         from tracker import rerun_sink
 
