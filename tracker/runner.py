@@ -360,6 +360,20 @@ def _min_range_between_steps(table: dict[str, np.ndarray]) -> float:
     return float(min(best, np.nanmin(inner)))
 
 
+def _ellipse_coverage(table: dict[str, np.ndarray], who: str, ex: np.ndarray, ey: np.ndarray,
+                      chi2_95: float) -> float | None:
+    """Share of steps whose true position (error ex, ey) lies in the 95 % ellipse of
+    ``est_{who}_cov_*``; None when no step has a positive-definite covariance."""
+    sxx, sxy, syy = (table[f"est_{who}_cov_xx_m2"], table[f"est_{who}_cov_xy_m2"],
+                     table[f"est_{who}_cov_yy_m2"])
+    det = sxx * syy - sxy**2
+    valid = det > 0
+    if not np.any(valid):
+        return None
+    d2 = (syy * ex**2 - 2 * sxy * ex * ey + sxx * ey**2)[valid] / det[valid]
+    return float(np.mean(d2 <= chi2_95))
+
+
 def _nanmean_or_none(values: np.ndarray) -> float | None:
     finite = values[np.isfinite(values)]
     return float(finite.mean()) if finite.size else None
@@ -399,28 +413,15 @@ def compute_metrics(scenario: Scenario, table: dict[str, np.ndarray], *,
     odo_ex = table["odo_x_m"] - rx
     odo_ey = table["odo_y_m"] - ry
     m["odometry_pos_rmse_m"] = float(np.sqrt(np.mean(odo_ex**2 + odo_ey**2)))
-    # Share of steps whose true robot position is inside the 95 % ellipse.
-    sxx, sxy, syy = (table["est_robot_cov_xx_m2"], table["est_robot_cov_xy_m2"],
-                     table["est_robot_cov_yy_m2"])
-    det = sxx * syy - sxy**2
-    valid = det > 0
-    if np.any(valid):
-        d2 = (syy * ex**2 - 2 * sxy * ex * ey + sxx * ey**2)[valid] / det[valid]
-        m["ellipse95_coverage_robot"] = float(np.mean(d2 <= chi2_95))
+    m["ellipse95_coverage_robot"] = _ellipse_coverage(table, "robot", ex, ey, chi2_95)
     if has_estimate:
-        tx, ty = table["est_target_x_m"] - table["target_x_m"], \
-            table["est_target_y_m"] - table["target_y_m"]
+        tx = table["est_target_x_m"] - table["target_x_m"]
+        ty = table["est_target_y_m"] - table["target_y_m"]
         m["target_pos_rmse_m"] = float(np.sqrt(np.mean(tx**2 + ty**2)))
         m["nees_robot_mean"] = _nanmean_or_none(table["nees_robot"])
         m["nees_target_mean"] = _nanmean_or_none(table["nees_target"])
         m["nis_mean"] = _nanmean_or_none(table["nis"])
-        txx, txy, tyy = (table["est_target_cov_xx_m2"], table["est_target_cov_xy_m2"],
-                         table["est_target_cov_yy_m2"])
-        tdet = txx * tyy - txy**2
-        tvalid = tdet > 0
-        if np.any(tvalid):
-            d2 = (tyy * tx**2 - 2 * txy * tx * ty + txx * ty**2)[tvalid] / tdet[tvalid]
-            m["ellipse95_coverage_target"] = float(np.mean(d2 <= chi2_95))
+        m["ellipse95_coverage_target"] = _ellipse_coverage(table, "target", tx, ty, chi2_95)
         m["n_observations"] = int(np.sum(np.isfinite(table["meas_range_m"])))
     m.update(extras)
     return m
