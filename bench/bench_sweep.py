@@ -8,10 +8,12 @@ into a fresh directory, by each executor in turn:
   1 worker   the trials in this process, one after another;
   2 workers  a pool of two forked processes;
   dask       a LocalCluster on 127.0.0.1 of two worker processes with one thread each
-             (started once, before the rounds; its start-up time is printed apart).
+             (started once, after the local rounds; its start-up time is printed apart).
 
-Rounds are interleaved so that other load on the machine hits every executor alike,
-and the best round of each is reported (the median too). Ratios are against 1 worker;
+Rounds of the local executors are interleaved so that other load on the machine
+hits them alike; then the Dask rounds run (no Dask client is alive during the local
+rounds: its event-loop thread would slow the in-process baseline). The best round of
+each is reported (the median too). Ratios are against 1 worker;
 the issue's target is >= 1.8 on 2 workers. Parallel efficiency = ratio / workers.
 Every executor's rows are checked equal to the first's (wall-clock columns aside).
 
@@ -112,30 +114,19 @@ def main() -> None:
           f"{args.trials}: {n} trials; {os.cpu_count()} cores; load average before "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
-    executors: dict[str, dict] = {"1 worker": {"workers": 1}, "2 workers": {"workers": 2}}
-    cluster = client = None
-    if not args.no_dask:
-        from distributed import Client, LocalCluster
-
-        t0 = time.perf_counter()
-        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                               host="127.0.0.1", dashboard_address=None)
-        client = Client(cluster)
-        client.submit(sweep.run_trial, campaign.plan()[0], pure=False).result()  # warm
-        print(f"dask LocalCluster (2 processes x 1 thread) up and warm in "
-              f"{time.perf_counter() - t0:.1f} s at {cluster.scheduler_address}")
-        executors["dask 2 workers"] = {"client": client}
-
     import multiprocessing
 
     spin_pool = multiprocessing.get_context("fork").Pool(2)
+    names = ["1 worker", "2 workers"] + ([] if args.no_dask else ["dask 2 workers"])
     ceilings: list[float] = []
-    walls: dict[str, list[float]] = {k: [] for k in executors}
-    cpus: dict[str, list[tuple[float, float]]] = {k: [] for k in executors}
-    other_load: dict[str, list[float]] = {k: [] for k in executors}
+    walls: dict[str, list[float]] = {k: [] for k in names}
+    cpus: dict[str, list[tuple[float, float]]] = {k: [] for k in names}
+    other_load: dict[str, list[float]] = {k: [] for k in names}
     reference = None
     root = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
-    try:
+
+    def rounds(executors: dict[str, dict], phase: str) -> None:
+        nonlocal reference
         for r in range(args.rounds):
             for name, kw in executors.items():
                 wall, cpu_main, cpu_workers, others, rows = timed(
@@ -146,13 +137,33 @@ def main() -> None:
                 if reference is None:
                     reference = rows
                 assert rows == reference, f"{name}: rows differ from the first executor's"
-            ceilings.append(ceiling(spin_pool))
-            one = walls["1 worker"][-1]
-            print(f"round {r + 1}: " + ", ".join(
-                f"{k} {v[-1]:.2f} s" + ("" if k == "1 worker" else f" ({one / v[-1]:.2f}x)")
+            line = ", ".join(
+                f"{k} {walls[k][-1]:.2f} s"
+                + ("" if k == "1 worker" else f" ({walls['1 worker'][r] / walls[k][-1]:.2f}x)")
                 + ("" if math.isnan(other_load[k][-1]) else
-                   f" [others {max(0.0, other_load[k][-1]):.1f} cores]")
-                for k, v in walls.items()) + f"; machine 2-process ceiling {ceilings[-1]:.2f}x")
+                   f" [others {max(0.0, other_load[k][-1]):.1f} cores]") for k in executors)
+            if phase == "local":
+                ceilings.append(ceiling(spin_pool))
+                line += f"; machine 2-process ceiling {ceilings[-1]:.2f}x"
+            print(f"{phase} round {r + 1}: {line}")
+
+    cluster = client = None
+    try:
+        # Local executors first, with no Dask client alive in this process (its event-loop
+        # thread would slow the in-process 1-worker baseline by ~8 %).
+        rounds({"1 worker": {"workers": 1}, "2 workers": {"workers": 2}}, "local")
+        if not args.no_dask:
+            from distributed import Client, LocalCluster
+
+            t0 = time.perf_counter()
+            cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address=None)
+            client = Client(cluster)
+            client.submit(sweep.run_trial, campaign.plan()[0], pure=False).result()  # warm
+            print(f"dask LocalCluster (2 processes x 1 thread) up and warm in "
+                  f"{time.perf_counter() - t0:.1f} s at {cluster.scheduler_address}; its ratios "
+                  "are against the local round of the same number")
+            rounds({"dask 2 workers": {"client": client}}, "dask")
     finally:
         spin_pool.close()
         shutil.rmtree(root, ignore_errors=True)
@@ -184,7 +195,7 @@ def main() -> None:
               f"{min(ratios):.2f}x worst")
     quiet = [r for r, c in enumerate(ceilings) if c >= 1.8]
     if quiet:
-        for name in executors:
+        for name in names:
             if name != "1 worker":
                 ratios = [walls["1 worker"][r] / walls[name][r] for r in quiet]
                 print(f"rounds with the ceiling >= 1.8x ({len(quiet)}): {name} "
