@@ -59,9 +59,22 @@ def machine_busy_s() -> float:
 
 
 def cpu_s() -> tuple[float, float]:
-    """CPU seconds (user + system) of this process and of its reaped children."""
+    """CPU seconds (user + system) of this process, and of its children: the reaped ones
+    (pool workers) plus the live ones (a LocalCluster's scheduler-side workers, nannies)."""
     me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime
+    live = 0.0
+    try:
+        import psutil  # a dependency of distributed
+
+        for c in psutil.Process().children(recursive=True):
+            try:
+                t = c.cpu_times()
+                live += t.user + t.system
+            except psutil.Error:
+                pass
+    except ImportError:
+        pass
+    return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime + live
 
 
 def timed(campaign: sweep.Campaign, root: Path, name: str, **kw) -> tuple[float, float, float, list]:
@@ -76,7 +89,7 @@ def timed(campaign: sweep.Campaign, root: Path, name: str, **kw) -> tuple[float,
     assert outcome.n_run == outcome.n_planned and outcome.n_failed == 0, outcome
     rows = sweep.comparable(sweep.read_results(out / sweep.RESULTS_FILE))
     mine = (c1[0] - c0[0]) + (c1[1] - c0[1])
-    others_cores = ((b1 - b0) - mine) / wall if "client" not in kw else math.nan
+    others_cores = ((b1 - b0) - mine) / wall
     return wall, c1[0] - c0[0], c1[1] - c0[1], others_cores, rows
 
 
@@ -159,7 +172,7 @@ def main() -> None:
             cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                    host="127.0.0.1", dashboard_address=None)
             client = Client(cluster)
-            client.submit(sweep.run_trial, campaign.plan()[0], pure=False).result()  # warm
+            client.run(sweep.run_trial, campaign.plan()[0])  # every worker imports, runs one
             print(f"dask LocalCluster (2 processes x 1 thread) up and warm in "
                   f"{time.perf_counter() - t0:.1f} s at {cluster.scheduler_address}; its ratios "
                   "are against the local round of the same number")
@@ -179,20 +192,22 @@ def main() -> None:
         ratio = best1 / min(w)
         i = w.index(min(w))
         cm, cw = cpus[name][i]
-        cpu = f"{1e3 * cm / n:.0f} + {1e3 * cw / n:.0f}" if "dask" not in name else \
-            f"{1e3 * cm / n:.0f} + (not seen)"
+        cpu = f"{1e3 * cm / n:.0f} + {1e3 * cw / n:.0f}"
         print(f"{name:<16}{min(w):>8.2f}{statistics.median(w):>10.2f}{n / min(w):>10.2f}"
               f"{ratio:>8.2f}{ratio / workers:>12.0%}{cpu:>28}")
     print("rows identical across executors: yes (wall-clock columns aside)")
     print(f"machine 2-process ceiling (busy loop): best {max(ceilings):.2f}x, median "
           f"{statistics.median(ceilings):.2f}x")
-    calm = [r for r in range(len(ceilings))
-            if max(other_load["1 worker"][r], other_load["2 workers"][r]) < 0.1]
-    if calm:
-        ratios = [walls["1 worker"][r] / walls["2 workers"][r] for r in calm]
-        print(f"rounds where other jobs used < 0.1 core during both local runs ({len(calm)}): "
-              f"2 workers {statistics.median(ratios):.2f}x median, {max(ratios):.2f}x best, "
-              f"{min(ratios):.2f}x worst")
+    for name in names[1:]:
+        calm = [r for r in range(args.rounds)
+                if max(other_load["1 worker"][r], other_load[name][r]) < 0.1]
+        if calm:
+            ratios = [walls["1 worker"][r] / walls[name][r] for r in calm]
+            print(f"{name}: rounds where other jobs used < 0.1 core in both runs ({len(calm)}): "
+                  f"{statistics.median(ratios):.2f}x median, {max(ratios):.2f}x best, "
+                  f"{min(ratios):.2f}x worst")
+        else:
+            print(f"{name}: no round without other jobs on the machine")
     quiet = [r for r, c in enumerate(ceilings) if c >= 1.8]
     if quiet:
         for name in names:

@@ -76,6 +76,8 @@ RESULTS_FILE = "results.parquet"
 JOURNAL_FILE = "results.journal.jsonl"
 CAMPAIGN_FILE = "sweep.json"
 FLUSH_EVERY_S = 10.0
+#: Trials per Dask task (at most).
+DASK_CHUNK = 4
 INSTALL_CLUSTER = "pip install 'tracker[cluster]'  (or: pip install 'dask[distributed]')"
 
 
@@ -524,29 +526,37 @@ def connect(scheduler: str):
         raise SweepInputError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
 
 
+def run_trials(trials: Sequence[Trial]) -> list[dict]:
+    """Several trials in one task (fewer scheduler round trips on a cluster)."""
+    return [run_trial(t) for t in trials]
+
+
 def _run_dask(todo: Sequence[Trial], client, on_row: Callable[[dict], None]) -> None:
-    """Keep the cluster busy (4 trials a worker thread in flight, at least 32; workers
-    may join during the run) and hand back rows as they finish."""
+    """Keep the cluster busy (4 tasks a worker thread in flight, at least 32; workers may
+    join during the run) and hand back rows as they finish. A task is a chunk of up to
+    ``DASK_CHUNK`` trials, fewer when that is needed to give every thread work."""
     from distributed import as_completed
 
     def threads() -> int:
         info = client.scheduler_info().get("workers", {})
-        return sum(int(w.get("nthreads", 1)) for w in info.values())
+        return max(1, sum(int(w.get("nthreads", 1)) for w in info.values()))
 
+    chunk = max(1, min(DASK_CHUNK, len(todo) // (4 * threads())))
     pending = iter(todo)
     ac = as_completed()
 
     def fill() -> None:
         while ac.count() < max(32, 4 * threads()):
-            t = next(pending, None)
-            if t is None:
+            batch = list(itertools.islice(pending, chunk))
+            if not batch:
                 return
-            ac.add(client.submit(run_trial, t, pure=False))
+            ac.add(client.submit(run_trials, batch, pure=False))
 
     fill()
     try:
         for f in ac:
-            on_row(f.result())
+            for row in f.result():
+                on_row(row)
             f.release()
             fill()
     except KeyboardInterrupt:
