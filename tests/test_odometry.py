@@ -184,3 +184,33 @@ def test_encoder_model_quantises_and_is_noise_free_with_k_zero():
     assert (left, right) == (round(3.7), round(-12.6))
     enc.reset()
     assert enc.ticks() == (0, 0)
+
+
+def test_propagate_equals_the_matrix_form():
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        pose = rng.normal(size=3)
+        a = rng.normal(size=(3, 3)) * 0.1
+        cov = a @ a.T
+        d_left, d_right = rng.normal(0.02, 0.02, size=2)
+        b, kl, kr = 0.3, 2e-5, 3e-5
+        fp, fd = odometry.jacobians(pose[2], d_left, d_right, b)
+        want = fp @ cov @ fp.T + fd @ odometry.wheel_noise(d_left, d_right, kl, kr) @ fd.T
+        new_pose, new_cov = odometry.propagate(pose, cov, d_left, d_right, wheelbase_m=b,
+                                               k_left_m=kl, k_right_m=kr)
+        np.testing.assert_allclose(new_cov, want, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(new_pose, odometry.step_pose(pose, d_left, d_right, b),
+                                   rtol=0, atol=1e-15)
+
+
+def test_wheel_travel_noise_is_fd_n_fd_transpose():
+    fp, fd = odometry.jacobians(0.4, 0.018, 0.025, 0.3)
+    want = fd @ odometry.wheel_noise(0.018, 0.025, 2e-5, 3e-5) @ fd.T
+    got = odometry.wheel_travel_noise(0.4, 0.018, 0.025, wheelbase_m=0.3, k_left_m=2e-5,
+                                      k_right_m=3e-5)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-18)
+
+
+def test_pose_jacobian_is_the_fp_of_jacobians():
+    fp, _ = odometry.jacobians(-2.1, 0.031, 0.012, 0.3)
+    np.testing.assert_array_equal(odometry.pose_jacobian(-2.1, 0.031, 0.012, 0.3), fp)

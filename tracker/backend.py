@@ -63,9 +63,10 @@ class EncoderModel:
 
     def advance(self, true_left_m: float, true_right_m: float) -> tuple[int, int]:
         """Add one step's true wheel travel; return cumulative (left, right) ticks."""
-        noise = self._rng.standard_normal(2)
-        for i, ds in enumerate((true_left_m, true_right_m)):
-            self._travel_m[i] += ds + noise[i] * math.sqrt(self._k[i] * abs(ds))
+        n_left, n_right = self._rng.standard_normal(2).tolist()
+        travel, (k_left, k_right) = self._travel_m, self._k
+        travel[0] += true_left_m + n_left * math.sqrt(k_left * abs(true_left_m))
+        travel[1] += true_right_m + n_right * math.sqrt(k_right * abs(true_right_m))
         return self.ticks()
 
     def ticks(self) -> tuple[int, int]:

@@ -334,11 +334,11 @@ class JointEstimator:
                 k_scale: float = 1.0) -> None:
         """Propagate with one step of wheel travel; ``k_scale`` inflates the wheel noise."""
         x = self._ekf.x
-        fp, fd = odometry.jacobians(float(x[2]), d_left_m, d_right_m, self._b)
-        self._F[:3, :3] = fp
-        # np.dot: the same bits as @ on these small matrices, at less cost per call.
-        self._Q[:3, :3] = np.dot(np.dot(fd, odometry.wheel_noise(
-            d_left_m, d_right_m, self._k[0] * k_scale, self._k[1] * k_scale)), fd.T)
+        theta = float(x[2])
+        self._F[:3, :3] = odometry.pose_jacobian(theta, d_left_m, d_right_m, self._b)
+        self._Q[:3, :3] = odometry.wheel_travel_noise(
+            theta, d_left_m, d_right_m, wheelbase_m=self._b,
+            k_left_m=self._k[0] * k_scale, k_right_m=self._k[1] * k_scale)
         if self.ctrv:
             self._F[3:, 3:] = ctrv_jacobian(x[3:], self._dt)
             self._Q[3:, 3:] = ctrv_process_noise(x[3:], self._dt, self._accel, self._yaw_accel)
