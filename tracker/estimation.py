@@ -199,11 +199,17 @@ def _residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
     return y
 
 
-class _JointEKF(ExtendedKalmanFilter):
-    """filterpy's EKF with the nonlinear prediction of this module."""
+class ModelEKF(ExtendedKalmanFilter):
+    """filterpy's ExtendedKalmanFilter whose prediction is a plain function.
 
-    def __init__(self, dim_x: int, step):
-        super().__init__(dim_x=dim_x, dim_z=2)
+    ``predict_x`` applies ``step(x, u) -> x'``; the caller sets ``F`` and ``Q`` (the
+    Jacobian and process noise at the current estimate) before each ``predict``, and
+    updates through filterpy's Joseph-form ``update``. Other modules build their
+    filters with this, so that filterpy is imported here only.
+    """
+
+    def __init__(self, dim_x: int, dim_z: int, step):
+        super().__init__(dim_x=dim_x, dim_z=dim_z)
         self._step = step
 
     def predict_x(self, u=0):
@@ -262,7 +268,7 @@ class JointEstimator:
         if not self.ctrv:
             self._F[3:, 3:] = cv_transition(self._dt)
             self._Q[3:, 3:] = cv_process_noise(self._dt, self._accel)
-        self._ekf = _JointEKF(n, self._step)
+        self._ekf = ModelEKF(n, 2, self._step)
         self._ekf.x = x0
         self._ekf.P = np.diag(sig**2)
         self._init_vel_sigma = ts

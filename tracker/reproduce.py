@@ -417,19 +417,13 @@ def ekf_redo(motion: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarr
       ``motion`` (index 0 is the prior at row 1, index k the posterior after k steps),
       ``z`` (n-1, 3) observations (row 0: nan), ``nees`` (n-1,) (index 0: prior).
     """
-    from filterpy.kalman import ExtendedKalmanFilter
-
-    class _SeedMotionEKF(ExtendedKalmanFilter):
-        def predict_x(self, u=0):
-            fx, fu = _unicycle_jacobians(self.x, u)
-            self.F = fx
-            self.Q = fu @ np.diag([EKF_STEP_SIGMA_M**2, EKF_TURN_SIGMA_RAD**2]) @ fu.T
-            self.x = _unicycle_step(self.x, u)
+    from tracker.estimation import ModelEKF
 
     truth = motion.copy()
     truth[:, 2] = wrap_angle_array(truth[:, 2])
     R = EKF_MEAS_VARIANCE * np.eye(3)
-    ekf = _SeedMotionEKF(dim_x=3, dim_z=3)
+    ekf = ModelEKF(3, 3, _unicycle_step)
+    sigma_u = np.diag([EKF_STEP_SIGMA_M**2, EKF_TURN_SIGMA_RAD**2])
     # An honest prior: the initial estimate is drawn from N(truth, P0).
     ekf.x = truth[1] + math.sqrt(EKF_P0_DIAG) * rng.standard_normal(3)
     ekf.x[2] = wrap_angle(ekf.x[2])
@@ -441,6 +435,8 @@ def ekf_redo(motion: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarr
         d = truth[k + 1, :2] - truth[k, :2]
         u_true = np.array([math.hypot(*d), wrap_angle(truth[k + 1, 2] - truth[k, 2])])
         u = u_true + rng.standard_normal(2) * (EKF_STEP_SIGMA_M, EKF_TURN_SIGMA_RAD)
+        fx, fu = _unicycle_jacobians(ekf.x, u)
+        ekf.F, ekf.Q = fx, fu @ sigma_u @ fu.T
         ekf.predict(u=u)
         z = truth[k + 1] + rng.standard_normal(3) * math.sqrt(EKF_MEAS_VARIANCE)
         z[2] = wrap_angle(z[2])
