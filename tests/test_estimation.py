@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from common import monte_carlo_odometry
 from scipy.stats import chi2
 
 from tracker import estimation, odometry, runner, scenario
-from tracker.backend import EncoderModel
 from tracker.estimation import JointEstimator
 from tracker.sensing import Observation
 from tracker.state import Pose2D, wrap_angle
@@ -330,24 +330,6 @@ def test_ekf_is_consistent_on_the_honest_case_nees_and_nis_within_chi_square_bou
         assert lo < anis[i - 1] < hi
 
 
-def monte_carlo_odometry(d_left, d_right, n, k, M, seed):
-    """End poses (M, 3) of dead reckoning from EncoderModel ticks over n equal steps
-    (as in test_odometry.py, fine encoders so that quantisation does not enter)."""
-    ticks_per_rev, r_w, b = 1 << 40, 0.05, 0.3
-    rng = np.random.default_rng(seed)
-    ticks = np.zeros((M, n + 1, 2))
-    for m in range(M):
-        enc = EncoderModel(wheel_radius_m=r_w, ticks_per_rev=ticks_per_rev, k_left_m=k,
-                           k_right_m=k, rng=rng)
-        ticks[m, 1:] = [enc.advance(d_left, d_right) for _ in range(n)]
-    travel = np.diff(ticks, axis=1) * (2 * math.pi * r_w / ticks_per_rev)
-    pose = np.zeros((M, 3))
-    for i in range(n):
-        dl, dr = travel[:, i, 0], travel[:, i, 1]
-        ds, dth = 0.5 * (dr + dl), (dr - dl) / b
-        thm = pose[:, 2] + 0.5 * dth
-        pose += np.column_stack([ds * np.cos(thm), ds * np.sin(thm), dth])
-    return pose
 
 
 def test_first_order_odometry_covariance_is_overconfident_over_long_distances():

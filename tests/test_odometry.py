@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+from common import monte_carlo_odometry
 from scipy.stats import chi2, norm
 
 from tracker import odometry
@@ -105,28 +106,6 @@ def test_straight_line_propagation_matches_chong_kleeman(heading):
     assert abs(robot[0, 1]) < 1e-12 and abs(robot[0, 2]) < 1e-12
 
 
-def monte_carlo_odometry(d_left, d_right, n, k, M, seed):
-    """End poses (M, 3) of dead reckoning from EncoderModel ticks over n equal steps."""
-    ticks_per_rev = 1 << 40  # 3e-13 m per tick: quantisation far below the noise
-    r_w = 0.05
-    mpt = 2 * math.pi * r_w / ticks_per_rev
-    rng = np.random.default_rng(seed)
-    ticks = np.zeros((M, n + 1, 2))
-    for m in range(M):
-        enc = EncoderModel(wheel_radius_m=r_w, ticks_per_rev=ticks_per_rev, k_left_m=k,
-                           k_right_m=k, rng=rng)
-        ticks[m, 1:] = [enc.advance(d_left, d_right) for _ in range(n)]
-    travel = np.diff(ticks, axis=1) * mpt
-    # The midpoint update of odometry.step_pose, vectorised over the M runs.
-    pose = np.zeros((M, 3))
-    for i in range(n):
-        dl, dr = travel[:, i, 0], travel[:, i, 1]
-        ds, dth = 0.5 * (dr + dl), (dr - dl) / B
-        thm = pose[:, 2] + 0.5 * dth
-        pose[:, 0] += ds * np.cos(thm)
-        pose[:, 1] += ds * np.sin(thm)
-        pose[:, 2] += dth
-    return pose
 
 
 def _variance_bounds(sigma2, M, p):

@@ -5,20 +5,11 @@ import math
 
 import numpy as np
 import pytest
+from common import CONTRACT_COLUMNS, CONTRACT_METRICS
 
 from tracker import odometry, runner, scenario
 from tracker.backend import IdealBackend, SimulationError
 
-CONTRACT_COLUMNS = (
-    "t_s, robot_x_m, robot_y_m, robot_theta_rad, target_x_m, target_y_m, target_theta_rad, "
-    "est_robot_x_m, est_robot_y_m, est_robot_theta_rad, est_target_x_m, est_target_y_m, "
-    "est_robot_cov_xx_m2, est_robot_cov_xy_m2, est_robot_cov_yy_m2, odo_x_m, odo_y_m, "
-    "odo_theta_rad, range_m, los_rad, cmd_v_mps, cmd_omega_radps").split(", ")
-CONTRACT_METRICS = (
-    "captured", "capture_time_s", "min_range_m", "final_range_m", "path_length_m",
-    "robot_pos_rmse_m", "target_pos_rmse_m", "odometry_final_error_m", "nees_robot_mean",
-    "nis_mean", "ellipse95_coverage_robot", "n_control_steps", "n_physics_steps",
-    "loop_wall_time_s", "realtime_factor")
 WALL_CLOCK = ("loop_wall_time_s", "realtime_factor")
 
 #: Every random stream in use: OU target, sensor noise and dropouts, encoders, the
