@@ -123,7 +123,8 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
     est_cfg = scenario.estimation
     r_w, base = world.wheel_radius_m, world.wheelbase_m
     ticks_per_rev = scenario.odometry.ticks_per_rev
-    metres_per_tick = 2.0 * math.pi * r_w / ticks_per_rev
+    metres_per_tick = odometry.ticks_to_travel_m(1, wheel_radius_m=r_w,
+                                                 ticks_per_rev=ticks_per_rev)
     k_left, k_right = scenario.odometry.k_left_m, scenario.odometry.k_right_m
 
     maneuver = Maneuver(scenario.target, dt, streams["maneuver"])
@@ -254,7 +255,11 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
             th_t = g_target.theta_rad
             g_target_vel = (target_twist.v_mps * math.cos(th_t),
                             target_twist.v_mps * math.sin(th_t))
-        rng_m, psi = kinematics.line_of_sight(g_robot, g_target)
+        if g_target is step.target:
+            # Guidance on truth: row k already holds this line of sight.
+            rng_m, psi = float(cols["range_m"][k]), float(cols["los_rad"][k])
+        else:
+            rng_m, psi = kinematics.line_of_sight(g_robot, g_target)
         twist = guidance.command(robot_theta_rad=g_robot.theta_rad, range_m=rng_m,
                                  psi_rad=psi, target_vel_mps=g_target_vel)
         wheels = twist_to_wheel_speeds(twist, wheel_radius_m=r_w, wheelbase_m=base,
