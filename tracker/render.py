@@ -44,6 +44,7 @@ import numpy as np  # noqa: E402
 
 from tracker import overlay  # noqa: E402
 from tracker.runner import RunResult  # noqa: E402
+from tracker.state import wrap_angle_array  # noqa: E402
 
 CAMERAS = ("tracking", "oblique")  # and any camera named in the model
 DEFAULT_SIZE = (640, 480)
@@ -331,7 +332,7 @@ def ideal_qpos(model: mujoco.MjModel, result: RunResult) -> np.ndarray:
         # wheel angles from the increments: forward travel and turn of each step
         dx, dy = np.diff(x, prepend=x[0]), np.diff(y, prepend=y[0])
         ds = dx * np.cos(th) + dy * np.sin(th)
-        dth = np.mod(np.diff(th, prepend=th[0]) + np.pi, 2 * np.pi) - np.pi
+        dth = wrap_angle_array(np.diff(th, prepend=th[0]))
         for joint, sign in ((world.LEFT_WHEEL_JOINT, -1.0), (world.RIGHT_WHEEL_JOINT, 1.0)):
             wid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, prefix + joint)
             travel = np.cumsum(ds + sign * 0.5 * base * dth)
