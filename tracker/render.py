@@ -268,11 +268,20 @@ class _Text:
         """(height, width) uint16 alpha in 0..255 of ``text`` (non-ASCII shown as '?')."""
         codes = np.frombuffer(text.encode("ascii", "replace"), np.uint8).astype(int)
         codes = np.clip(codes, self._FIRST, self._LAST) - self._FIRST
-        adv, pad = self.advance, self._PAD
-        out = np.zeros((self.height, adv * len(codes) + 2 * pad), np.uint16)
-        for j, c in enumerate(codes):
-            cell = out[:, j * adv:j * adv + adv + 2 * pad]
-            np.maximum(cell, self._atlas[c], out=cell)
+        adv, pad, h = self.advance, self._PAD, self.height
+        cell = adv + 2 * pad
+        out = np.zeros((h, adv * len(codes) + 2 * pad), np.uint16)
+        # Cells overlap their neighbours; every m-th cell does not, so each of the m
+        # phases is one row of abutting tiles, laid in with a single maximum.
+        m = -(-cell // adv)
+        for phase in range(min(m, len(codes))):
+            tiles = self._atlas[codes[phase::m]]  # (q, h, cell)
+            q = tiles.shape[0]
+            row = np.zeros((h, q, m * adv), np.uint16)
+            row[:, :, :cell] = tiles.transpose(1, 0, 2)
+            x0 = phase * adv
+            w = min(row.shape[1] * row.shape[2], out.shape[1] - x0)
+            np.maximum(out[:, x0:x0 + w], row.reshape(h, -1)[:, :w], out=out[:, x0:x0 + w])
         return out
 
 
@@ -475,7 +484,7 @@ class _Panel:
         if base != self._base:
             self._base, self._written = base, 0
         needed = int(np.searchsorted(self.seg_b, i, side="right"))  # segments ending <= i
-        if base + needed + 3 * ELLIPSE_SEGMENTS + 16 > scene.maxgeom:
+        if base + needed + 4 * ELLIPSE_SEGMENTS + 16 > scene.maxgeom:
             raise RenderError(f"scene has room for {scene.maxgeom} geoms, overlays need more")
         if needed > self._written:
             seg = _GeomWriter(scene, base + self._written)
@@ -514,14 +523,14 @@ class _Panel:
             for k in range(n_seg):
                 dyn.segment(outline[k], outline[k + 1], rgba, 2.0)
             # the fill lies on the floor, under the bodies, so it does not tint them
-            dyn.disc(cx, cy, sa, sb, ang, _Z_FILL_M, (*rgba[:3], 0.18))
-            dyn.sphere((cx, cy, _Z_ELLIPSE_M), 0.04, rgba)
+            dyn.fan((cx, cy, _Z_FILL_M), outline, (*rgba[:3], 0.18))
+            dyn.marker((cx, cy, _Z_ELLIPSE_M), 0.04, rgba)
         # the latest measurement, for a moment
         j = np.searchsorted(self.meas_rows, i, side="right") - 1
         if j >= 0 and i - self.meas_rows[j] < self.meas_persist:
             r = self.meas_rows[j]
             ok = t["gate_accepted"][r] != 0.0
-            dyn.sphere((self.meas[r, 0], self.meas[r, 1], 0.06), 0.07,
+            dyn.marker((self.meas[r, 0], self.meas[r, 1], 0.06), 0.07,
                        _RGBA["accepted" if ok else "rejected"])
         scene.ngeom = dyn.slot
 
@@ -559,6 +568,9 @@ class _GeomWriter:
 
     _EYE = np.eye(3).ravel()
     _ZERO = np.zeros(3)
+    _UNIT = np.array([1.0, 1.0, 0.0])
+    _DIAMOND = np.array([math.sqrt(0.5), -math.sqrt(0.5), 0.0,
+                         math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0, 0.0, 1.0])
 
     def __init__(self, scene: mujoco.MjvScene, start: int):
         self.scene, self.slot = scene, start
@@ -573,15 +585,31 @@ class _GeomWriter:
         g = self._next(mujoco.mjtGeom.mjGEOM_LINE, self._ZERO, self._ZERO, self._EYE, rgba)
         mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_LINE, width_px, a, b)
 
-    def sphere(self, pos, radius: float, rgba) -> None:
-        self._next(mujoco.mjtGeom.mjGEOM_SPHERE, np.array([radius, 0.0, 0.0]),
-                   np.asarray(pos, float), self._EYE, rgba)
+    def marker(self, pos, radius: float, rgba) -> None:
+        """A flat diamond (a box turned 45 degrees) of half-diagonal about ``radius``.
 
-    def disc(self, cx, cy, a, b, angle, z, rgba) -> None:
-        c, s = math.cos(angle), math.sin(angle)
-        mat = np.array([c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0])
-        self._next(mujoco.mjtGeom.mjGEOM_ELLIPSOID, np.array([max(a, 1e-3), max(b, 1e-3), 1e-3]),
-                   np.array([cx, cy, z]), mat, rgba)
+        12 triangles where a sphere has some 900: software GL pays per triangle.
+        """
+        half = 0.75 * radius
+        self._next(mujoco.mjtGeom.mjGEOM_BOX, np.array([half, half, 0.3 * half]),
+                   np.asarray(pos, float), self._DIAMOND, rgba)
+
+    def fan(self, centre, rim: np.ndarray, rgba) -> None:
+        """A flat polygon filled as a fan of triangles from ``centre`` over ``rim``.
+
+        ``rim`` is (n + 1, 3) with the last point repeating the first; the fan lies in
+        the plane z = centre z. An mjGEOM_TRIANGLE has corners pos, pos + mat[:, 0]
+        * size[0] and pos + mat[:, 1] * size[1]; transparent geoms are drawn twice,
+        and n small triangles cost a fraction of a flattened ellipsoid's sphere mesh.
+        """
+        pos = np.asarray(centre, float)
+        d = rim[:, :2] - pos[:2]
+        mat = np.zeros(9)
+        mat[8] = 1.0
+        for k in range(len(rim) - 1):
+            mat[0], mat[3] = d[k]
+            mat[1], mat[4] = d[k + 1]
+            self._next(mujoco.mjtGeom.mjGEOM_TRIANGLE, self._UNIT, pos, mat, rgba)
 
 
 # ---- the video -------------------------------------------------------------------
