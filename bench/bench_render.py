@@ -13,9 +13,10 @@ then, alternating R times so both see the same machine load:
   state, the tracking camera, overlays in the scene, rendering, the caption, and
   H.264 encoding through imageio-ffmpeg, up to the closed MP4 file.
 
-Prints frames/s of each (median of R), the pipeline's frame loop alone and end to
-end (with its setup: compiling the model, making the GL context), and the ratio
-pipeline/bare; the target is at least 0.8. Shadows and reflections are off unless
+Each repeat is a pair, bare then pipeline or pipeline then bare in turn. Prints
+frames/s of each (median of R), the pipeline's frame loop alone and end to end (with
+its setup: compiling the model, making the GL context), and the ratio pipeline/bare
+as the median of the R pairs' ratios with their range; the target is at least 0.8. Shadows and reflections are off unless
 ``--shadows``. On a shared machine wall-clock rates move with the load, so it also
 prints CPU milliseconds per frame (this process and its threads, plus the ffmpeg
 child for the pipeline): their ratio is what the pipeline costs on a machine with no
@@ -92,7 +93,7 @@ def interleaved_cpu(result: runner.RunResult, cfg: render.VideoConfig, n_frames:
     writer = imageio_ffmpeg.write_frames(
         str(path), (cfg.width, cfg.height), fps=cfg.fps, codec="libx264", quality=None,
         macro_block_size=2, ffmpeg_log_level="error",
-        output_params=["-crf", str(cfg.crf), "-preset", cfg.preset, "-threads", "1"])
+        output_params=cfg.ffmpeg_output_params())
     writer.send(None)
     bare_s = pipe_s = 0.0
     ch0 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -123,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default=str(SCENARIO_DIR / "pn_straight_target.toml"))
     ap.add_argument("--backend", choices=("ideal", "physics"), default="ideal")
     ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--size", default="640x480")
     ap.add_argument("--shadows", action="store_true")
     ap.add_argument("--preset", default=render.VideoConfig().preset, help="x264 preset")
@@ -145,25 +146,34 @@ def main(argv: list[str] | None = None) -> int:
     bare, loop, end_to_end, sizes, bare_cpu, pipe_cpu = [], [], [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for rep in range(args.repeats):
-            fps, cpu = bare_fps(result, cfg, n)
-            bare.append(fps)
-            bare_cpu.append(cpu)
-            c0 = _cpu_s()
-            stats = render.write_video(result, Path(tmp) / "bench.mp4", cfg, n_frames=n)
-            pipe_cpu.append(1e3 * (_cpu_s() - c0) / n)
-            loop.append(stats.fps_frames)
-            end_to_end.append(stats.fps_rendered)
-            sizes.append(stats.size_bytes)
+            # a pair per repeat, the order swapped every other repeat, so a change of
+            # machine load between the two halves of a pair does not favour either
+            for part in (("bare", "pipeline") if rep % 2 == 0 else ("pipeline", "bare")):
+                if part == "bare":
+                    fps, cpu = bare_fps(result, cfg, n)
+                    bare.append(fps)
+                    bare_cpu.append(cpu)
+                else:
+                    c0 = _cpu_s()
+                    stats = render.write_video(result, Path(tmp) / "bench.mp4", cfg, n_frames=n)
+                    pipe_cpu.append(1e3 * (_cpu_s() - c0) / n)
+                    loop.append(stats.fps_frames)
+                    end_to_end.append(stats.fps_rendered)
+                    sizes.append(stats.size_bytes)
             print(f"  repeat {rep + 1}: bare {bare[-1]:6.1f} fps   pipeline {loop[-1]:6.1f} fps "
                   f"(end to end {end_to_end[-1]:6.1f})   ratio {loop[-1] / bare[-1]:.2f}   "
                   f"CPU ms/frame {bare_cpu[-1]:.1f} vs {pipe_cpu[-1]:.1f}")
         ibare, ipipe = interleaved_cpu(result, cfg, n, Path(tmp) / "interleaved.mp4")
+    ratios = [p_ / b_ for p_, b_ in zip(loop, bare, strict=True)]
     b, p, e = (statistics.median(v) for v in (bare, loop, end_to_end))
     bc, pc = statistics.median(bare_cpu), statistics.median(pipe_cpu)
     print(f"bare Renderer.render      {b:7.1f} frames/s (median)")
     print(f"video pipeline            {p:7.1f} frames/s (median; render+overlays+caption+H.264)")
     print(f"  end to end incl. setup  {e:7.1f} frames/s")
-    print(f"ratio pipeline / bare     {p / b:7.2f}   (target >= {TARGET_RATIO})")
+    r = statistics.median(ratios)
+    print(f"ratio pipeline / bare     {r:7.2f}   median of {len(ratios)} pairs (range "
+          f"{min(ratios):.2f}-{max(ratios):.2f}; target >= {TARGET_RATIO}: "
+          f"{'met' if r >= TARGET_RATIO else 'NOT met'})")
     print(f"CPU per frame (blocks)    {bc:7.1f} ms bare, {pc:.1f} ms pipeline (setup included) "
           f"-> ratio {bc / pc:.2f}")
     print(f"CPU per frame (interleaved, frame by frame, setup excluded) {ibare:.1f} ms bare, "
