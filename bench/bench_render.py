@@ -16,11 +16,11 @@ then, alternating R times so both see the same machine load:
 Each repeat is a pair, bare then pipeline or pipeline then bare in turn. Prints
 frames/s of each (median of R), the pipeline's frame loop alone and end to end (with
 its setup: compiling the model, making the GL context), and the ratio pipeline/bare
-as the median of the R pairs' ratios with their range; the target is at least 0.8. Shadows and reflections are off unless
-``--shadows``. On a shared machine wall-clock rates move with the load, so it also
-prints CPU milliseconds per frame (this process and its threads, plus the ffmpeg
-child for the pipeline): their ratio is what the pipeline costs on a machine with no
-idle core.
+as the median of the R pairs' ratios with their range; the target is at least 0.8.
+Shadows and reflections are off unless ``--shadows``. On a shared machine
+wall-clock rates move with the load, so it also prints CPU milliseconds per frame
+(this process and its threads, plus the ffmpeg child for the pipeline): their ratio
+is what the pipeline costs on a machine with no idle core.
 """
 
 from __future__ import annotations
