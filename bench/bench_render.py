@@ -7,11 +7,12 @@ Usage:
 One run of a scenario (default the bundled ``pn_straight_target``) is made once;
 then, alternating R times so both see the same machine load:
 
-- bare: ``update_scene`` + ``render`` of the same compiled model, size, camera and
-  render flags, N times, nothing else (the most mujoco can give);
+- bare: ``update_scene`` + ``render`` of the same N frames (model posed at each
+  frame's row, the same tracking camera, size and render flags) without overlays,
+  caption or encoding: the most mujoco can give;
 - pipeline: :func:`tracker.render.write_video` of the first N frames: setting the
   state, the tracking camera, overlays in the scene, rendering, the caption, and
-  H.264 encoding through imageio-ffmpeg, up to the closed MP4 file.
+  H.264 encoding by ffmpeg (render.H264Writer), up to the closed MP4 file.
 
 Each repeat is a pair, bare then pipeline or pipeline then bare in turn. Prints
 frames/s of each (median of R), the pipeline's frame loop alone and end to end (with
@@ -50,7 +51,10 @@ def _cpu_s() -> float:
 
 def bare_fps(result: runner.RunResult, cfg: render.VideoConfig, n_frames: int
              ) -> tuple[float, float]:
-    """update_scene + render only, with the scene the pipeline draws (mid-run state).
+    """update_scene + render only, of the frames the pipeline draws (without overlays).
+
+    Frame k poses the model at frame k's row (``mj_kinematics``, 0.04 ms) and points
+    the tracking camera as the pipeline does, so both draw the same views.
 
     Returns (frames per wall second, CPU ms per frame).
     """
@@ -58,15 +62,15 @@ def bare_fps(result: runner.RunResult, cfg: render.VideoConfig, n_frames: int
     try:
         panel = vr.panels[0]
         rd = vr.renderer(panel)
-        k = vr.n_frames // 2
-        panel.set_state(k)
-        cam = panel.mjv_camera(k, render.mujoco.MjvCamera())
-        rd.update_scene(panel.data, camera=cam)
+        cam = render.mujoco.MjvCamera()
+        panel.set_state(0)
+        rd.update_scene(panel.data, camera=panel.mjv_camera(0, cam))
         vr._set_flags(rd.scene)
         rd.render()  # warm up
         t0, c0 = time.perf_counter(), _cpu_s()
-        for _ in range(n_frames):
-            rd.update_scene(panel.data, camera=cam)
+        for k in range(n_frames):
+            panel.set_state(k)
+            rd.update_scene(panel.data, camera=panel.mjv_camera(k, cam))
             vr._set_flags(rd.scene)
             rd.render()
         return n_frames / (time.perf_counter() - t0), 1e3 * (_cpu_s() - c0) / n_frames
@@ -82,7 +86,6 @@ def interleaved_cpu(result: runner.RunResult, cfg: render.VideoConfig, n_frames:
     by the pipeline (state, overlays, caption) and handed to the H.264 writer. The
     encoder's CPU (the ffmpeg child) is added when it has finished.
     """
-    import imageio_ffmpeg
     import mujoco
 
     bare_vr = render.VideoRenderer([result], cfg)
@@ -90,11 +93,7 @@ def interleaved_cpu(result: runner.RunResult, cfg: render.VideoConfig, n_frames:
     panel = bare_vr.panels[0]
     rd = bare_vr.renderer(panel)
     cam = mujoco.MjvCamera()
-    writer = imageio_ffmpeg.write_frames(
-        str(path), (cfg.width, cfg.height), fps=cfg.fps, codec="libx264", quality=None,
-        macro_block_size=2, ffmpeg_log_level="error",
-        output_params=cfg.ffmpeg_output_params())
-    writer.send(None)
+    writer = render.H264Writer(path, cfg.width, cfg.height, cfg)
     bare_s = pipe_s = 0.0
     ch0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
@@ -106,7 +105,7 @@ def interleaved_cpu(result: runner.RunResult, cfg: render.VideoConfig, n_frames:
             rd.render()
             bare_s += time.process_time() - c
             c = time.process_time()
-            writer.send(vr.frame(k))
+            writer.write(vr.frame(k))
             pipe_s += time.process_time() - c
     finally:
         c = time.process_time()
@@ -171,8 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"video pipeline            {p:7.1f} frames/s (median; render+overlays+caption+H.264)")
     print(f"  end to end incl. setup  {e:7.1f} frames/s")
     r = statistics.median(ratios)
-    print(f"ratio pipeline / bare     {r:7.2f}   median of {len(ratios)} pairs (range "
-          f"{min(ratios):.2f}-{max(ratios):.2f}; target >= {TARGET_RATIO}: "
+    print(f"ratio pipeline / bare     {r:7.3f}   median of {len(ratios)} pairs (range "
+          f"{min(ratios):.3f}-{max(ratios):.3f}; target >= {TARGET_RATIO}: "
           f"{'met' if r >= TARGET_RATIO else 'NOT met'})")
     print(f"CPU per frame (blocks)    {bc:7.1f} ms bare, {pc:.1f} ms pipeline (setup included) "
           f"-> ratio {bc / pc:.2f}")

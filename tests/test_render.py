@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from tracker import cli, runner, scenario
+from tracker import cli, runner, scenario, world
 from tracker.cli import SCENARIO_DIR
 
 try:  # sets MUJOCO_GL=egl before mujoco loads
@@ -185,3 +185,81 @@ def test_cli_run_writes_video_and_recording(tmp_path):
     assert frames.shape == (16, 120, 160, 3)
     assert (out / "run.rrd").stat().st_size > 0
     assert (out / "trajectory.csv").exists()
+
+
+# -- overlay geoms: closed forms, and the bulk writer against mjv_initGeom ------------
+
+
+def test_line_geoms_run_from_a_to_b_with_an_orthonormal_frame():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(40, 3))
+    b = a + rng.normal(size=(40, 3))
+    b[:5, :2] = a[:5, :2]  # vertical segments take the other helper axis
+    b[5] = a[5]            # and a zero-length one
+    g = render._Geoms.segments(a, b.copy(), np.full(40, 2.0), np.ones((40, 4)))
+    mat = g.mat.reshape(-1, 3, 3)
+    np.testing.assert_allclose(g.pos + g.size[:, 2:3] * mat[:, :, 2], b, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("kji,kjl->kil", mat, mat), np.tile(np.eye(3), (40, 1, 1)),
+                               atol=1e-12)
+    assert np.all(g.size[:, :2] == 2.0) and g.size[5, 2] == 0.0
+    assert np.all(g.type == mujoco.mjtGeom.mjGEOM_LINE)
+
+
+def test_fan_triangles_cover_the_polygon_from_its_centre():
+    u = np.linspace(0.0, 2.0 * math.pi, 9)
+    rim = np.stack([2.0 + 3.0 * np.cos(u), -1.0 + 0.5 * np.sin(u), np.full(9, 0.1)], axis=-1)
+    g = render._Geoms.fans(np.array([[2.0, -1.0, 0.1]]), [rim], np.array([[1, 0, 0, 0.2]]))
+    assert len(g) == 8 and np.all(g.type == mujoco.mjtGeom.mjGEOM_TRIANGLE)
+    mat = g.mat.reshape(-1, 3, 3)
+    # corners of triangle k: pos, pos + size[0] * mat[:, 0], pos + size[1] * mat[:, 1]
+    np.testing.assert_allclose(g.pos + g.size[:, 0:1] * mat[:, :, 0], rim[:-1], atol=1e-12)
+    np.testing.assert_allclose(g.pos + g.size[:, 1:2] * mat[:, :, 1], rim[1:], atol=1e-12)
+    # the fan's area is the polygon's (shoelace)
+    e1, e2 = mat[:, :2, 0], mat[:, :2, 1]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum()
+    x, y = rim[:, 0], rim[:, 1]
+    assert area == pytest.approx(0.5 * abs(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1])))
+
+
+@pytest.mark.parametrize("k", [0, 7, 25, 60])
+def test_bulk_geom_writes_equal_mjv_initGeom_one_by_one(k):
+    """The numpy view of the geom buffer writes what mjv_initGeom writes (no GL needed)."""
+    sc = scenario.load(SCENARIO_DIR / "circling_target.toml")
+    result = runner.run(scenario.with_overrides(sc, {"duration_s": 3.0}, source="test"))
+    model = world.compile_model(result.scenario)
+    times = np.arange(61) / 20.0
+    scenes = []
+    for bulk in (True, False):
+        panel = render._Panel(result, model, render.VideoConfig(fps=20.0), times, "ideal")
+        scene = mujoco.MjvScene(model, maxgeom=2000)
+        panel._store = render._SceneGeoms(scene, records=bulk)
+        assert panel._store.bulk is bulk
+        i = panel.set_state(k)
+        mujoco.mjv_updateScene(model, panel.data, mujoco.MjvOption(), None,
+                               panel.mjv_camera(k, mujoco.MjvCamera()),
+                               mujoco.mjtCatBit.mjCAT_ALL, scene)
+        panel.add_overlays(scene, i, panel.pixels_per_metre(k))
+        scenes.append(scene)
+    fast, slow = scenes
+    assert fast.ngeom == slow.ngeom > 0
+    fields = ("type", "size", "pos", "mat", "rgba", "category", "objtype", "objid", "segid",
+              "dataid", "matid", "texid", "emission", "specular", "shininess", "label")
+    for j in range(fast.ngeom):
+        for f in fields:
+            assert np.array_equal(np.asarray(getattr(fast.geoms[j], f)),
+                                  np.asarray(getattr(slow.geoms[j], f))), (j, f)
+
+
+def test_h264_writer_refuses_a_wrong_frame_and_reports_ffmpeg_failures(tmp_path):
+    cfg = render.VideoConfig(**SMALL)
+    w = render.H264Writer(tmp_path / "ok.mp4", 160, 120, cfg)
+    with pytest.raises(ValueError, match=r"\(120, 160, 3\) uint8"):
+        w.write(np.zeros((120, 161, 3), np.uint8))
+    w.write(np.zeros((120, 160, 3), np.uint8))
+    w.close()
+    assert (tmp_path / "ok.mp4").stat().st_size > 0
+    bad = render.H264Writer(tmp_path / "no" / "such" / "dir.mp4", 160, 120, cfg)
+    with pytest.raises(render.RenderError, match="ffmpeg"):
+        for _ in range(200):  # ffmpeg fails to open its output; a write or the close says so
+            bad.write(np.zeros((120, 160, 3), np.uint8))
+        bad.close()

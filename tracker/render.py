@@ -16,9 +16,9 @@ estimates), zooming so that all stay in frame (``camera="tracking"``); ``"obliqu
 is the same from 60 degrees; a camera of the model (``top_down``, ``robot_follow``,
 ``target_follow``) can be used as is.
 
-Frames go to ffmpeg (imageio-ffmpeg, libx264) from a writer thread, so encoding
-overlaps rendering. Sinks observe: nothing here changes a run. ``MUJOCO_GL`` is set
-to ``egl`` before mujoco is imported unless the user set it.
+Frames go to ffmpeg (imageio-ffmpeg's binary, libx264) from a writer thread, so
+encoding overlaps rendering. Sinks observe: nothing here changes a run.
+``MUJOCO_GL`` is set to ``egl`` before mujoco is imported unless the user set it.
 """
 
 from __future__ import annotations
@@ -62,6 +62,8 @@ ELLIPSE_SEGMENTS = 24
 ELLIPSE_MIN_SEGMENTS = 8
 #: How long (s) the latest measurement stays drawn.
 MEASUREMENT_PERSIST_S = 0.4
+#: Half-diagonals (m) of the flat diamond markers: estimate centres, measurements.
+DIAMOND_RADIUS_M = {"estimate": 0.04, "measurement": 0.07}
 
 _RGBA = {k: np.array(v, np.float32) for k, v in {
     "robot": (0.16, 0.35, 0.86, 1.0),
@@ -88,6 +90,11 @@ _LINE_PX = {"robot": 3.0, "target": 3.0, "odometry": 2.0, "robot_estimate": 2.0,
 _Z_PATH_M = 0.004      # paths and line of sight, just above the floor and patches
 _Z_ELLIPSE_M = 0.11    # ellipse outlines above the chassis, so a small one is not hidden
 _Z_FILL_M = 0.003      # ellipse fills on the floor
+#: A diamond of half-diagonal 1 around the origin, closed (the rim of a marker's fan).
+_DIAMOND = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0],
+                     [1.0, 0.0, 0.0]])
+_LINE = int(mujoco.mjtGeom.mjGEOM_LINE)
+_TRIANGLE = int(mujoco.mjtGeom.mjGEOM_TRIANGLE)
 
 
 class RenderError(RuntimeError):
@@ -394,14 +401,16 @@ class _Panel:
         self.paths = {b: _fill_gaps(np.stack([t[cx], t[cy], np.full(n, _Z_PATH_M)], axis=-1))
                       for b, (cx, cy) in _PATH_BODIES.items()}
         self._path_segments()
+        self._store: _SceneGeoms | None = None  # the scene the overlays go into
         self._base = -1      # scene.ngeom after update_scene, when the cache was made
         self._written = 0    # path segments already in the scene's spare geoms
         self.ellipses = {b: overlay.ellipse_axes(t, b) for b in ("robot", "target")}
         self.meas = overlay.measured_points(t, result.scenario.sensor.bearing_frame)
         self.meas_rows = np.flatnonzero(np.all(np.isfinite(self.meas), axis=1))
         self.meas_persist = max(1, round(MEASUREMENT_PERSIST_S / dt))
-        self.ellipse_units = {n: np.linspace(0.0, 2.0 * math.pi, n + 1)
-                              for n in range(ELLIPSE_MIN_SEGMENTS, ELLIPSE_SEGMENTS + 1)}
+        units = {n: np.linspace(0.0, 2.0 * math.pi, n + 1)
+                 for n in range(ELLIPSE_MIN_SEGMENTS, ELLIPSE_SEGMENTS + 1)}
+        self.ellipse_units = {n: (np.cos(u), np.sin(u), _DIAMOND) for n, u in units.items()}
         self.caption_px = caption_px
         self.camera = self._camera()
         self.named_camera = None
@@ -483,7 +492,15 @@ class _Panel:
             seg_body.append(np.full(len(v) - 1, k))
         a, b, body = (np.concatenate(x) for x in (seg_a, seg_b, seg_body))
         order = np.argsort(b, kind="stable")
-        self.seg_a, self.seg_b, self.seg_body = a[order], b[order], body[order]
+        a, b, body = a[order], b[order], body[order]
+        self.seg_b = b  # row at which each segment is complete
+        names = list(self.paths)
+        pts = [self.paths[n] for n in names]
+        start = np.array([pts[k][r] for k, r in zip(body, a, strict=True)]).reshape(-1, 3)
+        end = np.array([pts[k][r] for k, r in zip(body, b, strict=True)]).reshape(-1, 3)
+        self.path_geoms = _Geoms.segments(
+            start, end, np.array([_LINE_PX[names[k]] for k in body]),
+            np.array([_RGBA[names[k]] for k in body]).reshape(-1, 4))
 
     def pixels_per_metre(self, k: int) -> float:
         """On-floor scale of frame k (inf for a named camera: draw at full detail)."""
@@ -501,59 +518,81 @@ class _Panel:
         segment never changes once drawn and update_scene leaves the geoms past its
         own untouched, so each is written once: this panel owns its scene.
         """
+        if self._store is None or self._store.scene is not scene:
+            self._store, self._base = _SceneGeoms(scene), -1
         base = scene.ngeom
         if base != self._base:
             self._base, self._written = base, 0
         needed = int(np.searchsorted(self.seg_b, i, side="right"))  # segments ending <= i
-        if base + needed + 4 * ELLIPSE_SEGMENTS + 24 > scene.maxgeom:
-            raise RenderError(f"scene has room for {scene.maxgeom} geoms, overlays need more")
+        dyn = self.frame_geoms(i, px_per_m)
+        if base + needed + len(dyn) > scene.maxgeom:
+            raise RenderError(f"scene has room for {scene.maxgeom} geoms, overlays need "
+                              f"{needed + len(dyn)} more than the model's {base}")
         if needed > self._written:
-            seg = _GeomWriter(scene, base + self._written)
-            bodies = list(self.paths.items())
-            for s_ in range(self._written, needed):
-                body, pts = bodies[self.seg_body[s_]]
-                seg.segment(pts[self.seg_a[s_]], pts[self.seg_b[s_]], _RGBA[body],
-                            _LINE_PX[body])
+            self._store.write(base + self._written, self.path_geoms[self._written:needed])
             self._written = needed
+        self._store.write(base + needed, dyn)
+        scene.ngeom = base + needed + len(dyn)
+
+    def frame_geoms(self, i: int, px_per_m: float = math.inf) -> _Geoms:
+        """The overlays redrawn at every frame, for row ``i``.
+
+        Line of sight, path tails from the last finished segment to now, the 95 %
+        ellipses (outline, light fill as a fan, centre marker) and, for a moment,
+        the latest measurement. Built with a few numpy calls per kind of geom: this
+        runs on the frame's critical path, while the rasterising threads wait.
+        """
         t = self.table
-        dyn = _GeomWriter(scene, base + needed)
-        # line of sight
-        a = np.array([t["robot_x_m"][i], t["robot_y_m"][i], _Z_PATH_M + 0.002])
-        b = np.array([t["target_x_m"][i], t["target_y_m"][i], _Z_PATH_M + 0.002])
-        dyn.segment(a, b, _RGBA["line_of_sight"], 2.0)
-        # path tails: from the last vertex passed to now
+        z = _Z_PATH_M + 0.002
+        a = [np.array([[t["robot_x_m"][i], t["robot_y_m"][i], z]])]
+        b = [np.array([[t["target_x_m"][i], t["target_y_m"][i], z]])]
+        width, colour = [np.array([2.0])], [_RGBA["line_of_sight"][None]]
         for body, pts in self.paths.items():
             v = self.vertices[body]
             last = v[max(int(np.searchsorted(v, i, side="right")) - 1, 0)]
             if last != i:
-                dyn.segment(pts[last], pts[i], _RGBA[body], _LINE_PX[body])
-        # 95 % ellipses (outline, light fill, centre marker)
+                a.append(pts[last][None])
+                b.append(pts[i][None])
+                width.append(np.array([_LINE_PX[body]]))
+                colour.append(_RGBA[body][None])
+        centres, rims, fills = [], [], []
         for body in ("robot", "target"):
             cx, cy, sa, sb, ang = self.ellipses[body][i]
             if not math.isfinite(cx):
                 continue
             rgba = _RGBA[f"{body}_estimate"]
             perimeter_px = math.pi * (sa + sb) * min(px_per_m, 1e6)
-            n_seg = int(np.clip(round(perimeter_px / 6.0), ELLIPSE_MIN_SEGMENTS,
-                                ELLIPSE_SEGMENTS))
-            u = self.ellipse_units[n_seg]
+            n_seg = min(max(round(perimeter_px / 6.0), ELLIPSE_MIN_SEGMENTS), ELLIPSE_SEGMENTS)
+            cu, su, diamond = self.ellipse_units[n_seg]
             ca, sn = math.cos(ang), math.sin(ang)
-            ex, ey = sa * np.cos(u), sb * np.sin(u)
-            outline = np.stack([cx + ca * ex - sn * ey, cy + sn * ex + ca * ey,
-                                np.full(u.size, _Z_ELLIPSE_M)], axis=-1)
-            for k in range(n_seg):
-                dyn.segment(outline[k], outline[k + 1], rgba, 2.0)
+            rim = np.empty((cu.size, 3))
+            rim[:, 0] = cx + ca * sa * cu - sn * sb * su
+            rim[:, 1] = cy + sn * sa * cu + ca * sb * su
+            rim[:, 2] = _Z_ELLIPSE_M
+            a.append(rim[:-1])
+            b.append(rim[1:])
+            width.append(np.full(n_seg, 2.0))
+            colour.append(np.broadcast_to(rgba, (n_seg, 4)))
             # the fill lies on the floor, under the bodies, so it does not tint them
-            dyn.fan((cx, cy, _Z_FILL_M), outline, _FILL_RGBA[body])
-            dyn.marker((cx, cy, _Z_ELLIPSE_M), 0.04, rgba)
-        # the latest measurement, for a moment
+            centres.append((cx, cy, _Z_FILL_M))
+            rims.append(rim)
+            fills.append(_FILL_RGBA[body])
+            centres.append((cx, cy, _Z_ELLIPSE_M))
+            rims.append(diamond * DIAMOND_RADIUS_M["estimate"] + (cx, cy, _Z_ELLIPSE_M))
+            fills.append(rgba)
         j = np.searchsorted(self.meas_rows, i, side="right") - 1
         if j >= 0 and i - self.meas_rows[j] < self.meas_persist:
             r = self.meas_rows[j]
             ok = t["gate_accepted"][r] != 0.0
-            dyn.marker((self.meas[r, 0], self.meas[r, 1], 0.06), 0.07,
-                       _RGBA["accepted" if ok else "rejected"])
-        scene.ngeom = dyn.slot
+            at = (self.meas[r, 0], self.meas[r, 1], 0.06)
+            centres.append(at)
+            rims.append(_DIAMOND * DIAMOND_RADIUS_M["measurement"] + at)
+            fills.append(_RGBA["accepted" if ok else "rejected"])
+        lines = _Geoms.segments(np.concatenate(a), np.concatenate(b), np.concatenate(width),
+                                np.concatenate(colour))
+        if not centres:
+            return lines
+        return _Geoms.concat([lines, _Geoms.fans(np.array(centres), rims, np.array(fills))])
 
     def caption(self, i: int) -> tuple[str, str]:
         t = self.table
@@ -584,53 +623,179 @@ def _fill_gaps(points: np.ndarray) -> np.ndarray:
     return out[idx]
 
 
-class _GeomWriter:
-    """Writes user geoms into an mjvScene from slot ``start`` on, one after another."""
+@dataclass(frozen=True, slots=True)
+class _Geoms:
+    """User geoms as arrays, one row each: what ``mjv_initGeom`` takes, vectorised."""
 
-    _EYE = np.eye(3).ravel()
-    _ZERO = np.zeros(3)
-    _UNIT = np.array([1.0, 1.0, 0.0])
+    type: np.ndarray  # (n,) int32 mjtGeom
+    size: np.ndarray  # (n, 3)
+    pos: np.ndarray   # (n, 3)
+    mat: np.ndarray   # (n, 9) row-major
+    rgba: np.ndarray  # (n, 4)
 
-    def __init__(self, scene: mujoco.MjvScene, start: int):
-        self.scene, self.slot = scene, start
+    def __len__(self) -> int:
+        return int(self.type.size)
 
-    def _next(self, kind, size, pos, mat, rgba) -> mujoco.MjvGeom:
-        g = self.scene.geoms[self.slot]
+    def __getitem__(self, rows: slice) -> _Geoms:
+        return _Geoms(self.type[rows], self.size[rows], self.pos[rows], self.mat[rows],
+                      self.rgba[rows])
+
+    @staticmethod
+    def concat(parts: list[_Geoms]) -> _Geoms:
+        return _Geoms(*(np.concatenate([getattr(g, f) for g in parts])
+                        for f in ("type", "size", "pos", "mat", "rgba")))
+
+    @staticmethod
+    def segments(a: np.ndarray, b: np.ndarray, width_px: np.ndarray,
+                 rgba: np.ndarray) -> _Geoms:
+        """mjGEOM_LINE from a[k] to b[k] (n, 3), ``width_px`` (n,) wide.
+
+        The renderer draws a line from pos to pos + size[2] * (third column of mat),
+        unlit, so the first two columns only complete an orthonormal frame: x is the
+        third column crossed with the world axis least parallel to it (z, else x).
+        """
+        n = len(a)
+        d = b - a
+        length = np.sqrt(np.einsum("ij,ij->i", d, d))
+        zero = length == 0.0
+        d[zero] = (0.0, 0.0, 1.0)
+        length_or_1 = np.where(zero, 1.0, length)
+        m = np.empty((n, 3, 3))  # m[:, :, c] is column c
+        zc = m[:, :, 2]
+        np.divide(d, length_or_1[:, None], out=zc)
+        z0, z1, z2 = zc[:, 0], zc[:, 1], zc[:, 2]
+        steep = np.abs(z2) >= 0.9
+        x = m[:, :, 0]
+        x[:, 0] = np.where(steep, 0.0, -z1)   # (0, 0, 1) x z, or (1, 0, 0) x z if steep
+        x[:, 1] = np.where(steep, -z2, z0)
+        x[:, 2] = np.where(steep, z1, 0.0)
+        x /= np.sqrt(np.einsum("ij,ij->i", x, x))[:, None]
+        y = m[:, :, 1]
+        y[:, 0] = z1 * x[:, 2] - z2 * x[:, 1]
+        y[:, 1] = z2 * x[:, 0] - z0 * x[:, 2]
+        y[:, 2] = z0 * x[:, 1] - z1 * x[:, 0]
+        size = np.empty((n, 3))
+        size[:, 0] = size[:, 1] = width_px
+        size[:, 2] = length
+        return _Geoms(np.full(n, _LINE, np.int32), size, a, m.reshape(n, 9), rgba)
+
+    @staticmethod
+    def fans(centres: np.ndarray, rims: list[np.ndarray], rgba: np.ndarray) -> _Geoms:
+        """Flat polygons, each filled as a fan of mjGEOM_TRIANGLE from its centre.
+
+        ``rims[k]`` is (n_k + 1, 3) with the last point repeating the first; fan k
+        lies in the plane z = centres[k, 2] with colour rgba[k]. A triangle geom has
+        corners pos, pos + mat[:, 0] * size[0] and pos + mat[:, 1] * size[1].
+        Software GL pays per fragment and per vertex lit: n small triangles cost a
+        fraction of a flattened ellipsoid's sphere mesh (transparent geoms are drawn
+        twice), a four-triangle diamond under 10 us where a sphere costs 150 us.
+        """
+        counts = np.array([len(r) - 1 for r in rims])
+        n = int(counts.sum())
+        pos = np.repeat(centres, counts, axis=0)
+        e1 = np.concatenate([r[:-1, :2] for r in rims]) - pos[:, :2]
+        e2 = np.concatenate([r[1:, :2] for r in rims]) - pos[:, :2]
+        mat = np.zeros((n, 9))
+        mat[:, 0], mat[:, 3] = e1[:, 0], e1[:, 1]
+        mat[:, 1], mat[:, 4] = e2[:, 0], e2[:, 1]
+        mat[:, 8] = 1.0
+        size = np.zeros((n, 3))
+        size[:, :2] = 1.0
+        return _Geoms(np.full(n, _TRIANGLE, np.int32), size, pos, mat,
+                      np.repeat(rgba, counts, axis=0))
+
+
+def _geom_records(scene: mujoco.MjvScene) -> np.ndarray | None:
+    """A structured numpy view of the scene's mjvGeom buffer, or None if unverified.
+
+    The fields written (type, size, pos, mat, rgba) are placed as in ``mjvGeom`` of
+    MuJoCo 4 (ten ints, then size, pos, mat, rgba), checked against the addresses of
+    the bindings' own arrays and by a round trip through ``mjv_initGeom``; any
+    mismatch (another MuJoCo layout) returns None and geoms are written one by one.
+    """
+    import ctypes
+
+    if scene.maxgeom < 2:
+        return None
+
+    def addr(a: np.ndarray) -> int:
+        return int(a.__array_interface__["data"][0])
+
+    g0, g1, last = scene.geoms[0], scene.geoms[1], scene.geoms[scene.maxgeom - 1]
+    stride = addr(g1.size) - addr(g0.size)
+    if (addr(g0.pos) - addr(g0.size), addr(g0.mat) - addr(g0.size),
+            addr(g0.rgba) - addr(g0.size)) != (12, 24, 60) or stride < 116:
+        return None
+    size_at = 4 * 10  # type, dataid, objtype, objid, category, matid, texid,
+    #                   texuniform, texcoord, segid
+    dtype = np.dtype({"names": ["type", "size", "pos", "mat", "rgba"],
+                      "formats": ["<i4", ("<f4", 3), ("<f4", 3), ("<f4", 9), ("<f4", 4)],
+                      "offsets": [0, size_at, size_at + 12, size_at + 24, size_at + 60],
+                      "itemsize": stride})
+    buf = (ctypes.c_char * (stride * scene.maxgeom)).from_address(addr(g0.size) - size_at)
+    rec = np.frombuffer(buf, dtype=dtype)
+    probe = np.array([0.25, 0.5, 0.75])
+    mujoco.mjv_initGeom(last, int(mujoco.mjtGeom.mjGEOM_TRIANGLE), probe, probe + 1,
+                        np.arange(9.0), np.array([0.1, 0.2, 0.3, 0.4], np.float32))
+    r = rec[-1]
+    ok = (int(r["type"]) == int(last.type) == int(mujoco.mjtGeom.mjGEOM_TRIANGLE)
+          and np.array_equal(r["size"], last.size) and np.array_equal(r["pos"], last.pos)
+          and np.array_equal(r["mat"], last.mat.ravel())
+          and np.array_equal(r["rgba"], last.rgba))
+    return rec if ok else None
+
+
+class _SceneGeoms:
+    """Writes :class:`_Geoms` into an mjvScene's geom buffer from a given slot.
+
+    With a verified view of the buffer (:func:`_geom_records`) a batch is a few
+    numpy assignments: a template geom's bytes (``mjv_initGeom`` defaults, decor
+    category) copied over the slots, then the five fields. Otherwise it calls
+    ``mjv_initGeom`` per geom. Both write the same values.
+    """
+
+    def __init__(self, scene: mujoco.MjvScene, records: bool = True):
+        self.scene = scene
+        self._rec = _geom_records(scene) if records else None
+        if self._rec is not None:
+            tmpl = scene.geoms[scene.maxgeom - 1]
+            self._init(tmpl, int(mujoco.mjtGeom.mjGEOM_LINE), np.zeros(3), np.zeros(3),
+                       np.eye(3).ravel(), np.ones(4))
+            raw = self._rec.view(np.dtype((np.void, self._rec.dtype.itemsize)))
+            self._raw = raw
+            self._template = raw[-1].copy()
+
+    @staticmethod
+    def _init(g: mujoco.MjvGeom, kind: int, size, pos, mat, rgba) -> None:
         mujoco.mjv_initGeom(g, kind, size, pos, mat, np.asarray(rgba, np.float32))
-        self.slot += 1
-        return g
+        g.category = int(mujoco.mjtCatBit.mjCAT_DECOR)
+        g.objtype = int(mujoco.mjtObj.mjOBJ_UNKNOWN)
+        g.objid = -1
+        g.segid = -1
 
-    def segment(self, a, b, rgba, width_px: float) -> None:
-        g = self._next(mujoco.mjtGeom.mjGEOM_LINE, self._ZERO, self._ZERO, self._EYE, rgba)
-        mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_LINE, width_px, a, b)
+    @property
+    def bulk(self) -> bool:
+        return self._rec is not None
 
-    def marker(self, pos, radius: float, rgba) -> None:
-        """A flat diamond of half-diagonal ``radius``, facing up: four triangles.
-
-        Software GL pays per fragment and per vertex lit: a sphere costs about 150 us
-        a frame, a thin box 45 us, these four triangles under 10 us.
-        """
-        x, y, z = (float(c) for c in pos)
-        rim = np.array([[x + radius, y, z], [x, y + radius, z], [x - radius, y, z],
-                        [x, y - radius, z], [x + radius, y, z]])
-        self.fan((x, y, z), rim, rgba)
-
-    def fan(self, centre, rim: np.ndarray, rgba) -> None:
-        """A flat polygon filled as a fan of triangles from ``centre`` over ``rim``.
-
-        ``rim`` is (n + 1, 3) with the last point repeating the first; the fan lies in
-        the plane z = centre z. An mjGEOM_TRIANGLE has corners pos, pos + mat[:, 0]
-        * size[0] and pos + mat[:, 1] * size[1]; transparent geoms are drawn twice,
-        and n small triangles cost a fraction of a flattened ellipsoid's sphere mesh.
-        """
-        pos = np.asarray(centre, float)
-        d = rim[:, :2] - pos[:2]
-        mat = np.zeros(9)
-        mat[8] = 1.0
-        for k in range(len(rim) - 1):
-            mat[0], mat[3] = d[k]
-            mat[1], mat[4] = d[k + 1]
-            self._next(mujoco.mjtGeom.mjGEOM_TRIANGLE, self._UNIT, pos, mat, rgba)
+    def write(self, start: int, g: _Geoms) -> None:
+        n = len(g)
+        if n == 0:
+            return
+        if start + n > self.scene.maxgeom:
+            raise RenderError(f"scene has room for {self.scene.maxgeom} geoms, "
+                              f"{start + n} needed")
+        if self._rec is None:
+            for k in range(n):
+                self._init(self.scene.geoms[start + k], int(g.type[k]), g.size[k], g.pos[k],
+                           g.mat[k], g.rgba[k])
+            return
+        self._raw[start:start + n] = self._template
+        r = self._rec[start:start + n]
+        r["type"] = g.type
+        r["size"] = g.size
+        r["pos"] = g.pos
+        r["mat"] = g.mat
+        r["rgba"] = g.rgba
 
 
 # ---- the video -------------------------------------------------------------------
@@ -742,23 +907,91 @@ class VideoRenderer:
         self._renderers = []
 
 
-class _BackgroundWriter:
-    """Feeds frames to imageio-ffmpeg's frame writer from a thread, a few frames behind.
+class H264Writer:
+    """An ffmpeg process (imageio-ffmpeg's binary) encoding raw RGB frames to H.264 MP4.
 
-    Handing a frame to ffmpeg blocks until ffmpeg has read it, and ffmpeg reads the
-    next frame only when it has encoded the last: written inline, rendering and
-    encoding take turns. From a thread (the pipe write releases the GIL, and a
-    C-contiguous frame is written without a copy) the encoder works on frame k
-    while frame k + 1 is rendered; ``finish`` (the captions) runs there too.
+    Frames go down ffmpeg's stdin; its messages are kept and shown if it fails, it
+    is killed (not waited for) when a video is abandoned, and the MP4 index is put
+    first (``+faststart``) so a report can play the file while it loads.
     """
 
-    def __init__(self, frames_gen, finish=None, depth: int = 4):
+    def __init__(self, path: str | os.PathLike, width: int, height: int, config: VideoConfig):
+        import subprocess
+        import tempfile
+        from fractions import Fraction
+
+        import imageio_ffmpeg
+
+        self.shape = (height, width, 3)
+        fps = Fraction(config.fps).limit_denominator(1001)
+        cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-loglevel", "error", "-y",
+               "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}",
+               "-r", str(fps), "-i", "pipe:0", "-an", "-c:v", "libx264", "-pix_fmt", "yuv420p",
+               *config.ffmpeg_output_params(), "-movflags", "+faststart", str(path)]
+        self._log = tempfile.TemporaryFile()
+        try:
+            self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE,
+                                          stdout=subprocess.DEVNULL, stderr=self._log,
+                                          start_new_session=True)  # Ctrl-C is ours to handle
+        except OSError as exc:
+            self._log.close()
+            raise RenderError(f"cannot start ffmpeg ({cmd[0]}): {exc}") from exc
+
+    def _failure(self) -> str:
+        self._log.seek(0)
+        text = self._log.read().decode("utf-8", "replace").strip()
+        return text[-2000:] or "no message"
+
+    def write(self, frame: np.ndarray) -> None:
+        """Send one (height, width, 3) uint8 frame (C-contiguous is written without a copy)."""
+        if frame.shape != self.shape or frame.dtype != np.uint8:
+            raise ValueError(f"frame is {frame.shape} {frame.dtype}, the video needs "
+                             f"{self.shape} uint8")
+        try:
+            self._proc.stdin.write(np.ascontiguousarray(frame))
+        except (BrokenPipeError, OSError) as exc:
+            self._proc.wait()
+            raise RenderError(f"ffmpeg stopped (exit {self._proc.returncode}): "
+                              f"{self._failure()}") from exc
+
+    def close(self, abort: bool = False) -> None:
+        """Finish the file and wait for ffmpeg (abort: stop it, the file is left unfinished)."""
+        try:
+            if abort:
+                self._proc.kill()
+                self._proc.wait()
+                return
+            try:
+                self._proc.stdin.close()
+            except (BrokenPipeError, OSError):
+                pass
+            if self._proc.wait() != 0:
+                raise RenderError(f"ffmpeg failed (exit {self._proc.returncode}): "
+                                  f"{self._failure()}")
+        finally:
+            if self._proc.stdin and not self._proc.stdin.closed:
+                try:
+                    self._proc.stdin.close()
+                except OSError:
+                    pass
+            self._log.close()
+
+
+class _BackgroundWriter:
+    """Feeds frames to an :class:`H264Writer` from a thread, a few frames behind.
+
+    Writing a frame blocks until ffmpeg has read it, and ffmpeg reads the next frame
+    only when it has encoded the last: written inline, rendering and encoding take
+    turns. From a thread (the pipe write releases the GIL) the encoder works on frame
+    k while frame k + 1 is rendered; ``finish`` (the captions) runs there too.
+    """
+
+    def __init__(self, writer: H264Writer, finish=None, depth: int = 4):
         import queue
         import threading
 
-        self._gen = frames_gen
+        self._writer = writer
         self._finish = finish
-        self._gen.send(None)  # starts ffmpeg
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="video-encoder", daemon=True)
@@ -773,7 +1006,7 @@ class _BackgroundWriter:
                 try:
                     if self._finish is not None:
                         frame = self._finish(*frame)
-                    self._gen.send(np.ascontiguousarray(frame))
+                    self._writer.write(frame)
                 except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
                     self._error = exc
 
@@ -789,7 +1022,7 @@ class _BackgroundWriter:
             self._error = self._error or RuntimeError("aborted")
         self._queue.put(None)
         self._thread.join()
-        self._gen.close()  # closes ffmpeg's input and waits for it to finish the file
+        self._writer.close(abort=abort or self._error is not None)
         if self._error is not None and not abort:
             raise self._error
 
@@ -815,7 +1048,6 @@ def write_video(results: list[RunResult] | RunResult, path: str | os.PathLike,
     """
     import time
 
-    import imageio_ffmpeg
     from tqdm import tqdm
 
     config = config or VideoConfig()
@@ -826,12 +1058,13 @@ def write_video(results: list[RunResult] | RunResult, path: str | os.PathLike,
     vr = VideoRenderer(results, config, labels)
     total = vr.n_frames if n_frames is None else min(n_frames, vr.n_frames)
     setup = time.perf_counter() - t0
-    writer = _BackgroundWriter(imageio_ffmpeg.write_frames(
-        str(tmp), (config.width * len(results), config.height), pix_fmt_in="rgb24",
-        pix_fmt_out="yuv420p", fps=config.fps, codec="libx264", quality=None,
-        macro_block_size=2, ffmpeg_log_level="error",
-        output_params=config.ffmpeg_output_params()),
-        finish=vr.finish_frame)
+    try:
+        writer = _BackgroundWriter(
+            H264Writer(tmp, config.width * len(results), config.height, config),
+            finish=vr.finish_frame)
+    except BaseException:
+        vr.close()
+        raise
     try:
         bar = tqdm(total=total, unit="frame", desc=f"video {path.name}",
                    disable=not config.progress, leave=False,
