@@ -51,14 +51,16 @@ DEFAULT_SIZE = (640, 480)
 DEFAULT_FPS = 30.0
 
 #: Path points kept per body: at most this many, evenly over the run, then those a
-#: Douglas-Peucker simplification to PATH_TOLERANCE_M needs (the current point is added).
+#: Douglas-Peucker simplification needs, to PATH_TOLERANCE_PX pixels at the run's
+#: median zoom (the current point is added). Every segment is a draw call.
 PATH_MAX_POINTS = 400
-PATH_TOLERANCE_M = {"robot": 0.015, "target": 0.015, "odometry": 0.015,
-                    # estimates jump at each update: 6 cm keeps their look, not every jump
-                    "robot_estimate": 0.06, "target_estimate": 0.06}
-#: Segments of a drawn error-ellipse outline: about one per 6 pixels of its perimeter,
-#: between these bounds (each segment is a draw call, and software GL pays per draw).
-ELLIPSE_SEGMENTS = 24
+PATH_TOLERANCE_PX = {"robot": 0.6, "target": 0.6, "odometry": 0.6,
+                     # estimates jump at each update: 3 px keeps their look, not every jump
+                     "robot_estimate": 3.0, "target_estimate": 3.0}
+#: Segments of a drawn error-ellipse outline: about one per 8 pixels of its perimeter
+#: (the chord then strays under a pixel from the curve), between these bounds (each
+#: segment is a draw call, and software GL pays per draw).
+ELLIPSE_SEGMENTS = 20
 ELLIPSE_MIN_SEGMENTS = 8
 #: How long (s) the latest measurement stays drawn.
 MEASUREMENT_PERSIST_S = 0.4
@@ -400,7 +402,6 @@ class _Panel:
         # overlay geometry, precomputed for the whole run
         self.paths = {b: _fill_gaps(np.stack([t[cx], t[cy], np.full(n, _Z_PATH_M)], axis=-1))
                       for b, (cx, cy) in _PATH_BODIES.items()}
-        self._path_segments()
         self._store: _SceneGeoms | None = None  # the scene the overlays go into
         self._base = -1      # scene.ngeom after update_scene, when the cache was made
         self._written = 0    # path segments already in the scene's spare geoms
@@ -410,9 +411,10 @@ class _Panel:
         self.meas_persist = max(1, round(MEASUREMENT_PERSIST_S / dt))
         units = {n: np.linspace(0.0, 2.0 * math.pi, n + 1)
                  for n in range(ELLIPSE_MIN_SEGMENTS, ELLIPSE_SEGMENTS + 1)}
-        self.ellipse_units = {n: (np.cos(u), np.sin(u), _DIAMOND) for n, u in units.items()}
+        self.ellipse_units = {n: (np.cos(u), np.sin(u)) for n, u in units.items()}
         self.caption_px = caption_px
         self.camera = self._camera()
+        self._path_segments()
         self.named_camera = None
         if cfg.camera not in CAMERAS:
             cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cfg.camera)
@@ -482,10 +484,12 @@ class _Panel:
         """
         n = self.table["t_s"].size
         rows = overlay.decimate(n, PATH_MAX_POINTS)
+        px_per_m = float(np.median(self._px_per_m_tracking()))
         self.vertices: dict[str, np.ndarray] = {}
         seg_a, seg_b, seg_body = [], [], []
         for k, (body, pts) in enumerate(self.paths.items()):
-            v = rows[overlay.simplify(pts[rows, :2], PATH_TOLERANCE_M[body])]
+            tolerance_m = PATH_TOLERANCE_PX[body] / px_per_m
+            v = rows[overlay.simplify(pts[rows, :2], tolerance_m)]
             self.vertices[body] = v
             seg_a.append(v[:-1])
             seg_b.append(v[1:])
@@ -502,13 +506,17 @@ class _Panel:
             start, end, np.array([_LINE_PX[names[k]] for k in body]),
             np.array([_RGBA[names[k]] for k in body]).reshape(-1, 4))
 
+    def _px_per_m_tracking(self) -> np.ndarray:
+        """On-floor scale of every frame seen by the tracking (or oblique) camera."""
+        half_h = self.camera["distance"] * math.tan(
+            0.5 * math.radians(self.model.vis.global_.fovy))
+        return 0.5 * self.cfg.height / half_h
+
     def pixels_per_metre(self, k: int) -> float:
         """On-floor scale of frame k (inf for a named camera: draw at full detail)."""
         if self.named_camera is not None:
             return math.inf
-        half_h = self.camera["distance"][k] * math.tan(
-            0.5 * math.radians(self.model.vis.global_.fovy))
-        return 0.5 * self.cfg.height / half_h
+        return float(self._px_per_m_tracking()[k])
 
     def add_overlays(self, scene: mujoco.MjvScene, i: int, px_per_m: float = math.inf) -> None:
         """Append this frame's overlays to ``scene`` (after update_scene) for row ``i``.
@@ -562,8 +570,8 @@ class _Panel:
                 continue
             rgba = _RGBA[f"{body}_estimate"]
             perimeter_px = math.pi * (sa + sb) * min(px_per_m, 1e6)
-            n_seg = min(max(round(perimeter_px / 6.0), ELLIPSE_MIN_SEGMENTS), ELLIPSE_SEGMENTS)
-            cu, su, diamond = self.ellipse_units[n_seg]
+            n_seg = min(max(round(perimeter_px / 8.0), ELLIPSE_MIN_SEGMENTS), ELLIPSE_SEGMENTS)
+            cu, su = self.ellipse_units[n_seg]
             ca, sn = math.cos(ang), math.sin(ang)
             rim = np.empty((cu.size, 3))
             rim[:, 0] = cx + ca * sa * cu - sn * sb * su
@@ -578,7 +586,7 @@ class _Panel:
             rims.append(rim)
             fills.append(_FILL_RGBA[body])
             centres.append((cx, cy, _Z_ELLIPSE_M))
-            rims.append(diamond * DIAMOND_RADIUS_M["estimate"] + (cx, cy, _Z_ELLIPSE_M))
+            rims.append(_DIAMOND * DIAMOND_RADIUS_M["estimate"] + (cx, cy, _Z_ELLIPSE_M))
             fills.append(rgba)
         j = np.searchsorted(self.meas_rows, i, side="right") - 1
         if j >= 0 and i - self.meas_rows[j] < self.meas_persist:
