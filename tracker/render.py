@@ -867,15 +867,20 @@ class VideoRenderer:
         scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = on
         scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = on
 
-    def panel_image(self, panel: _Panel, k: int) -> tuple[np.ndarray, int]:
-        """Frame k of one panel without its caption, and the table row it shows."""
+    def prepare(self, panel: _Panel, k: int) -> int:
+        """Pose, camera and overlays of frame k in the panel's scene; returns its row."""
         i = panel.set_state(k)
         rd = self.renderer(panel)
         rd.update_scene(panel.data, camera=panel.mjv_camera(k, self._cam),
                         scene_option=self._opt)
         self._set_flags(rd.scene)
         panel.add_overlays(rd.scene, i, panel.pixels_per_metre(k))
-        return rd.render(), i
+        return i
+
+    def panel_image(self, panel: _Panel, k: int) -> tuple[np.ndarray, int]:
+        """Frame k of one panel without its caption, and the table row it shows."""
+        i = self.prepare(panel, k)
+        return self.renderer(panel).render(), i
 
     def _draw_caption(self, img: np.ndarray, panel: _Panel, i: int) -> None:
         band = self._band
@@ -1078,9 +1083,24 @@ def write_video(results: list[RunResult] | RunResult, path: str | os.PathLike,
                    disable=not config.progress, leave=False,
                    mininterval=0.2 if sys.stderr.isatty() else 10.0)
         with bar:
+            # Frame k - 1 goes to the writer thread (captions, then the pipe) just
+            # before frame k is rendered: mjr_render releases the GIL, so the thread's
+            # numpy work overlaps rendering instead of holding up this thread's
+            # Python between renders (0.5 ms a frame of GIL waits when handed over
+            # right after rendering).
+            pending = None
             for k in range(total):
-                writer.append(vr.render_frame(k))  # captions are drawn on the thread
+                imgs, rows = [], []
+                for panel in vr.panels:
+                    rows.append(vr.prepare(panel, k))
+                    if pending is not None:
+                        writer.append(pending)
+                        pending = None
+                    imgs.append(vr.renderer(panel).render())
+                pending = (imgs, rows)
                 bar.update()
+            if pending is not None:
+                writer.append(pending)
         writer.close()
     except BaseException:
         writer.close(abort=True)
