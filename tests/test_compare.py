@@ -161,3 +161,28 @@ def test_bad_video_flags_on_compare_are_exit_2_before_any_run(tmp_path, capsys, 
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1
     assert not out.exists()
+
+
+def test_cli_compare_writes_the_side_by_side_video_and_recording(tmp_path, capsys):
+    """The README's newcomer command, on the short scenario: video, recording, and says so."""
+    try:  # sets MUJOCO_GL=egl before mujoco loads
+        from tracker import render
+    except ImportError as exc:
+        pytest.skip(str(exc))
+    ok, why = render.gl_available()
+    if not ok:
+        pytest.skip(f"no OpenGL context can be made: {why}")
+    import imageio.v3 as iio
+
+    out = tmp_path / "out"
+    path = tmp_path / "short.toml"
+    path.write_text(scenario.dumps(scenario.from_dict(SHORT)))
+    rc = cli.main(["compare", str(path), "--out", str(out), "--quiet", "--video",
+                   "--video-size", "160x120", "--fps", "5", "--rrd"])
+    assert rc == 0
+    frames = iio.imread(out / "video.mp4", index=None)
+    assert frames.shape == (16, 120, 320, 3)  # 3 s at 5 frames/s and t = 0; ideal | physics
+    stdout = capsys.readouterr().out
+    assert f"wrote {out / 'video.mp4'} (ideal | physics" in stdout
+    assert f"open with: rerun {out / 'run.rrd'}" in stdout
+    assert (out / "run.rrd").stat().st_size > 0

@@ -217,6 +217,12 @@ def cmd_compare(args) -> int:
           f"{num(sa['physics']['off']['nees_robot_mean'])} / "
           f"{num(sa['physics']['on']['nees_robot_mean'])}")
     print(f"wrote {out}/ (ideal/, physics/, variants/, comparison.json, report.html)")
+    if extra_error is None:
+        video, rec = out / "video.mp4", out / "run.rrd"
+        if args.video and video.exists():
+            print(f"wrote {video} (ideal | physics, {video.stat().st_size / 1e6:.1f} MB)")
+        if args.rrd and rec.exists():
+            print(f"wrote {rec} ({rec.stat().st_size / 1e6:.1f} MB; open with: rerun {rec})")
     status = EXIT_OK
     for name, why in comp.failed.items():
         print(f"error: the {name} run failed: {why} (its files keep every step up to it)",
