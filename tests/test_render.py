@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from tracker import cli, runner, scenario, world
+from tracker import cli, runner, scenario
 from tracker.cli import SCENARIO_DIR
 
 try:  # sets MUJOCO_GL=egl before mujoco loads
@@ -102,9 +102,8 @@ def test_ideal_world_is_posed_not_stepped(ideal):
 
 
 def test_physics_panel_uses_the_recorded_qpos(physics):
-    from tracker import world
 
-    model = world.compile_model(physics.scenario)
+    model = render.render_model(physics.scenario)
     cfg = render.VideoConfig(**SMALL)
     panel = render._Panel(physics, model, cfg, render._frame_times([physics], cfg.fps), "physics")
     assert panel.qpos is physics.qpos or np.array_equal(panel.qpos, physics.qpos)
@@ -114,10 +113,9 @@ def test_physics_panel_uses_the_recorded_qpos(physics):
 
 
 def test_tracking_camera_keeps_robot_and_target_in_frame():
-    from tracker import world
 
     res = runner.run(_short(duration_s=12.0))
-    model = world.compile_model(res.scenario)
+    model = render.render_model(res.scenario)
     cfg = render.VideoConfig(**SMALL)
     panel = render._Panel(res, model, cfg, render._frame_times([res], cfg.fps), "ideal")
     cam = panel.camera
@@ -205,20 +203,32 @@ def test_line_geoms_run_from_a_to_b_with_an_orthonormal_frame():
     assert np.all(g.type == mujoco.mjtGeom.mjGEOM_LINE)
 
 
-def test_fan_triangles_cover_the_polygon_from_its_centre():
-    u = np.linspace(0.0, 2.0 * math.pi, 9)
-    rim = np.stack([2.0 + 3.0 * np.cos(u), -1.0 + 0.5 * np.sin(u), np.full(9, 0.1)], axis=-1)
-    g = render._Geoms.fans(np.array([[2.0, -1.0, 0.1]]), [rim], np.array([[1, 0, 0, 0.2]]))
-    assert len(g) == 8 and np.all(g.type == mujoco.mjtGeom.mjGEOM_TRIANGLE)
-    mat = g.mat.reshape(-1, 3, 3)
-    # corners of triangle k: pos, pos + size[0] * mat[:, 0], pos + size[1] * mat[:, 1]
-    np.testing.assert_allclose(g.pos + g.size[:, 0:1] * mat[:, :, 0], rim[:-1], atol=1e-12)
-    np.testing.assert_allclose(g.pos + g.size[:, 1:2] * mat[:, :, 1], rim[1:], atol=1e-12)
-    # the fan's area is the polygon's (shoelace)
-    e1, e2 = mat[:, :2, 0], mat[:, :2, 1]
-    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum()
-    x, y = rim[:, 0], rim[:, 1]
-    assert area == pytest.approx(0.5 * abs(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1])))
+def test_overlay_meshes_land_on_the_ellipse_and_the_diamond():
+    """pos + mat @ v of the stored (re-framed) mesh vertices: the drawn shapes, exactly."""
+    model = render.render_model(_short())
+    a, b, ang, centre = 3.0, 0.5, 0.7, np.array([2.0, -1.0, 0.003])
+    rot = np.array([[math.cos(ang), -math.sin(ang), 0], [math.sin(ang), math.cos(ang), 0],
+                    [0, 0, 1]])
+    for name, maps, on_shape in (
+            ("overlay_disc", rot @ np.diag([a, b, 1.0]),
+             lambda p: (p[:, 0] / a) ** 2 + (p[:, 1] / b) ** 2),   # 1 on the rim
+            ("overlay_diamond", np.diag([0.07, 0.07, 1.0]),
+             lambda p: (np.abs(p[:, 0]) + np.abs(p[:, 1])) / 0.07)):  # 1 on the rim
+        mesh = render._MeshFrame(model, name)
+        g = render._Geoms.meshes(mesh, centre[None], maps[None], np.ones((1, 4)))
+        mid = mesh.dataid // 2
+        v = model.mesh_vert[model.mesh_vertadr[mid]:][:model.mesh_vertnum[mid]]
+        world_v = g.pos[0] + v @ g.mat[0].reshape(3, 3).T
+        np.testing.assert_allclose(world_v[:, 2], centre[2], atol=1e-6)  # flat, in its plane
+        local = (world_v - centre) @ (rot if name == "overlay_disc" else np.eye(3))
+        r = on_shape(local)
+        assert np.sum(r < 1e-6) == 1  # the centre
+        np.testing.assert_allclose(np.sort(r)[1:], 1.0, atol=1e-5)
+        assert g.type[0] == mujoco.mjtGeom.mjGEOM_MESH and g.dataid[0] == 2 * mid
+    # the meshes add no bodies or joints: recorded physics qpos still fits
+    from tracker import world
+
+    assert model.nq == world.compile_model(_short()).nq
 
 
 @pytest.mark.parametrize("k", [0, 7, 25, 60])
@@ -226,7 +236,7 @@ def test_bulk_geom_writes_equal_mjv_initGeom_one_by_one(k):
     """The numpy view of the geom buffer writes what mjv_initGeom writes (no GL needed)."""
     sc = scenario.load(SCENARIO_DIR / "circling_target.toml")
     result = runner.run(scenario.with_overrides(sc, {"duration_s": 3.0}, source="test"))
-    model = world.compile_model(result.scenario)
+    model = render.render_model(result.scenario)
     times = np.arange(61) / 20.0
     scenes = []
     for bulk in (True, False):

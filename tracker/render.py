@@ -92,11 +92,8 @@ _LINE_PX = {"robot": 3.0, "target": 3.0, "odometry": 2.0, "robot_estimate": 2.0,
 _Z_PATH_M = 0.004      # paths and line of sight, just above the floor and patches
 _Z_ELLIPSE_M = 0.11    # ellipse outlines above the chassis, so a small one is not hidden
 _Z_FILL_M = 0.003      # ellipse fills on the floor
-#: A diamond of half-diagonal 1 around the origin, closed (the rim of a marker's fan).
-_DIAMOND = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0],
-                     [1.0, 0.0, 0.0]])
 _LINE = int(mujoco.mjtGeom.mjGEOM_LINE)
-_TRIANGLE = int(mujoco.mjtGeom.mjGEOM_TRIANGLE)
+_MESH = int(mujoco.mjtGeom.mjGEOM_MESH)
 
 
 class RenderError(RuntimeError):
@@ -188,6 +185,55 @@ def parse_size(text: str) -> tuple[int, int]:
         raise ValueError(f"--video-size {text!r}: width and height must be even, "
                          "between 16 and 3840x2160")
     return w, h
+
+
+#: Flat unit meshes the overlays draw with, added to the rendered model (no bodies,
+#: no geoms: the model's qpos and physics are unchanged): an ELLIPSE_SEGMENTS-gon disc
+#: (the ellipse fills, scaled per frame) and a diamond (markers). One draw call each,
+#: where a fan of triangle geoms is one per triangle.
+OVERLAY_MESHES = ("overlay_disc", "overlay_diamond")
+
+
+def _unit_fan(n: int, phase: float = 0.0) -> tuple[list[float], list[int]]:
+    """Vertices (centre first) and faces of a regular n-gon of radius 1 in z = 0, facing +z."""
+    u = phase + np.arange(n) * (2.0 * math.pi / n)
+    vert = np.concatenate([[0.0, 0.0, 0.0], np.stack([np.cos(u), np.sin(u), np.zeros(n)],
+                                                     axis=-1).ravel()])
+    face = [[0, 1 + k, 1 + (k + 1) % n] for k in range(n)]  # counter-clockwise from above
+    return vert.tolist(), np.ravel(face).tolist()
+
+
+def render_model(scenario) -> mujoco.MjModel:
+    """The scenario's model (``tracker.world.build_spec``) plus the overlay meshes."""
+    from tracker import world
+
+    spec = world.build_spec(scenario)
+    for name, (vert, face) in zip(OVERLAY_MESHES, (_unit_fan(ELLIPSE_SEGMENTS), _unit_fan(4)),
+                                  strict=True):
+        mesh = spec.add_mesh(name=name, uservert=vert, userface=face)
+        mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL  # flat: no volume
+    return spec.compile()
+
+
+class _MeshFrame:
+    """A mesh of the model drawn as a user geom: its id and the frame it was stored in.
+
+    MuJoCo stores a mesh's vertices in its principal inertia frame (a flat disc ends
+    up in the y-z plane), with ``mesh_pos``/``mesh_quat`` mapping them back to the
+    frame they were given in; a user geom places them with pos + mat @ v, so the
+    geom's mat and pos are composed with that map.
+    """
+
+    def __init__(self, model: mujoco.MjModel, name: str):
+        mid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MESH, name)
+        if mid < 0:
+            raise RenderError(f"the model has no mesh {name!r}: build it with "
+                              "tracker.render.render_model")
+        self.dataid = 2 * mid  # mjvGeom.dataid of a mesh: 2 * id (2 * id + 1 is its hull)
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, model.mesh_quat[mid])
+        self.rot = rot.reshape(3, 3)
+        self.offset = np.array(model.mesh_pos[mid], dtype=float)
 
 
 def check_camera(config: VideoConfig, scenario) -> None:
@@ -412,6 +458,8 @@ class _Panel:
         units = {n: np.linspace(0.0, 2.0 * math.pi, n + 1)
                  for n in range(ELLIPSE_MIN_SEGMENTS, ELLIPSE_SEGMENTS + 1)}
         self.ellipse_units = {n: (np.cos(u), np.sin(u)) for n, u in units.items()}
+        self.disc_mesh = _MeshFrame(model, OVERLAY_MESHES[0])
+        self.diamond_mesh = _MeshFrame(model, OVERLAY_MESHES[1])
         self.caption_px = caption_px
         self.camera = self._camera()
         self._path_segments()
@@ -563,7 +611,7 @@ class _Panel:
                 b.append(pts[i][None])
                 width.append(np.array([_LINE_PX[body]]))
                 colour.append(_RGBA[body][None])
-        centres, rims, fills = [], [], []
+        discs, diamonds = [], []  # (pos, 3x3 linear map, rgba) of each mesh drawn
         for body in ("robot", "target"):
             cx, cy, sa, sb, ang = self.ellipses[body][i]
             if not math.isfinite(cx):
@@ -582,25 +630,25 @@ class _Panel:
             width.append(np.full(n_seg, 2.0))
             colour.append(np.broadcast_to(rgba, (n_seg, 4)))
             # the fill lies on the floor, under the bodies, so it does not tint them
-            centres.append((cx, cy, _Z_FILL_M))
-            rims.append(rim)
-            fills.append(_FILL_RGBA[body])
-            centres.append((cx, cy, _Z_ELLIPSE_M))
-            rims.append(_DIAMOND * DIAMOND_RADIUS_M["estimate"] + (cx, cy, _Z_ELLIPSE_M))
-            fills.append(rgba)
+            stretch = np.array([[ca * sa, -sn * sb, 0.0], [sn * sa, ca * sb, 0.0],
+                                [0.0, 0.0, 1.0]])
+            discs.append(((cx, cy, _Z_FILL_M), stretch, _FILL_RGBA[body]))
+            r_ = DIAMOND_RADIUS_M["estimate"]
+            diamonds.append(((cx, cy, _Z_ELLIPSE_M), np.diag([r_, r_, 1.0]), rgba))
         j = np.searchsorted(self.meas_rows, i, side="right") - 1
         if j >= 0 and i - self.meas_rows[j] < self.meas_persist:
             r = self.meas_rows[j]
             ok = t["gate_accepted"][r] != 0.0
-            at = (self.meas[r, 0], self.meas[r, 1], 0.06)
-            centres.append(at)
-            rims.append(_DIAMOND * DIAMOND_RADIUS_M["measurement"] + at)
-            fills.append(_RGBA["accepted" if ok else "rejected"])
-        lines = _Geoms.segments(np.concatenate(a), np.concatenate(b), np.concatenate(width),
-                                np.concatenate(colour))
-        if not centres:
-            return lines
-        return _Geoms.concat([lines, _Geoms.fans(np.array(centres), rims, np.array(fills))])
+            r_ = DIAMOND_RADIUS_M["measurement"]
+            diamonds.append(((self.meas[r, 0], self.meas[r, 1], 0.06), np.diag([r_, r_, 1.0]),
+                             _RGBA["accepted" if ok else "rejected"]))
+        parts = [_Geoms.segments(np.concatenate(a), np.concatenate(b), np.concatenate(width),
+                                 np.concatenate(colour))]
+        for mesh, placed in ((self.disc_mesh, discs), (self.diamond_mesh, diamonds)):
+            if placed:
+                pos, maps, rgba = (np.array(x) for x in zip(*placed, strict=True))
+                parts.append(_Geoms.meshes(mesh, pos, maps, rgba))
+        return _Geoms.concat(parts)
 
     def caption(self, i: int) -> tuple[str, str]:
         t = self.table
@@ -635,23 +683,24 @@ def _fill_gaps(points: np.ndarray) -> np.ndarray:
 class _Geoms:
     """User geoms as arrays, one row each: what ``mjv_initGeom`` takes, vectorised."""
 
-    type: np.ndarray  # (n,) int32 mjtGeom
-    size: np.ndarray  # (n, 3)
-    pos: np.ndarray   # (n, 3)
-    mat: np.ndarray   # (n, 9) row-major
-    rgba: np.ndarray  # (n, 4)
+    type: np.ndarray    # (n,) int32 mjtGeom
+    size: np.ndarray    # (n, 3)
+    pos: np.ndarray     # (n, 3)
+    mat: np.ndarray     # (n, 9) row-major
+    rgba: np.ndarray    # (n, 4)
+    dataid: np.ndarray  # (n,) int32: -1, or a mesh's 2 * id
+
+    FIELDS = ("type", "size", "pos", "mat", "rgba", "dataid")
 
     def __len__(self) -> int:
         return int(self.type.size)
 
     def __getitem__(self, rows: slice) -> _Geoms:
-        return _Geoms(self.type[rows], self.size[rows], self.pos[rows], self.mat[rows],
-                      self.rgba[rows])
+        return _Geoms(*(getattr(self, f)[rows] for f in self.FIELDS))
 
     @staticmethod
     def concat(parts: list[_Geoms]) -> _Geoms:
-        return _Geoms(*(np.concatenate([getattr(g, f) for g in parts])
-                        for f in ("type", "size", "pos", "mat", "rgba")))
+        return _Geoms(*(np.concatenate([getattr(g, f) for g in parts]) for f in _Geoms.FIELDS))
 
     @staticmethod
     def segments(a: np.ndarray, b: np.ndarray, width_px: np.ndarray,
@@ -685,38 +734,27 @@ class _Geoms:
         size = np.empty((n, 3))
         size[:, 0] = size[:, 1] = width_px
         size[:, 2] = length
-        return _Geoms(np.full(n, _LINE, np.int32), size, a, m.reshape(n, 9), rgba)
+        return _Geoms(np.full(n, _LINE, np.int32), size, a, m.reshape(n, 9), rgba,
+                      np.full(n, -1, np.int32))
 
     @staticmethod
-    def fans(centres: np.ndarray, rims: list[np.ndarray], rgba: np.ndarray) -> _Geoms:
-        """Flat polygons, each filled as a fan of mjGEOM_TRIANGLE from its centre.
+    def meshes(mesh: _MeshFrame, pos: np.ndarray, maps: np.ndarray, rgba: np.ndarray) -> _Geoms:
+        """A model mesh drawn at pos[k] (n, 3) through the linear map maps[k] (n, 3, 3).
 
-        ``rims[k]`` is (n_k + 1, 3) with the last point repeating the first; fan k
-        lies in the plane z = centres[k, 2] with colour rgba[k]. A triangle geom has
-        corners pos, pos + mat[:, 0] * size[0] and pos + mat[:, 1] * size[1].
-        Software GL pays per fragment and per vertex lit: n small triangles cost a
-        fraction of a flattened ellipsoid's sphere mesh (transparent geoms are drawn
-        twice), a four-triangle diamond under 10 us where a sphere costs 150 us.
+        A vertex v given to the mesh lands at pos + maps @ v: a unit disc becomes an
+        ellipse, a unit diamond a marker. One draw call for the whole mesh.
         """
-        counts = np.array([len(r) - 1 for r in rims])
-        n = int(counts.sum())
-        pos = np.repeat(centres, counts, axis=0)
-        e1 = np.concatenate([r[:-1, :2] for r in rims]) - pos[:, :2]
-        e2 = np.concatenate([r[1:, :2] for r in rims]) - pos[:, :2]
-        mat = np.zeros((n, 9))
-        mat[:, 0], mat[:, 3] = e1[:, 0], e1[:, 1]
-        mat[:, 1], mat[:, 4] = e2[:, 0], e2[:, 1]
-        mat[:, 8] = 1.0
-        size = np.zeros((n, 3))
-        size[:, :2] = 1.0
-        return _Geoms(np.full(n, _TRIANGLE, np.int32), size, pos, mat,
-                      np.repeat(rgba, counts, axis=0))
+        n = len(pos)
+        mat = maps @ mesh.rot
+        place = pos + maps @ mesh.offset
+        return _Geoms(np.full(n, _MESH, np.int32), np.ones((n, 3)), place, mat.reshape(n, 9),
+                      rgba, np.full(n, mesh.dataid, np.int32))
 
 
 def _geom_records(scene: mujoco.MjvScene) -> np.ndarray | None:
     """A structured numpy view of the scene's mjvGeom buffer, or None if unverified.
 
-    The fields written (type, size, pos, mat, rgba) are placed as in ``mjvGeom`` of
+    The fields written (type, dataid, size, pos, mat, rgba) are placed as in ``mjvGeom`` of
     MuJoCo 4 (ten ints, then size, pos, mat, rgba), checked against the addresses of
     the bindings' own arrays and by a round trip through ``mjv_initGeom``; any
     mismatch (another MuJoCo layout) returns None and geoms are written one by one.
@@ -736,17 +774,18 @@ def _geom_records(scene: mujoco.MjvScene) -> np.ndarray | None:
         return None
     size_at = 4 * 10  # type, dataid, objtype, objid, category, matid, texid,
     #                   texuniform, texcoord, segid
-    dtype = np.dtype({"names": ["type", "size", "pos", "mat", "rgba"],
-                      "formats": ["<i4", ("<f4", 3), ("<f4", 3), ("<f4", 9), ("<f4", 4)],
-                      "offsets": [0, size_at, size_at + 12, size_at + 24, size_at + 60],
+    dtype = np.dtype({"names": ["type", "dataid", "size", "pos", "mat", "rgba"],
+                      "formats": ["<i4", "<i4", ("<f4", 3), ("<f4", 3), ("<f4", 9), ("<f4", 4)],
+                      "offsets": [0, 4, size_at, size_at + 12, size_at + 24, size_at + 60],
                       "itemsize": stride})
     buf = (ctypes.c_char * (stride * scene.maxgeom)).from_address(addr(g0.size) - size_at)
     rec = np.frombuffer(buf, dtype=dtype)
     probe = np.array([0.25, 0.5, 0.75])
-    mujoco.mjv_initGeom(last, int(mujoco.mjtGeom.mjGEOM_TRIANGLE), probe, probe + 1,
+    mujoco.mjv_initGeom(last, _MESH, probe, probe + 1,
                         np.arange(9.0), np.array([0.1, 0.2, 0.3, 0.4], np.float32))
+    last.dataid = 7
     r = rec[-1]
-    ok = (int(r["type"]) == int(last.type) == int(mujoco.mjtGeom.mjGEOM_TRIANGLE)
+    ok = (int(r["type"]) == int(last.type) == _MESH and int(r["dataid"]) == 7
           and np.array_equal(r["size"], last.size) and np.array_equal(r["pos"], last.pos)
           and np.array_equal(r["mat"], last.mat.ravel())
           and np.array_equal(r["rgba"], last.rgba))
@@ -794,8 +833,9 @@ class _SceneGeoms:
                               f"{start + n} needed")
         if self._rec is None:
             for k in range(n):
-                self._init(self.scene.geoms[start + k], int(g.type[k]), g.size[k], g.pos[k],
-                           g.mat[k], g.rgba[k])
+                geom = self.scene.geoms[start + k]
+                self._init(geom, int(g.type[k]), g.size[k], g.pos[k], g.mat[k], g.rgba[k])
+                geom.dataid = int(g.dataid[k])
             return
         self._raw[start:start + n] = self._template
         r = self._rec[start:start + n]
@@ -804,6 +844,7 @@ class _SceneGeoms:
         r["pos"] = g.pos
         r["mat"] = g.mat
         r["rgba"] = g.rgba
+        r["dataid"] = g.dataid
 
 
 # ---- the video -------------------------------------------------------------------
@@ -830,7 +871,6 @@ class VideoRenderer:
 
     def __init__(self, results: list[RunResult], config: VideoConfig,
                  labels: list[str] | None = None):
-        from tracker import world
 
         if not results:
             raise ValueError("a video needs at least one run")
@@ -844,7 +884,7 @@ class VideoRenderer:
         for r, label in zip(results, labels, strict=True):
             model = next((m for sc, m in models if sc == r.scenario), None)
             if model is None:
-                model = world.compile_model(r.scenario)
+                model = render_model(r.scenario)
                 models.append((r.scenario, model))
             self.panels.append(_Panel(r, model, config, self.times, label, caption_px=band))
         # one renderer per panel: each keeps its overlays in its own scene
