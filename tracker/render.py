@@ -1,6 +1,7 @@
 """Offscreen MP4 videos of finished runs (``--video``), rendered with ``mujoco.Renderer``.
 
-Both worlds are drawn with the same MuJoCo models (``tracker.world.compile_model``):
+Both worlds are drawn with the same MuJoCo models (``tracker.world.build_spec``, plus
+two flat meshes the overlays use, see :func:`render_model`):
 a physics run by setting the ``qpos`` it recorded at every row, the ideal world by
 placing the robot and target free joints at the ideal poses (wheels turned by the
 distance they rolled) — no stepping, ``mj_kinematics`` only. So both halves of a
@@ -10,6 +11,10 @@ after ``update_scene``): the paths so far (truth, estimates, dead reckoning), th
 latest measurement. A caption (time, range, scenario, world) is drawn into the
 frame from a glyph atlas made once with matplotlib's FreeType wrapper (well under a
 millisecond a frame).
+
+Software GL (Mesa llvmpipe) pays per draw call and per lit vertex, so the overlays
+are few geoms: lines, and two meshes placed by a linear map (a unit disc becomes an
+ellipse fill, a unit diamond a marker), written into the scene's geom buffer in bulk.
 
 The camera looks straight down and follows the robot and the target (and their
 estimates), zooming so that all stay in frame (``camera="tracking"``); ``"oblique"``
@@ -594,7 +599,7 @@ class _Panel:
         """The overlays redrawn at every frame, for row ``i``.
 
         Line of sight, path tails from the last finished segment to now, the 95 %
-        ellipses (outline, light fill as a fan, centre marker) and, for a moment,
+        ellipses (outline, light fill, centre marker) and, for a moment,
         the latest measurement. Built with a few numpy calls per kind of geom: this
         runs on the frame's critical path, while the rasterising threads wait.
         """
