@@ -174,6 +174,18 @@ def test_cli_bad_video_flags_exit_2_and_write_nothing(tmp_path, capsys, argv):
 
 
 @needs_gl
+@pytest.mark.parametrize("quiet", [False, True])
+def test_cli_run_video_progress_bar_unless_quiet(tmp_path, capsys, quiet):
+    out = tmp_path / "run"
+    rc = cli.main(["run", "pn_straight_target", "--duration", "1", "--out", str(out),
+                   "--video", "--video-size", "160x120", "--fps", "10",
+                   *(["--quiet"] if quiet else [])])
+    assert rc == cli.EXIT_OK and (out / "video.mp4").exists()
+    err = capsys.readouterr().err
+    assert ("video video.mp4" in err) is not quiet  # tqdm's bar, on stderr
+
+
+@needs_gl
 def test_cli_run_writes_video_and_recording(tmp_path):
     out = tmp_path / "run"
     rc = cli.main(["run", "pn_straight_target", "--duration", "1.5", "--out", str(out),

@@ -7,6 +7,7 @@ is allowed; nothing written); 1 a run that failed (its files are kept).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -97,6 +98,8 @@ def cmd_run(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-{args.backend}"
     check_out_dir(out)
     video_cfg = _video_config(args, sc)  # checked before the run: bad flags write nothing
+    if video_cfg is not None and args.quiet:
+        video_cfg = dataclasses.replace(video_cfg, progress=False)
     from tracker import outputs, runner
 
     result = runner.run(sc, args.backend)
@@ -350,6 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_video_args(s, "also write DIR/video.mp4 (offscreen MuJoCo rendering, H.264)")
     s.add_argument("--rrd", action="store_true",
                    help="also write DIR/run.rrd, a rerun recording (open: rerun DIR/run.rrd)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_run)
 
     s = sub.add_parser("compare", help="ideal and physics worlds side by side, with an "
