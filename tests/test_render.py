@@ -200,19 +200,26 @@ def test_cli_run_writes_video_and_recording(tmp_path):
 # -- overlay geoms: closed forms, and the bulk writer against mjv_initGeom ------------
 
 
-def test_line_geoms_run_from_a_to_b_with_an_orthonormal_frame():
+def test_ribbon_quads_are_the_segments_widened_counter_clockwise():
     rng = np.random.default_rng(3)
     a = rng.normal(size=(40, 3))
     b = a + rng.normal(size=(40, 3))
-    b[:5, :2] = a[:5, :2]  # vertical segments take the other helper axis
-    b[5] = a[5]            # and a zero-length one
-    g = render._Geoms.segments(a, b.copy(), np.full(40, 2.0), np.ones((40, 4)))
-    mat = g.mat.reshape(-1, 3, 3)
-    np.testing.assert_allclose(g.pos + g.size[:, 2:3] * mat[:, :, 2], b, atol=1e-12)
-    np.testing.assert_allclose(np.einsum("kji,kjl->kil", mat, mat), np.tile(np.eye(3), (40, 1, 1)),
-                               atol=1e-12)
-    assert np.all(g.size[:, :2] == 2.0) and g.size[5, 2] == 0.0
-    assert np.all(g.type == mujoco.mjtGeom.mjGEOM_LINE)
+    b[5] = a[5]  # a zero-length segment
+    w = rng.uniform(0.01, 0.1, 40)
+    q = render._ribbon_quads(a, b, w)
+    np.testing.assert_allclose(0.5 * (q[:, 0] + q[:, 1]), a, atol=1e-12)  # centred on a
+    np.testing.assert_allclose(0.5 * (q[:, 2] + q[:, 3]), b, atol=1e-12)  # and on b
+    keep = np.arange(40) != 5
+    half = np.linalg.norm(q[:, 1] - q[:, 0], axis=1) / 2
+    np.testing.assert_allclose(half[keep], w[keep], rtol=1e-12)
+    assert half[5] == 0.0
+    d = (b - a)[:, :2]
+    across = (q[:, 1] - q[:, 0])[:, :2]
+    np.testing.assert_allclose(np.einsum("ij,ij->i", d, across)[keep], 0.0, atol=1e-12)
+    # faces (0, 2, 1) and (1, 2, 3) are counter-clockwise seen from +z
+    for f in ((0, 2, 1), (1, 2, 3)):
+        e1, e2 = q[:, f[1], :2] - q[:, f[0], :2], q[:, f[2], :2] - q[:, f[0], :2]
+        assert np.all((e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])[keep] > 0)
 
 
 def test_overlay_meshes_land_on_the_ellipse_and_the_diamond():
@@ -244,32 +251,46 @@ def test_overlay_meshes_land_on_the_ellipse_and_the_diamond():
 
 
 @pytest.mark.parametrize("k", [0, 7, 25, 60])
-def test_bulk_geom_writes_equal_mjv_initGeom_one_by_one(k):
-    """The numpy view of the geom buffer writes what mjv_initGeom writes (no GL needed)."""
+def test_overlays_write_the_paths_into_the_ribbons_and_a_few_geoms(k):
+    """Frame k's scene: each ribbon's quads follow its polyline; few geoms (no GL needed)."""
     sc = scenario.load(SCENARIO_DIR / "circling_target.toml")
     result = runner.run(scenario.with_overrides(sc, {"duration_s": 3.0}, source="test"))
     model = render.render_model(result.scenario)
-    times = np.arange(61) / 20.0
-    scenes = []
-    for bulk in (True, False):
-        panel = render._Panel(result, model, render.VideoConfig(fps=20.0), times, "ideal")
-        scene = mujoco.MjvScene(model, maxgeom=2000)
-        panel._store = render._SceneGeoms(scene, records=bulk)
-        assert panel._store.bulk is bulk
-        i = panel.set_state(k)
-        mujoco.mjv_updateScene(model, panel.data, mujoco.MjvOption(), None,
-                               panel.mjv_camera(k, mujoco.MjvCamera()),
-                               mujoco.mjtCatBit.mjCAT_ALL, scene)
-        panel.add_overlays(scene, i, panel.pixels_per_metre(k))
-        scenes.append(scene)
-    fast, slow = scenes
-    assert fast.ngeom == slow.ngeom > 0
-    fields = ("type", "size", "pos", "mat", "rgba", "category", "objtype", "objid", "segid",
-              "dataid", "matid", "texid", "emission", "specular", "shininess", "label")
-    for j in range(fast.ngeom):
-        for f in fields:
-            assert np.array_equal(np.asarray(getattr(fast.geoms[j], f)),
-                                  np.asarray(getattr(slow.geoms[j], f))), (j, f)
+    panel = render._Panel(result, model, render.VideoConfig(fps=20.0), np.arange(61) / 20.0,
+                          "ideal")
+    scene = mujoco.MjvScene(model, maxgeom=1000)
+    panel.set_state(k)
+    mujoco.mjv_updateScene(model, panel.data, mujoco.MjvOption(), None,
+                           panel.mjv_camera(k, mujoco.MjvCamera()),
+                           mujoco.mjtCatBit.mjCAT_ALL, scene)
+    base = scene.ngeom
+    i = panel.add_overlays(scene, k)
+    assert i == panel.rows[k]
+    added = [scene.geoms[j] for j in range(base, scene.ngeom)]
+    assert len(added) <= len(render.RIBBONS) + 5  # ribbons, 2 fills, 3 markers at most
+    skins = {int(g.objid): g for g in added if g.type == mujoco.mjtGeom.mjGEOM_SKIN}
+    sid, adr, nv = panel.ribbons["robot"]
+    block = scene.skinvert.reshape(-1, 3)[adr:adr + nv]
+    los = panel.ribbons["line_of_sight"][0]
+    assert los in skins
+    if k == 0:  # no path yet: the robot's ribbon is empty, collapsed and not drawn
+        assert sid not in skins and np.all(block == 0.0)
+        return
+    assert sid in skins
+    np.testing.assert_allclose(skins[sid].rgba, render._RGBA["robot"], atol=1e-7)
+    quads = block.reshape(-1, 4, 3)
+    lines, _ = panel.frame_overlays(i, panel.pixels_per_metre(k))
+    a, b, width_px = lines["robot"]
+    n = len(a)
+    assert n >= 1 and np.allclose(b[-1, :2], (result.table["robot_x_m"][i],
+                                              result.table["robot_y_m"][i]))
+    np.testing.assert_allclose(0.5 * (quads[:n, 0] + quads[:n, 1]), a, atol=1e-6)
+    np.testing.assert_allclose(0.5 * (quads[:n, 2] + quads[:n, 3]), b, atol=1e-6)
+    half_m = np.linalg.norm(quads[:n, 1] - quads[:n, 0], axis=1) / 2
+    long = np.linalg.norm(b - a, axis=1) > 1e-6
+    np.testing.assert_allclose(half_m[long], 0.5 * width_px[long] / panel.line_scale(k),
+                               rtol=1e-4)
+    assert np.all(quads[n:] == quads[0, 0])  # the unused capacity collapses to a point
 
 
 def test_h264_writer_refuses_a_wrong_frame_and_reports_ffmpeg_failures(tmp_path):

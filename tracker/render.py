@@ -97,8 +97,8 @@ _LINE_PX = {"robot": 3.0, "target": 3.0, "odometry": 2.0, "robot_estimate": 2.0,
 _Z_PATH_M = 0.004      # paths and line of sight, just above the floor and patches
 _Z_ELLIPSE_M = 0.11    # ellipse outlines above the chassis, so a small one is not hidden
 _Z_FILL_M = 0.003      # ellipse fills on the floor
-_LINE = int(mujoco.mjtGeom.mjGEOM_LINE)
 _MESH = int(mujoco.mjtGeom.mjGEOM_MESH)
+_SKIN = int(mujoco.mjtGeom.mjGEOM_SKIN)
 
 
 class RenderError(RuntimeError):
@@ -192,6 +192,16 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+#: Every line overlay (paths, tails, line of sight, ellipse outlines) is a flat ribbon
+#: of quads in one of these skins, one per colour: a skin is a single draw call for
+#: all its triangles, and its vertices are rewritten each frame (so the ribbons keep
+#: their width in pixels as the camera zooms). RIBBON_QUADS is each skin's capacity:
+#: a path's vertices, its tail, an ellipse outline.
+RIBBONS = ("robot", "target", "odometry", "robot_estimate", "target_estimate",
+           "line_of_sight")
+RIBBON_QUADS = PATH_MAX_POINTS + ELLIPSE_SEGMENTS + 4
+_RIBBON_GROUP = 5  # a skin group update_scene does not draw (mjvOption hides 3-5)
+
 #: Flat unit meshes the overlays draw with, added to the rendered model (no bodies,
 #: no geoms: the model's qpos and physics are unchanged): an ELLIPSE_SEGMENTS-gon disc
 #: (the ellipse fills, scaled per frame) and a diamond (markers). One draw call each,
@@ -217,7 +227,37 @@ def render_model(scenario) -> mujoco.MjModel:
                                   strict=True):
         mesh = spec.add_mesh(name=name, uservert=vert, userface=face)
         mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL  # flat: no volume
+    nv = 4 * RIBBON_QUADS
+    quad = np.array([0, 2, 1, 1, 2, 3])  # counter-clockwise from above, see _ribbon_quads
+    faces = (quad[None, :] + 4 * np.arange(RIBBON_QUADS)[:, None]).ravel().tolist()
+    for name in RIBBONS:
+        skin = spec.add_skin(name=f"overlay_ribbon_{name}")
+        skin.vert = [0.0] * (3 * nv)
+        skin.face = faces
+        skin.bodyname = ["world"]  # skins need a bone; the vertices are set per frame
+        skin.bindpos = [0.0, 0.0, 0.0]
+        skin.bindquat = [1.0, 0.0, 0.0, 0.0]
+        skin.vertid = [list(range(nv))]
+        skin.vertweight = [[1.0] * nv]
+        skin.group = _RIBBON_GROUP
+        skin.rgba = [float(c) for c in _RGBA[name]]
     return spec.compile()
+
+
+def _ribbon_quads(a: np.ndarray, b: np.ndarray, half_width_m: np.ndarray) -> np.ndarray:
+    """(n, 4, 3) corners of flat quads from a[k] to b[k], half_width_m[k] either side.
+
+    Corners a - w n, a + w n, b - w n, b + w n with n the left normal of b - a in the
+    x-y plane, so faces (0, 2, 1) and (1, 2, 3) turn counter-clockwise seen from
+    above. A zero-length segment gives a zero-area quad.
+    """
+    d = b[:, :2] - a[:, :2]
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    scale = np.divide(half_width_m, length, out=np.zeros_like(length), where=length > 0)
+    off = np.zeros_like(a)
+    off[:, 0] = -d[:, 1] * scale
+    off[:, 1] = d[:, 0] * scale
+    return np.stack([a - off, a + off, b - off, b + off], axis=1)
 
 
 class _MeshFrame:
@@ -453,9 +493,6 @@ class _Panel:
         # overlay geometry, precomputed for the whole run
         self.paths = {b: _fill_gaps(np.stack([t[cx], t[cy], np.full(n, _Z_PATH_M)], axis=-1))
                       for b, (cx, cy) in _PATH_BODIES.items()}
-        self._store: _SceneGeoms | None = None  # the scene the overlays go into
-        self._base = -1      # scene.ngeom after update_scene, when the cache was made
-        self._written = 0    # path segments already in the scene's spare geoms
         self.ellipses = {b: overlay.ellipse_axes(t, b) for b in ("robot", "target")}
         self.meas = overlay.measured_points(t, result.scenario.sensor.bearing_frame)
         self.meas_rows = np.flatnonzero(np.all(np.isfinite(self.meas), axis=1))
@@ -465,6 +502,14 @@ class _Panel:
         self.ellipse_units = {n: (np.cos(u), np.sin(u)) for n, u in units.items()}
         self.disc_mesh = _MeshFrame(model, OVERLAY_MESHES[0])
         self.diamond_mesh = _MeshFrame(model, OVERLAY_MESHES[1])
+        self.skin_emission = _unlit_emission(model)
+        self.ribbons: dict[str, tuple[int, int, int]] = {}  # skin id, vertex adr, count
+        for name in RIBBONS:
+            sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SKIN, f"overlay_ribbon_{name}")
+            if sid < 0:
+                raise RenderError(f"the model has no skin overlay_ribbon_{name}: build it "
+                                  "with tracker.render.render_model")
+            self.ribbons[name] = (sid, int(model.skin_vertadr[sid]), int(model.skin_vertnum[sid]))
         self.caption_px = caption_px
         self.camera = self._camera()
         self._path_segments()
@@ -530,34 +575,14 @@ class _Panel:
         return cam
 
     def _path_segments(self) -> None:
-        """Each body's simplified path as segments, all bodies in one order of completion.
-
-        Segment (a, b) of a body is drawn once row b has passed; sorting every
-        body's segments by b makes the set drawn at any row a prefix of one list.
-        """
+        """Each body's path vertices (rows), simplified to PATH_TOLERANCE_PX at the median zoom."""
         n = self.table["t_s"].size
         rows = overlay.decimate(n, PATH_MAX_POINTS)
         px_per_m = float(np.median(self._px_per_m_tracking()))
         self.vertices: dict[str, np.ndarray] = {}
-        seg_a, seg_b, seg_body = [], [], []
-        for k, (body, pts) in enumerate(self.paths.items()):
+        for body, pts in self.paths.items():
             tolerance_m = PATH_TOLERANCE_PX[body] / px_per_m
-            v = rows[overlay.simplify(pts[rows, :2], tolerance_m)]
-            self.vertices[body] = v
-            seg_a.append(v[:-1])
-            seg_b.append(v[1:])
-            seg_body.append(np.full(len(v) - 1, k))
-        a, b, body = (np.concatenate(x) for x in (seg_a, seg_b, seg_body))
-        order = np.argsort(b, kind="stable")
-        a, b, body = a[order], b[order], body[order]
-        self.seg_b = b  # row at which each segment is complete
-        names = list(self.paths)
-        pts = [self.paths[n] for n in names]
-        start = np.array([pts[k][r] for k, r in zip(body, a, strict=True)]).reshape(-1, 3)
-        end = np.array([pts[k][r] for k, r in zip(body, b, strict=True)]).reshape(-1, 3)
-        self.path_geoms = _Geoms.segments(
-            start, end, np.array([_LINE_PX[names[k]] for k in body]),
-            np.array([_RGBA[names[k]] for k in body]).reshape(-1, 4))
+            self.vertices[body] = rows[overlay.simplify(pts[rows, :2], tolerance_m)]
 
     def _px_per_m_tracking(self) -> np.ndarray:
         """On-floor scale of every frame seen by the tracking (or oblique) camera."""
@@ -571,51 +596,97 @@ class _Panel:
             return math.inf
         return float(self._px_per_m_tracking()[k])
 
-    def add_overlays(self, scene: mujoco.MjvScene, i: int, px_per_m: float = math.inf) -> None:
-        """Append this frame's overlays to ``scene`` (after update_scene) for row ``i``.
+    def line_scale(self, k: int) -> float:
+        """Pixels per metre that sets line widths in frame k (after set_state(k)).
 
-        After the model's own geoms come the finished path segments, then the geoms
-        redrawn every frame (line of sight, path tails, ellipses, markers). A path
-        segment never changes once drawn and update_scene leaves the geoms past its
-        own untouched, so each is written once: this panel owns its scene.
+        The tracking and oblique cameras know their zoom; a model camera is taken
+        at its distance to the nearer of robot and target, which it frames.
         """
-        if self._store is None or self._store.scene is not scene:
-            self._store, self._base = _SceneGeoms(scene), -1
+        if self.named_camera is None:
+            return float(self._px_per_m_tracking()[k])
+        cam = self.data.cam_xpos[self.named_camera]
+        i = int(self.rows[k])
+        t = self.table
+        dist = min(math.dist(cam[:2], (t[f"{b}_x_m"][i], t[f"{b}_y_m"][i])) for b in
+                   ("robot", "target"))
+        dist = math.hypot(dist, cam[2])
+        fovy = math.radians(float(self.model.cam_fovy[self.named_camera]))
+        return 0.5 * self.cfg.height / max(dist * math.tan(0.5 * fovy), 1e-6)
+
+    def add_overlays(self, scene: mujoco.MjvScene, k: int) -> int:
+        """Append frame k's overlays to ``scene`` (after update_scene); returns its row.
+
+        The lines (paths so far, tails to now, line of sight, ellipse outlines) are
+        written as quads into the ribbon skins' vertices of the scene, one skin per
+        colour, then a geom per non-empty ribbon, the ellipse fills and the markers
+        are appended: a handful of draw calls however long the paths.
+        """
+        i = int(self.rows[k])
+        lines, meshes = self.frame_overlays(i, self.pixels_per_metre(k))
+        metres_per_px = 1.0 / self.line_scale(k)
+        vert = scene.skinvert.reshape(-1, 3)
+        normal = scene.skinnormal.reshape(-1, 3)
+        ids, anchors, colours = [], [], []
+        for name, (sid, adr, nv) in self.ribbons.items():
+            a, b, width_px = lines[name]
+            n = len(a)
+            if n > RIBBON_QUADS:
+                raise RenderError(f"{n} {name} line segments, the ribbon holds {RIBBON_QUADS}")
+            block = vert[adr:adr + nv]
+            if n == 0:
+                block[:] = 0.0
+                continue
+            block[:4 * n] = _ribbon_quads(a, b, 0.5 * width_px * metres_per_px).reshape(-1, 3)
+            block[4 * n:] = block[0]  # unused quads collapse to a point: no fragments
+            normal[adr:adr + nv] = 0.0  # no diffuse or specular light: emission only
+            ids.append(sid)
+            anchors.append(a[0])
+            colours.append(_RGBA[name])
+        parts = [_Geoms.skins(np.array(ids, np.int32), np.array(anchors).reshape(-1, 3),
+                              np.array(colours).reshape(-1, 4))]
+        for mesh, placed in meshes:
+            if placed:
+                pos, maps, rgba = (np.array(x) for x in zip(*placed, strict=True))
+                parts.append(_Geoms.meshes(mesh, pos, maps, rgba))
+        geoms = _Geoms.concat(parts)
         base = scene.ngeom
-        if base != self._base:
-            self._base, self._written = base, 0
-        needed = int(np.searchsorted(self.seg_b, i, side="right"))  # segments ending <= i
-        dyn = self.frame_geoms(i, px_per_m)
-        if base + needed + len(dyn) > scene.maxgeom:
+        if base + len(geoms) > scene.maxgeom:
             raise RenderError(f"scene has room for {scene.maxgeom} geoms, overlays need "
-                              f"{needed + len(dyn)} more than the model's {base}")
-        if needed > self._written:
-            self._store.write(base + self._written, self.path_geoms[self._written:needed])
-            self._written = needed
-        self._store.write(base + needed, dyn)
-        scene.ngeom = base + needed + len(dyn)
+                              f"{len(geoms)} more than the model's {base}")
+        _write_geoms(scene, base, geoms, self.skin_emission)
+        scene.ngeom = base + len(geoms)
+        return i
 
-    def frame_geoms(self, i: int, px_per_m: float = math.inf) -> _Geoms:
-        """The overlays redrawn at every frame, for row ``i``.
+    def frame_overlays(self, i: int, px_per_m: float = math.inf):
+        """What frame row ``i`` shows, as line segments per ribbon and mesh placements.
 
-        Line of sight, path tails from the last finished segment to now, the 95 %
-        ellipses (outline, light fill, centre marker) and, for a moment,
-        the latest measurement. Built with a few numpy calls per kind of geom: this
-        runs on the frame's critical path, while the rasterising threads wait.
+        Returns:
+          ({ribbon: (a (n, 3), b (n, 3), width_px (n,))},
+           [(disc mesh, [(pos, 3x3 map, rgba), ...]), (diamond mesh, [...])]):
+          the paths so far and their tails to row i, the line of sight, the 95 %
+          ellipses' outlines, fills and centre markers, and for a moment the latest
+          measurement.
         """
         t = self.table
-        z = _Z_PATH_M + 0.002
-        a = [np.array([[t["robot_x_m"][i], t["robot_y_m"][i], z]])]
-        b = [np.array([[t["target_x_m"][i], t["target_y_m"][i], z]])]
-        width, colour = [np.array([2.0])], [_RGBA["line_of_sight"][None]]
+        segs: dict[str, list[list[np.ndarray]]] = {n: [[], [], []] for n in RIBBONS}
+
+        def add(name, a, b, width_px):
+            segs[name][0].append(a)
+            segs[name][1].append(b)
+            segs[name][2].append(np.full(len(a), width_px))
+
         for body, pts in self.paths.items():
             v = self.vertices[body]
-            last = v[max(int(np.searchsorted(v, i, side="right")) - 1, 0)]
+            m = int(np.searchsorted(v, i, side="right"))  # vertices passed
+            done = v[:m]
+            if len(done) > 1:
+                add(body, pts[done[:-1]], pts[done[1:]], _LINE_PX[body])
+            last = done[-1] if len(done) else v[0]
             if last != i:
-                a.append(pts[last][None])
-                b.append(pts[i][None])
-                width.append(np.array([_LINE_PX[body]]))
-                colour.append(_RGBA[body][None])
+                add(body, pts[last][None], pts[i][None], _LINE_PX[body])
+        z = _Z_PATH_M + 0.002
+        add("line_of_sight", np.array([[t["robot_x_m"][i], t["robot_y_m"][i], z]]),
+            np.array([[t["target_x_m"][i], t["target_y_m"][i], z]]), 2.0)
         discs, diamonds = [], []  # (pos, 3x3 linear map, rgba) of each mesh drawn
         for body in ("robot", "target"):
             cx, cy, sa, sb, ang = self.ellipses[body][i]
@@ -630,10 +701,7 @@ class _Panel:
             rim[:, 0] = cx + ca * sa * cu - sn * sb * su
             rim[:, 1] = cy + sn * sa * cu + ca * sb * su
             rim[:, 2] = _Z_ELLIPSE_M
-            a.append(rim[:-1])
-            b.append(rim[1:])
-            width.append(np.full(n_seg, 2.0))
-            colour.append(np.broadcast_to(rgba, (n_seg, 4)))
+            add(f"{body}_estimate", rim[:-1], rim[1:], 2.0)
             # the fill lies on the floor, under the bodies, so it does not tint them
             stretch = np.array([[ca * sa, -sn * sb, 0.0], [sn * sa, ca * sb, 0.0],
                                 [0.0, 0.0, 1.0]])
@@ -647,13 +715,10 @@ class _Panel:
             r_ = DIAMOND_RADIUS_M["measurement"]
             diamonds.append(((self.meas[r, 0], self.meas[r, 1], 0.06), np.diag([r_, r_, 1.0]),
                              _RGBA["accepted" if ok else "rejected"]))
-        parts = [_Geoms.segments(np.concatenate(a), np.concatenate(b), np.concatenate(width),
-                                 np.concatenate(colour))]
-        for mesh, placed in ((self.disc_mesh, discs), (self.diamond_mesh, diamonds)):
-            if placed:
-                pos, maps, rgba = (np.array(x) for x in zip(*placed, strict=True))
-                parts.append(_Geoms.meshes(mesh, pos, maps, rgba))
-        return _Geoms.concat(parts)
+        empty = np.zeros((0, 3))
+        lines = {n: (np.concatenate(a), np.concatenate(b), np.concatenate(w)) if a else
+                 (empty, empty, np.zeros(0)) for n, (a, b, w) in segs.items()}
+        return lines, [(self.disc_mesh, discs), (self.diamond_mesh, diamonds)]
 
     def caption(self, i: int) -> tuple[str, str]:
         t = self.table
@@ -686,61 +751,32 @@ def _fill_gaps(points: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, slots=True)
 class _Geoms:
-    """User geoms as arrays, one row each: what ``mjv_initGeom`` takes, vectorised."""
+    """User geoms as arrays, one row each: what ``mjv_initGeom`` takes, and ids."""
 
     type: np.ndarray    # (n,) int32 mjtGeom
     size: np.ndarray    # (n, 3)
     pos: np.ndarray     # (n, 3)
     mat: np.ndarray     # (n, 9) row-major
     rgba: np.ndarray    # (n, 4)
-    dataid: np.ndarray  # (n,) int32: -1, or a mesh's 2 * id
+    dataid: np.ndarray  # (n,) int32: a mesh's 2 * id, else -1
+    objid: np.ndarray   # (n,) int32: a skin's id, else -1
 
-    FIELDS = ("type", "size", "pos", "mat", "rgba", "dataid")
+    FIELDS = ("type", "size", "pos", "mat", "rgba", "dataid", "objid")
 
     def __len__(self) -> int:
         return int(self.type.size)
-
-    def __getitem__(self, rows: slice) -> _Geoms:
-        return _Geoms(*(getattr(self, f)[rows] for f in self.FIELDS))
 
     @staticmethod
     def concat(parts: list[_Geoms]) -> _Geoms:
         return _Geoms(*(np.concatenate([getattr(g, f) for g in parts]) for f in _Geoms.FIELDS))
 
     @staticmethod
-    def segments(a: np.ndarray, b: np.ndarray, width_px: np.ndarray,
-                 rgba: np.ndarray) -> _Geoms:
-        """mjGEOM_LINE from a[k] to b[k] (n, 3), ``width_px`` (n,) wide.
-
-        The renderer draws a line from pos to pos + size[2] * (third column of mat),
-        unlit, so the first two columns only complete an orthonormal frame: x is the
-        third column crossed with the world axis least parallel to it (z, else x).
-        """
-        n = len(a)
-        d = b - a
-        length = np.sqrt(np.einsum("ij,ij->i", d, d))
-        zero = length == 0.0
-        d[zero] = (0.0, 0.0, 1.0)
-        length_or_1 = np.where(zero, 1.0, length)
-        m = np.empty((n, 3, 3))  # m[:, :, c] is column c
-        zc = m[:, :, 2]
-        np.divide(d, length_or_1[:, None], out=zc)
-        z0, z1, z2 = zc[:, 0], zc[:, 1], zc[:, 2]
-        steep = np.abs(z2) >= 0.9
-        x = m[:, :, 0]
-        x[:, 0] = np.where(steep, 0.0, -z1)   # (0, 0, 1) x z, or (1, 0, 0) x z if steep
-        x[:, 1] = np.where(steep, -z2, z0)
-        x[:, 2] = np.where(steep, z1, 0.0)
-        x /= np.sqrt(np.einsum("ij,ij->i", x, x))[:, None]
-        y = m[:, :, 1]
-        y[:, 0] = z1 * x[:, 2] - z2 * x[:, 1]
-        y[:, 1] = z2 * x[:, 0] - z0 * x[:, 2]
-        y[:, 2] = z0 * x[:, 1] - z1 * x[:, 0]
-        size = np.empty((n, 3))
-        size[:, 0] = size[:, 1] = width_px
-        size[:, 2] = length
-        return _Geoms(np.full(n, _LINE, np.int32), size, a, m.reshape(n, 9), rgba,
-                      np.full(n, -1, np.int32))
+    def skins(ids: np.ndarray, anchors: np.ndarray, rgba: np.ndarray) -> _Geoms:
+        """mjGEOM_SKIN geoms drawing skins ``ids`` (their vertices are global, in the scene)."""
+        n = len(ids)
+        return _Geoms(np.full(n, _SKIN, np.int32), np.ones((n, 3)), anchors,
+                      np.tile(np.eye(3).ravel(), (n, 1)), rgba, np.full(n, -1, np.int32),
+                      np.asarray(ids, np.int32))
 
     @staticmethod
     def meshes(mesh: _MeshFrame, pos: np.ndarray, maps: np.ndarray, rgba: np.ndarray) -> _Geoms:
@@ -753,103 +789,41 @@ class _Geoms:
         mat = maps @ mesh.rot
         place = pos + maps @ mesh.offset
         return _Geoms(np.full(n, _MESH, np.int32), np.ones((n, 3)), place, mat.reshape(n, 9),
-                      rgba, np.full(n, mesh.dataid, np.int32))
+                      rgba, np.full(n, mesh.dataid, np.int32), np.full(n, -1, np.int32))
 
 
-def _geom_records(scene: mujoco.MjvScene) -> np.ndarray | None:
-    """A structured numpy view of the scene's mjvGeom buffer, or None if unverified.
+def _write_geoms(scene: mujoco.MjvScene, start: int, g: _Geoms,
+                 skin_emission: float = 1.0) -> None:
+    """Write ``g`` into the scene's geoms from slot ``start`` on, as decor.
 
-    The fields written (type, dataid, size, pos, mat, rgba) are placed as in ``mjvGeom`` of
-    MuJoCo 4 (ten ints, then size, pos, mat, rgba), checked against the addresses of
-    the bindings' own arrays and by a round trip through ``mjv_initGeom``; any
-    mismatch (another MuJoCo layout) returns None and geoms are written one by one.
+    Skins get ``skin_emission`` and no specular light (see :func:`_unlit_emission`).
     """
-    import ctypes
-
-    if scene.maxgeom < 2:
-        return None
-
-    def addr(a: np.ndarray) -> int:
-        return int(a.__array_interface__["data"][0])
-
-    g0, g1, last = scene.geoms[0], scene.geoms[1], scene.geoms[scene.maxgeom - 1]
-    stride = addr(g1.size) - addr(g0.size)
-    if (addr(g0.pos) - addr(g0.size), addr(g0.mat) - addr(g0.size),
-            addr(g0.rgba) - addr(g0.size)) != (12, 24, 60) or stride < 116:
-        return None
-    size_at = 4 * 10  # type, dataid, objtype, objid, category, matid, texid,
-    #                   texuniform, texcoord, segid
-    dtype = np.dtype({"names": ["type", "dataid", "size", "pos", "mat", "rgba"],
-                      "formats": ["<i4", "<i4", ("<f4", 3), ("<f4", 3), ("<f4", 9), ("<f4", 4)],
-                      "offsets": [0, 4, size_at, size_at + 12, size_at + 24, size_at + 60],
-                      "itemsize": stride})
-    buf = (ctypes.c_char * (stride * scene.maxgeom)).from_address(addr(g0.size) - size_at)
-    rec = np.frombuffer(buf, dtype=dtype)
-    probe = np.array([0.25, 0.5, 0.75])
-    mujoco.mjv_initGeom(last, _MESH, probe, probe + 1,
-                        np.arange(9.0), np.array([0.1, 0.2, 0.3, 0.4], np.float32))
-    last.dataid = 7
-    r = rec[-1]
-    ok = (int(r["type"]) == int(last.type) == _MESH and int(r["dataid"]) == 7
-          and np.array_equal(r["size"], last.size) and np.array_equal(r["pos"], last.pos)
-          and np.array_equal(r["mat"], last.mat.ravel())
-          and np.array_equal(r["rgba"], last.rgba))
-    return rec if ok else None
+    for k in range(len(g)):
+        geom = scene.geoms[start + k]
+        mujoco.mjv_initGeom(geom, int(g.type[k]), g.size[k], g.pos[k], g.mat[k],
+                            np.asarray(g.rgba[k], np.float32))
+        geom.category = int(mujoco.mjtCatBit.mjCAT_DECOR)
+        geom.objtype = int(mujoco.mjtObj.mjOBJ_SKIN if g.type[k] == _SKIN else
+                           mujoco.mjtObj.mjOBJ_UNKNOWN)
+        geom.objid = int(g.objid[k])
+        geom.dataid = int(g.dataid[k])
+        geom.segid = -1
+        if g.type[k] == _SKIN:
+            geom.emission, geom.specular = skin_emission, 0.0
 
 
-class _SceneGeoms:
-    """Writes :class:`_Geoms` into an mjvScene's geom buffer from a given slot.
+def _unlit_emission(model: mujoco.MjModel) -> float:
+    """The emission that shows a geom with zero normals in its own colour.
 
-    With a verified view of the buffer (:func:`_geom_records`) a batch is a few
-    numpy assignments: a template geom's bytes (``mjv_initGeom`` defaults, decor
-    category) copied over the slots, then the five fields. Otherwise it calls
-    ``mjv_initGeom`` per geom. Both write the same values.
+    With zero normals only emission and ambient light remain: colour = rgba *
+    (emission + ambient), ambient being the headlight's and the lights' (0.25 in
+    models/scene.xml). Ribbons drawn so look like the unlit lines they replace.
     """
-
-    def __init__(self, scene: mujoco.MjvScene, records: bool = True):
-        self.scene = scene
-        self._rec = _geom_records(scene) if records else None
-        if self._rec is not None:
-            tmpl = scene.geoms[scene.maxgeom - 1]
-            self._init(tmpl, int(mujoco.mjtGeom.mjGEOM_LINE), np.zeros(3), np.zeros(3),
-                       np.eye(3).ravel(), np.ones(4))
-            raw = self._rec.view(np.dtype((np.void, self._rec.dtype.itemsize)))
-            self._raw = raw
-            self._template = raw[-1].copy()
-
-    @staticmethod
-    def _init(g: mujoco.MjvGeom, kind: int, size, pos, mat, rgba) -> None:
-        mujoco.mjv_initGeom(g, kind, size, pos, mat, np.asarray(rgba, np.float32))
-        g.category = int(mujoco.mjtCatBit.mjCAT_DECOR)
-        g.objtype = int(mujoco.mjtObj.mjOBJ_UNKNOWN)
-        g.objid = -1
-        g.segid = -1
-
-    @property
-    def bulk(self) -> bool:
-        return self._rec is not None
-
-    def write(self, start: int, g: _Geoms) -> None:
-        n = len(g)
-        if n == 0:
-            return
-        if start + n > self.scene.maxgeom:
-            raise RenderError(f"scene has room for {self.scene.maxgeom} geoms, "
-                              f"{start + n} needed")
-        if self._rec is None:
-            for k in range(n):
-                geom = self.scene.geoms[start + k]
-                self._init(geom, int(g.type[k]), g.size[k], g.pos[k], g.mat[k], g.rgba[k])
-                geom.dataid = int(g.dataid[k])
-            return
-        self._raw[start:start + n] = self._template
-        r = self._rec[start:start + n]
-        r["type"] = g.type
-        r["size"] = g.size
-        r["pos"] = g.pos
-        r["mat"] = g.mat
-        r["rgba"] = g.rgba
-        r["dataid"] = g.dataid
+    ambient = float(np.mean(model.vis.headlight.ambient)) if model.vis.headlight.active else 0.0
+    for j in range(model.nlight):
+        if model.light_active[j]:
+            ambient += float(np.mean(model.light_ambient[j]))
+    return max(0.0, 1.0 - ambient)
 
 
 # ---- the video -------------------------------------------------------------------
@@ -914,13 +888,12 @@ class VideoRenderer:
 
     def prepare(self, panel: _Panel, k: int) -> int:
         """Pose, camera and overlays of frame k in the panel's scene; returns its row."""
-        i = panel.set_state(k)
+        panel.set_state(k)
         rd = self.renderer(panel)
         rd.update_scene(panel.data, camera=panel.mjv_camera(k, self._cam),
                         scene_option=self._opt)
         self._set_flags(rd.scene)
-        panel.add_overlays(rd.scene, i, panel.pixels_per_metre(k))
-        return i
+        return panel.add_overlays(rd.scene, k)
 
     def panel_image(self, panel: _Panel, k: int) -> tuple[np.ndarray, int]:
         """Frame k of one panel without its caption, and the table row it shows."""
