@@ -290,7 +290,8 @@ def test_overlays_write_the_paths_into_the_ribbons_and_a_few_geoms(k):
     long = np.linalg.norm(b - a, axis=1) > 1e-6
     np.testing.assert_allclose(half_m[long], 0.5 * width_px[long] / panel.line_scale(k),
                                rtol=1e-4)
-    assert np.all(quads[n:] == quads[0, 0])  # the unused capacity collapses to a point
+    assert np.all(quads[n:] == 0.0)  # the unused capacity collapses to a point
+    assert np.all(scene.skinnormal == 0.0)  # unlit: emission and ambient only
 
 
 def test_h264_writer_refuses_a_wrong_frame_and_reports_ffmpeg_failures(tmp_path):

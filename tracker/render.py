@@ -583,6 +583,7 @@ class _Panel:
         for body, pts in self.paths.items():
             tolerance_m = PATH_TOLERANCE_PX[body] / px_per_m
             self.vertices[body] = rows[overlay.simplify(pts[rows, :2], tolerance_m)]
+        self.vertex_xyz = {b: self.paths[b][v] for b, v in self.vertices.items()}
 
     def _px_per_m_tracking(self) -> np.ndarray:
         """On-floor scale of every frame seen by the tracking (or oblique) camera."""
@@ -623,25 +624,25 @@ class _Panel:
         """
         i = int(self.rows[k])
         lines, meshes = self.frame_overlays(i, self.pixels_per_metre(k))
-        metres_per_px = 1.0 / self.line_scale(k)
+        counts = [len(lines[name][0]) for name in RIBBONS]
+        if max(counts) > RIBBON_QUADS:
+            raise RenderError(f"{max(counts)} line segments, a ribbon holds {RIBBON_QUADS}")
+        a, b, width_px = (np.concatenate([lines[name][j] for name in RIBBONS]) for j in range(3))
+        quads = _ribbon_quads(a, b, (0.5 / self.line_scale(k)) * width_px).reshape(-1, 3)
+        # update_scene zeroes the vertices and normals of skins in hidden groups: the
+        # unused quads of a ribbon collapse to a point (no fragments), and the zero
+        # normals leave emission and ambient light only (see _unlit_emission)
         vert = scene.skinvert.reshape(-1, 3)
-        normal = scene.skinnormal.reshape(-1, 3)
         ids, anchors, colours = [], [], []
-        for name, (sid, adr, nv) in self.ribbons.items():
-            a, b, width_px = lines[name]
-            n = len(a)
-            if n > RIBBON_QUADS:
-                raise RenderError(f"{n} {name} line segments, the ribbon holds {RIBBON_QUADS}")
-            block = vert[adr:adr + nv]
-            if n == 0:
-                block[:] = 0.0
-                continue
-            block[:4 * n] = _ribbon_quads(a, b, 0.5 * width_px * metres_per_px).reshape(-1, 3)
-            block[4 * n:] = block[0]  # unused quads collapse to a point: no fragments
-            normal[adr:adr + nv] = 0.0  # no diffuse or specular light: emission only
-            ids.append(sid)
-            anchors.append(a[0])
-            colours.append(_RGBA[name])
+        start = 0
+        for name, n in zip(RIBBONS, counts, strict=True):
+            if n:
+                sid, adr, _ = self.ribbons[name]
+                vert[adr:adr + 4 * n] = quads[4 * start:4 * (start + n)]
+                ids.append(sid)
+                anchors.append(a[start])
+                colours.append(_RGBA[name])
+            start += n
         parts = [_Geoms.skins(np.array(ids, np.int32), np.array(anchors).reshape(-1, 3),
                               np.array(colours).reshape(-1, 4))]
         for mesh, placed in meshes:
@@ -676,12 +677,11 @@ class _Panel:
             segs[name][2].append(np.full(len(a), width_px))
 
         for body, pts in self.paths.items():
-            v = self.vertices[body]
+            v, at = self.vertices[body], self.vertex_xyz[body]
             m = int(np.searchsorted(v, i, side="right"))  # vertices passed
-            done = v[:m]
-            if len(done) > 1:
-                add(body, pts[done[:-1]], pts[done[1:]], _LINE_PX[body])
-            last = done[-1] if len(done) else v[0]
+            if m > 1:
+                add(body, at[:m - 1], at[1:m], _LINE_PX[body])
+            last = v[m - 1] if m else v[0]
             if last != i:
                 add(body, pts[last][None], pts[i][None], _LINE_PX[body])
         z = _Z_PATH_M + 0.002
