@@ -13,8 +13,9 @@ frame from a glyph atlas made once with matplotlib's FreeType wrapper (well unde
 millisecond a frame).
 
 Software GL (Mesa llvmpipe) pays per draw call and per lit vertex, so the overlays
-are few geoms: lines, and two meshes placed by a linear map (a unit disc becomes an
-ellipse fill, a unit diamond a marker), written into the scene's geom buffer in bulk.
+are a handful of geoms: every line is a flat ribbon in one of six skins (one per
+colour, vertices rewritten each frame), and two flat meshes are placed by a linear
+map (a unit disc becomes an ellipse fill, a unit diamond a marker).
 
 The camera looks straight down and follows the robot and the target (and their
 estimates), zooming so that all stay in frame (``camera="tracking"``); ``"oblique"``
@@ -57,14 +58,13 @@ DEFAULT_FPS = 30.0
 
 #: Path points kept per body: at most this many, evenly over the run, then those a
 #: Douglas-Peucker simplification needs, to PATH_TOLERANCE_PX pixels at the run's
-#: median zoom (the current point is added). Every segment is a draw call.
+#: median zoom (the current point is added). Every segment is a quad of a ribbon.
 PATH_MAX_POINTS = 400
 PATH_TOLERANCE_PX = {"robot": 0.6, "target": 0.6, "odometry": 0.6,
                      # estimates jump at each update: 3 px keeps their look, not every jump
                      "robot_estimate": 3.0, "target_estimate": 3.0}
 #: Segments of a drawn error-ellipse outline: about one per 8 pixels of its perimeter
-#: (the chord then strays under a pixel from the curve), between these bounds (each
-#: segment is a draw call, and software GL pays per draw).
+#: (the chord then strays under a pixel from the curve), between these bounds.
 ELLIPSE_SEGMENTS = 20
 ELLIPSE_MIN_SEGMENTS = 8
 #: How long (s) the latest measurement stays drawn.
