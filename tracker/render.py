@@ -497,9 +497,6 @@ class _Panel:
         self.meas = overlay.measured_points(t, result.scenario.sensor.bearing_frame)
         self.meas_rows = np.flatnonzero(np.all(np.isfinite(self.meas), axis=1))
         self.meas_persist = max(1, round(MEASUREMENT_PERSIST_S / dt))
-        units = {n: np.linspace(0.0, 2.0 * math.pi, n + 1)
-                 for n in range(ELLIPSE_MIN_SEGMENTS, ELLIPSE_SEGMENTS + 1)}
-        self.ellipse_units = {n: (np.cos(u), np.sin(u)) for n, u in units.items()}
         self.disc_mesh = _MeshFrame(model, OVERLAY_MESHES[0])
         self.diamond_mesh = _MeshFrame(model, OVERLAY_MESHES[1])
         self.skin_emission = _unlit_emission(model)
@@ -512,6 +509,9 @@ class _Panel:
             self.ribbons[name] = (sid, int(model.skin_vertadr[sid]), int(model.skin_vertnum[sid]))
         self.caption_px = caption_px
         self.camera = self._camera()
+        # on-floor scale of every frame seen by the tracking (or oblique) camera
+        half_h = self.camera["distance"] * math.tan(0.5 * math.radians(model.vis.global_.fovy))
+        self.px_per_m_tracking = 0.5 * cfg.height / half_h
         self._path_segments()
         self.named_camera = None
         if cfg.camera not in CAMERAS:
@@ -578,24 +578,18 @@ class _Panel:
         """Each body's path vertices (rows), simplified to PATH_TOLERANCE_PX at the median zoom."""
         n = self.table["t_s"].size
         rows = overlay.decimate(n, PATH_MAX_POINTS)
-        px_per_m = float(np.median(self._px_per_m_tracking()))
+        px_per_m = float(np.median(self.px_per_m_tracking))
         self.vertices: dict[str, np.ndarray] = {}
         for body, pts in self.paths.items():
             tolerance_m = PATH_TOLERANCE_PX[body] / px_per_m
             self.vertices[body] = rows[overlay.simplify(pts[rows, :2], tolerance_m)]
         self.vertex_xyz = {b: self.paths[b][v] for b, v in self.vertices.items()}
 
-    def _px_per_m_tracking(self) -> np.ndarray:
-        """On-floor scale of every frame seen by the tracking (or oblique) camera."""
-        half_h = self.camera["distance"] * math.tan(
-            0.5 * math.radians(self.model.vis.global_.fovy))
-        return 0.5 * self.cfg.height / half_h
-
     def pixels_per_metre(self, k: int) -> float:
         """On-floor scale of frame k (inf for a named camera: draw at full detail)."""
         if self.named_camera is not None:
             return math.inf
-        return float(self._px_per_m_tracking()[k])
+        return float(self.px_per_m_tracking[k])
 
     def line_scale(self, k: int) -> float:
         """Pixels per metre that sets line widths in frame k (after set_state(k)).
@@ -604,7 +598,7 @@ class _Panel:
         at its distance to the nearer of robot and target, which it frames.
         """
         if self.named_camera is None:
-            return float(self._px_per_m_tracking()[k])
+            return float(self.px_per_m_tracking[k])
         cam = self.data.cam_xpos[self.named_camera]
         i = int(self.rows[k])
         t = self.table
@@ -695,12 +689,10 @@ class _Panel:
             rgba = _RGBA[f"{body}_estimate"]
             perimeter_px = math.pi * (sa + sb) * min(px_per_m, 1e6)
             n_seg = min(max(round(perimeter_px / 8.0), ELLIPSE_MIN_SEGMENTS), ELLIPSE_SEGMENTS)
-            cu, su = self.ellipse_units[n_seg]
-            ca, sn = math.cos(ang), math.sin(ang)
-            rim = np.empty((cu.size, 3))
-            rim[:, 0] = cx + ca * sa * cu - sn * sb * su
-            rim[:, 1] = cy + sn * sa * cu + ca * sb * su
+            rim = np.empty((n_seg + 1, 3))
+            rim[:, :2] = overlay.ellipse_outlines(self.ellipses[body][i:i + 1], n_seg + 1)[0]
             rim[:, 2] = _Z_ELLIPSE_M
+            ca, sn = math.cos(ang), math.sin(ang)
             add(f"{body}_estimate", rim[:-1], rim[1:], 2.0)
             # the fill lies on the floor, under the bodies, so it does not tint them
             stretch = np.array([[ca * sa, -sn * sb, 0.0], [sn * sa, ca * sb, 0.0],
