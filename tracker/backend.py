@@ -110,10 +110,11 @@ class IdealBackend:
                            encoder_right_ticks=0)
 
     def step(self, command: WheelCommand) -> BackendStep:
-        geometry = {"wheel_radius_m": self.wheel_radius_m, "wheelbase_m": self.wheelbase_m}
-        twist = wheel_speeds_to_twist(command.robot, **geometry)
+        r, b = self.wheel_radius_m, self.wheelbase_m
+        twist = wheel_speeds_to_twist(command.robot, wheel_radius_m=r, wheelbase_m=b)
         self._target = self._target_step(
-            self._target, wheel_speeds_to_twist(command.target, **geometry), self._dt)
+            self._target, wheel_speeds_to_twist(command.target, wheel_radius_m=r, wheelbase_m=b),
+            self._dt)
         self._robot = self._robot_step(self._robot, twist, self._dt)
         w: WheelSpeeds = command.robot
         travel = self.wheel_radius_m * self._dt

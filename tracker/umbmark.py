@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from tracker import kinematics, odometry
-from tracker.backend import EncoderModel
+from tracker.backend import IdealBackend
 from tracker.scenario import Scenario
 from tracker.state import BackendStep, Pose2D, Twist2D, WheelCommand, WheelSpeeds, wrap_angle
 from tracker.wheel_control import twist_to_wheel_speeds
@@ -69,7 +69,7 @@ MAX_TIME_FACTOR = 3.0        # a square taking longer than this times its plan f
 # ---- the ideal world with systematic errors --------------------------------------
 
 
-class KinematicErrorBackend:
+class KinematicErrorBackend(IdealBackend):
     """The ideal (kinematic) world, but the robot's wheels are not what odometry believes.
 
     The wheels turn at exactly the commanded speeds; the chassis moves as wheels of
@@ -77,34 +77,15 @@ class KinematicErrorBackend:
     wheelbase ``b (1 + physics.wheelbase_error)`` would move it (exactly, along the
     arc); the encoders count wheel rotation, reported as travel of the nominal
     radius (with the scenario's Chong-Kleeman noise). The target stands still.
-    Implements :class:`tracker.backend.Backend`.
+    Set-up and reset are :class:`tracker.backend.IdealBackend`'s.
     """
 
-    name = "ideal"
-
     def __init__(self, scenario: Scenario, encoder_rng: np.random.Generator):
-        r, b, phys = scenario.robot.wheel_radius_m, scenario.robot.wheelbase_m, scenario.physics
-        self._scenario = scenario
-        self.wheel_radius_m = r
-        self.wheelbase_m = b
+        super().__init__(scenario, encoder_rng)
+        r, b, phys = self.wheel_radius_m, self.wheelbase_m, scenario.physics
         self.true_wheel_radii_m = (r * (1.0 + phys.left_wheel_radius_error),
                                    r * (1.0 + phys.right_wheel_radius_error))
         self.true_wheelbase_m = b * (1.0 + phys.wheelbase_error)
-        self.max_wheel_speed_radps = math.inf
-        self._dt = scenario.sim.control_dt_s
-        self._encoders = EncoderModel(
-            wheel_radius_m=r, ticks_per_rev=scenario.odometry.ticks_per_rev,
-            k_left_m=scenario.odometry.k_left_m, k_right_m=scenario.odometry.k_right_m,
-            rng=encoder_rng)
-        self._robot = self._target = None
-
-    def reset(self):
-        r, t = self._scenario.robot, self._scenario.target
-        self._robot = Pose2D(r.x_m, r.y_m, r.theta_rad)
-        self._target = Pose2D(t.x_m, t.y_m, t.theta_rad)
-        self._encoders.reset()
-        return BackendStep(robot=self._robot, target=self._target, encoder_left_ticks=0,
-                           encoder_right_ticks=0)
 
     def step(self, command: WheelCommand):
         w = command.robot
