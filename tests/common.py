@@ -1,11 +1,13 @@
-"""What several test files share: the contract's names, and a Monte Carlo of the
-ideal encoder noise through the odometry update."""
+"""What several test files share: the contract's names, a short bundled scenario, and a
+Monte Carlo of the ideal encoder noise through the odometry update."""
 
 import math
 
 import numpy as np
 
+from tracker import scenario
 from tracker.backend import EncoderModel
+from tracker.cli import SCENARIO_DIR
 
 # ../shared/DESIGN.md, "The contract": trajectory.csv columns and metrics.json keys.
 CONTRACT_COLUMNS = (
@@ -18,6 +20,13 @@ CONTRACT_METRICS = (
     "robot_pos_rmse_m", "target_pos_rmse_m", "odometry_final_error_m", "nees_robot_mean",
     "nis_mean", "ellipse95_coverage_robot", "n_control_steps", "n_physics_steps",
     "loop_wall_time_s", "realtime_factor")
+
+
+def short_scenario(duration_s: float, seed: int = 1,
+                   name: str = "pn_straight_target") -> scenario.Scenario:
+    """A bundled scenario cut to ``duration_s``, with ``seed``."""
+    sc = scenario.load(SCENARIO_DIR / f"{name}.toml")
+    return scenario.with_overrides(sc, {"duration_s": duration_s, "seed": seed}, source="test")
 
 
 def monte_carlo_odometry(d_left, d_right, n, k, M, seed, wheelbase_m=0.3):

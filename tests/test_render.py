@@ -5,10 +5,12 @@ Video tests skip only where no OpenGL context can be made (the skip reason says 
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 import pytest
+from common import short_scenario
 
 from tracker import cli, runner, scenario
 from tracker.cli import SCENARIO_DIR
@@ -26,9 +28,7 @@ needs_gl = pytest.mark.skipif(not _GL_OK, reason=f"no OpenGL context can be made
 SMALL = dict(width=160, height=120, fps=10.0, progress=False)
 
 
-def _short(duration_s: float = 2.0, seed: int = 1) -> scenario.Scenario:
-    sc = scenario.load(SCENARIO_DIR / "pn_straight_target.toml")
-    return scenario.with_overrides(sc, {"duration_s": duration_s, "seed": seed}, source="test")
+_short = functools.partial(short_scenario, duration_s=2.0)
 
 
 @pytest.fixture(scope="module")

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
 import pytest
+from common import short_scenario
 
-from tracker import runner, scenario
-from tracker.cli import SCENARIO_DIR
+from tracker import runner
 
 rerun_sink = pytest.importorskip("tracker.rerun_sink")
 from rerun.chunk import RrdReader  # noqa: E402
@@ -18,9 +19,7 @@ SIGNALS = ("signals/range/true", "signals/range/measured", "signals/nees_robot/v
            "signals/nis/value", "signals/nis/upper_95", "signals/wheel_speed/left_radps")
 
 
-def _short(seed: int = 1, duration_s: float = 3.0) -> scenario.Scenario:
-    sc = scenario.load(SCENARIO_DIR / "pn_straight_target.toml")
-    return scenario.with_overrides(sc, {"duration_s": duration_s, "seed": seed}, source="test")
+_short = functools.partial(short_scenario, duration_s=3.0)
 
 
 @pytest.fixture(scope="module")
