@@ -340,16 +340,21 @@ def _add_video_args(s: argparse.ArgumentParser, video_help: str) -> None:
                    help="shadows and reflections in the video (about 5x slower)")
 
 
+def _add_scenario_args(s: argparse.ArgumentParser, default_out: str) -> None:
+    """The scenario, --out, --seed and --duration of a command that runs one scenario."""
+    s.add_argument("scenario", help="scenario file, or a bundled scenario's name")
+    s.add_argument("--out", help=f"output directory (default {default_out})")
+    s.add_argument("--seed", type=int, help="override the scenario's seed")
+    s.add_argument("--duration", type=float, help="override duration_s")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tracker", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     s = sub.add_parser("run", help="one headless run in one world")
-    s.add_argument("scenario", help="scenario file, or a bundled scenario's name")
-    s.add_argument("--out", help="output directory (default runs/NAME-BACKEND)")
+    _add_scenario_args(s, "runs/NAME-BACKEND")
     s.add_argument("--backend", choices=("ideal", "physics"), default="ideal")
-    s.add_argument("--seed", type=int, help="override the scenario's seed")
-    s.add_argument("--duration", type=float, help="override duration_s")
     _add_video_args(s, "also write DIR/video.mp4 (offscreen MuJoCo rendering, H.264)")
     s.add_argument("--rrd", action="store_true",
                    help="also write DIR/run.rrd, a rerun recording (open: rerun DIR/run.rrd)")
@@ -358,10 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("compare", help="ideal and physics worlds side by side, with an "
                        "error attribution")
-    s.add_argument("scenario", help="scenario file, or a bundled scenario's name")
-    s.add_argument("--out", help="output directory (default runs/NAME-compare)")
-    s.add_argument("--seed", type=int, help="override the scenario's seed")
-    s.add_argument("--duration", type=float, help="override duration_s")
+    _add_scenario_args(s, "runs/NAME-compare")
     _add_video_args(s, "also write DIR/video.mp4 (ideal | physics side by side, each half WxH)")
     s.add_argument("--rrd", action="store_true",
                    help="also write DIR/run.rrd, both worlds in one rerun recording")
