@@ -8,6 +8,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.stats import chi2
 
 from tracker import cli, sweep, sweep_stats
@@ -245,6 +247,19 @@ def test_wilson_interval_known_values(k, n, lo, hi):
     assert got == pytest.approx((lo, hi), abs=1e-4)
 
 
+@settings(max_examples=400, deadline=None, derandomize=True)
+@given(n=st.integers(min_value=0, max_value=100_000), data=st.data(),
+       probability=st.sampled_from([0.5, 0.9, 0.95, 0.99]))
+def test_wilson_interval_is_ordered_and_clamped(n, data, probability):
+    k = data.draw(st.integers(min_value=0, max_value=max(n, 0)))
+    lo, hi = sweep_stats.wilson_interval(k, n, probability)
+    p = k / n if n else 0.5
+    assert 0.0 <= lo <= hi <= 1.0
+    if n:
+        assert lo <= p <= hi
+        assert (lo == 0.0) == (k == 0) and (hi == 1.0) == (k == n)
+
+
 def test_nees_bounds_are_the_chi2_band():
     lo, hi = sweep_stats.nees_bounds(50, 3)
     assert lo == pytest.approx(chi2.ppf(0.025, 150) / 50)
@@ -299,6 +314,21 @@ def test_capture_is_certain_or_impossible_by_construction(base, tmp_path):
     assert never["capture"]["wilson95"] == pytest.approx((0.0, 0.4899), abs=1e-4)
     assert always["capture_time_s"]["n"] == 4 and never["capture_time_s"] is None
     assert always["min_range_m"]["max"] <= sure.sim.capture_radius_m
+
+
+def test_one_key_sweep_whose_cells_all_capture_writes_its_report(base, tmp_path):
+    """10 trials all caught: the old Wilson bound came out 0.9999999999999999 < p = 1 and the
+    capture-probability plot's error bar was negative (a crash before the report)."""
+    sure = scenario_mod.with_overrides(base, {"target.maneuver": "straight",
+                                              "estimation.guidance_uses_estimate": False})
+    c = sweep.Campaign(base=sure, axes=sweep.parse_vary(["guidance.N=1,3"], sure), trials=10,
+                       backends=("ideal",))
+    got = sweep.run_campaign(c, tmp_path, workers=1, progress=False, report=True)
+    for cell in got.summary["cells"]:
+        assert cell["capture"]["probability"] == 1.0
+        assert cell["capture"]["wilson95"][1] == 1.0
+    assert (tmp_path / "report.html").stat().st_size > 0
+    assert (tmp_path / "plots" / "capture_probability.png").stat().st_size > 0
 
 
 # ---- the CLI and the physics world ----------------------------------------------

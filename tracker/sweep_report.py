@@ -153,7 +153,9 @@ def plot_curves(summary: dict, plots: Path, i_axis: int | None) -> list[Path]:
                       else np.nan for c in cs])
         lo = np.array([c["capture"]["wilson95"][0] for c in cs])
         hi = np.array([c["capture"]["wilson95"][1] for c in cs])
-        a1.errorbar(x, p, yerr=[p - lo, hi - p], marker="o", capsize=4, label=b)
+        # Error bars as distances, never negative (an empty cell has p = nan: no bar).
+        yerr = np.clip(np.vstack([p - lo, hi - p]), 0.0, None)
+        a1.errorbar(x, p, yerr=yerr, marker="o", capsize=4, label=b)
         t = np.array([_mean_capture_time(c) for c in cs])
         a2.plot(x, t, marker="o", label=b)
         a1.set_xticks(x, labels)

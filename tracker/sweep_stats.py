@@ -34,7 +34,7 @@ def wilson_interval(k: int, n: int, probability: float = 0.95) -> tuple[float, f
     """Wilson score interval for a binomial proportion ``k/n``.
 
     ``(p + z²/2n ± z √(p(1-p)/n + z²/4n²)) / (1 + z²/n)`` with ``z`` the two-sided
-    normal quantile. ``n = 0`` gives ``(0, 1)``.
+    normal quantile. ``n = 0`` gives ``(0, 1)``. Always ``0 <= lo <= k/n <= hi <= 1``.
     """
     if n <= 0:
         return (0.0, 1.0)
@@ -45,7 +45,11 @@ def wilson_interval(k: int, n: int, probability: float = 0.95) -> tuple[float, f
     denom = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    # The closed form is exact at the edges (k = 0 gives lo = 0, k = n gives hi = 1) but
+    # rounding can put hi at 0.9999999999999999 < p = 1; clamp into [0, 1] and around p.
+    lo = 0.0 if k == 0 else min(max(0.0, centre - half), p)
+    hi = 1.0 if k == n else max(min(1.0, centre + half), p)
+    return (lo, hi)
 
 
 def nees_bounds(n_trials, dof: int, probability: float = 0.95):
