@@ -3,7 +3,7 @@
 Usage:
   /work/venv/bin/python bench/bench_ideal.py [--steps N] [--repeats R]
 
-Prints control steps per second of ``tracker.runner.run`` on the ideal backend
+Prints control steps per second of ``tracker.core.runner.run`` on the ideal backend
 (EKF on, robot-frame bearing, 10 Hz sensor, two landmarks, CV target model, a
 weaving target that is not caught within the run), best of R repeats
 without any profiler, then one cProfile run whose cumulative times are split into
@@ -27,7 +27,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tracker import runner, scenario  # noqa: E402
+from tracker.core import (
+    runner,
+    scenario,  # noqa: E402
+)
 
 #: (stage, [(file suffix, function name), ...]) -- cumulative times are summed.
 STAGES = (

@@ -10,7 +10,7 @@ rounds so machine load hits them alike, best round of each reported:
   backend    MujocoBackend.step replaying the recorded wheel commands: the wheel PI
              before every mj_step, encoders, slip, poses, divergence check (the
              physics world's whole Python side);
-  runner     tracker.runner.run(scenario, backend): the full closed loop (guidance,
+  runner     tracker.core.runner.run(scenario, backend): the full closed loop (guidance,
              odometry, EKF, sensing, the trajectory table).
 
 Rates are physics steps per CPU second of this process; ratios are closed-loop /
@@ -30,9 +30,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from tracker import runner
-from tracker import scenario as scenario_mod
-from tracker.world import MujocoBackend
+from tracker.core import runner
+from tracker.core import scenario as scenario_mod
+from tracker.worlds.physics import MujocoBackend
 
 # CPU time of this process: on a shared machine, wall-clock rates mostly measure the
 # neighbours. (The real-time factor is wall-clock, as a user would see it.)

@@ -10,7 +10,7 @@ then, alternating R times so both see the same machine load:
 - bare: ``update_scene`` + ``render`` of the same N frames (model posed at each
   frame's row, the same tracking camera, size and render flags) without overlays,
   caption or encoding: the most mujoco can give;
-- pipeline: :func:`tracker.render.write_video` of the first N frames: setting the
+- pipeline: :func:`tracker.sinks.render.write_video` of the first N frames: setting the
   state, the tracking camera, overlays in the scene, rendering, the caption, and
   H.264 encoding by ffmpeg (render.H264Writer), up to the closed MP4 file.
 
@@ -37,8 +37,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tracker import render, runner, scenario  # noqa: E402  (render first: MUJOCO_GL)
 from tracker.cli import SCENARIO_DIR  # noqa: E402
+from tracker.core import (
+    runner,
+    scenario,  # noqa: E402  (render first: MUJOCO_GL)
+)
+from tracker.sinks import render
 
 TARGET_RATIO = 0.8
 

@@ -2,7 +2,7 @@
 
 One campaign (default: scenarios/sweep_pn_random_target.toml, guidance.N = 1, 3 ×
 guidance.c_rad = -0.5, 0, 0.5, --trials per cell) is run end to end by
-``tracker.sweep.run_campaign`` (plan, trials, journal, results.parquet; no report)
+``tracker.campaigns.sweep.run_campaign`` (plan, trials, journal, results.parquet; no report)
 into a fresh directory, by each executor in turn:
 
   1 worker   the trials in this process, one after another;
@@ -40,8 +40,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from tracker import scenario as scenario_mod
-from tracker import sweep
+from tracker.campaigns import sweep
+from tracker.core import scenario as scenario_mod
 
 DEFAULT = Path(__file__).resolve().parent.parent / "scenarios" / "sweep_pn_random_target.toml"
 VARY = ["guidance.N=1,3", "guidance.c_rad=-0.5,0,0.5"]

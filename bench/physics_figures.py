@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker import runner, scenario
-from tracker.state import WheelCommand, WheelSpeeds
-from tracker.world import MujocoBackend, wheel_pi_design
+from tracker.core import runner, scenario
+from tracker.core.state import WheelCommand, WheelSpeeds
+from tracker.worlds.physics import MujocoBackend, wheel_pi_design
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 STILL = WheelSpeeds(0.0, 0.0)

@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker import runner, scenario
-from tracker.state import WheelCommand, WheelSpeeds
-from tracker.world import MujocoBackend
+from tracker.core import runner, scenario
+from tracker.core.state import WheelCommand, WheelSpeeds
+from tracker.worlds.physics import MujocoBackend
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 STILL = WheelSpeeds(0.0, 0.0)

@@ -26,7 +26,7 @@ import test_estimation as te  # noqa: E402
 import test_guidance as tg  # noqa: E402
 import test_odometry as to  # noqa: E402
 
-from tracker import odometry  # noqa: E402
+from tracker.models import odometry  # noqa: E402
 
 
 def capture_times() -> None:

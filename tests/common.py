@@ -5,9 +5,9 @@ import math
 
 import numpy as np
 
-from tracker import scenario
-from tracker.backend import EncoderModel
 from tracker.cli import SCENARIO_DIR
+from tracker.core import scenario
+from tracker.worlds.backend import EncoderModel
 
 # ../shared/DESIGN.md, "The contract": trajectory.csv columns and metrics.json keys.
 CONTRACT_COLUMNS = (

@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from tracker import scenario
-from tracker.backend import Backend, IdealBackend
-from tracker.state import BackendStep, WheelCommand, WheelSpeeds
+from tracker.core import scenario
+from tracker.core.state import BackendStep, WheelCommand, WheelSpeeds
+from tracker.worlds.backend import Backend, IdealBackend
 
 SCENARIO = scenario.from_dict({
     "robot": {"x_m": 1.0, "y_m": -2.0, "theta_rad": 0.5},
@@ -22,7 +22,7 @@ STILL = WheelSpeeds(0.0, 0.0)
 
 
 def _physics(sc, rng):
-    from tracker.world import MujocoBackend
+    from tracker.worlds.physics import MujocoBackend
 
     return MujocoBackend(sc, rng)
 

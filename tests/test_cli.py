@@ -10,7 +10,9 @@ from pathlib import Path
 import pytest
 from common import CONTRACT_COLUMNS, CONTRACT_METRICS
 
-from tracker import cli, outputs, runner
+from tracker import cli
+from tracker.core import runner
+from tracker.sinks import files as outputs
 
 SHORT = """name = "cli_short"
 duration_s = 3.0

@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tracker import cli, compare, scenario
+from tracker import cli
+from tracker.core import scenario
+from tracker.studies import compare
 
 # 3 s of the ice-patch idea: the robot starts onto an ice band while turning hard.
 SHORT = {
@@ -106,8 +108,8 @@ def test_bad_scenario_is_exit_2_and_writes_nothing(tmp_path, capsys):
 def test_diverging_physics_keeps_its_files_and_exits_1(tmp_path, capsys, monkeypatch):
     # A physics world that breaks at t = 0.2 s (as MuJoCo does on a NaN): the run stops
     # there, its rows are kept, the comparison is still written, and the exit code is 1.
-    import tracker.world as world
-    from tracker.backend import SimulationError
+    import tracker.worlds.physics as world
+    from tracker.worlds.backend import SimulationError
 
     class Breaks(world.MujocoBackend):
         def step(self, command):
@@ -117,7 +119,7 @@ def test_diverging_physics_keeps_its_files_and_exits_1(tmp_path, capsys, monkeyp
 
     monkeypatch.setattr(world, "MujocoBackend", Breaks)
     # The figures are checked end to end above; here only what a failure keeps.
-    import tracker.report as report
+    import tracker.sinks.report as report
 
     def stub_report(result, out_dir):
         page = report.status_banner(result)
@@ -166,7 +168,7 @@ def test_bad_video_flags_on_compare_are_exit_2_before_any_run(tmp_path, capsys, 
 def test_cli_compare_writes_the_side_by_side_video_and_recording(tmp_path, capsys):
     """The README's newcomer command, on the short scenario: video, recording, and says so."""
     try:  # sets MUJOCO_GL=egl before mujoco loads
-        from tracker import render
+        from tracker.sinks import render
     except ImportError as exc:
         pytest.skip(str(exc))
     ok, why = render.gl_available()

@@ -9,10 +9,12 @@ import pytest
 from common import monte_carlo_odometry
 from scipy.stats import chi2
 
-from tracker import estimation, odometry, runner, scenario
-from tracker.estimation import JointEstimator
-from tracker.sensing import Observation
-from tracker.state import Pose2D, wrap_angle
+from tracker.core import runner, scenario
+from tracker.core.state import Pose2D, wrap_angle
+from tracker.estimation import ekf as estimation
+from tracker.estimation.ekf import JointEstimator
+from tracker.models import odometry
+from tracker.models.sensing import Observation
 
 # ---- error ellipses ---------------------------------------------------------------
 

@@ -12,9 +12,9 @@ import math
 import numpy as np
 import pytest
 
-from tracker import runner, scenario
-from tracker.guidance import Guidance
-from tracker.scenario import GuidanceConfig
+from tracker.core import runner, scenario
+from tracker.core.scenario import GuidanceConfig
+from tracker.models.guidance import Guidance
 
 
 def chase(r0, psi0, v_p, v_t, th_t, *, dt, rc, law="pursuit", N=1.0, c=0.0, duration=100.0):

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from tracker import kinematics
-from tracker.state import Pose2D, Twist2D, wrap_angle, wrap_angle_array
+from tracker.core.state import Pose2D, Twist2D, wrap_angle, wrap_angle_array
+from tracker.models import kinematics
 
 
 def fine_euler(pose: Pose2D, twist: Twist2D, duration_s: float, n: int = 1_000_000):

@@ -8,9 +8,9 @@ import pytest
 from common import monte_carlo_odometry
 from scipy.stats import chi2, norm
 
-from tracker import odometry
-from tracker.backend import EncoderModel
-from tracker.state import wrap_angle
+from tracker.core.state import wrap_angle
+from tracker.models import odometry
+from tracker.worlds.backend import EncoderModel
 
 B = 0.3  # wheelbase (m), the scenario default
 

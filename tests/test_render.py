@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 from common import short_scenario
 
-from tracker import cli, runner, scenario
+from tracker import cli
 from tracker.cli import SCENARIO_DIR
+from tracker.core import runner, scenario
 
 try:  # sets MUJOCO_GL=egl before mujoco loads
-    from tracker import render
+    from tracker.sinks import render
 except ImportError as exc:  # its message says why no GL context can be made
     pytest.skip(str(exc), allow_module_level=True)
 import imageio.v3 as iio  # noqa: E402
@@ -83,7 +84,7 @@ def test_shadows_and_named_camera(ideal, tmp_path):
 
 
 def test_ideal_world_is_posed_not_stepped(ideal):
-    from tracker import world
+    from tracker.worlds import physics as world
 
     model = world.compile_model(ideal.scenario)
     q = render.ideal_qpos(model, ideal)
@@ -245,7 +246,7 @@ def test_overlay_meshes_land_on_the_ellipse_and_the_diamond():
         np.testing.assert_allclose(np.sort(r)[1:], 1.0, atol=1e-5)
         assert g.type[0] == mujoco.mjtGeom.mjGEOM_MESH and g.dataid[0] == 2 * mid
     # the meshes add no bodies or joints: recorded physics qpos still fits
-    from tracker import world
+    from tracker.worlds import physics as world
 
     assert model.nq == world.compile_model(_short()).nq
 

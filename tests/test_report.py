@@ -17,9 +17,10 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Ellipse, Rectangle
 from PIL import Image
 
-from tracker import report, runner, scenario
-from tracker.backend import IdealBackend, SimulationError
-from tracker.estimation import error_ellipse
+from tracker.core import runner, scenario
+from tracker.estimation.ekf import error_ellipse
+from tracker.sinks import report
+from tracker.worlds.backend import IdealBackend, SimulationError
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2, norm
 
-from tracker import reproduce as rp
+from tracker.studies import reproduce as rp
 
 N_SAMPLES = 20_000
 NAVLAW_COLUMNS = ["t_s", "target_x_m", "target_y_m", "robot_x_m", "robot_y_m"]
@@ -156,7 +156,7 @@ def test_same_seed_same_numbers():
     b, _ = rp.measurement_pdf(1000, np.random.default_rng(3))
     c, _ = rp.measurement_pdf(1000, np.random.default_rng(4))
     assert a == b and a["x_mean_m"] != c["x_mean_m"]
-    from tracker import _seed_code
+    from tracker.studies import _seed_code
 
     motion = _seed_code.path_planning()["robot_motion"]
     r1 = rp.ekf_redo(motion, np.random.default_rng(5))
@@ -335,7 +335,7 @@ def test_literal_port_first_steps_by_hand(out, numbers):
 
 
 def test_literal_ellipse_of_the_seed_draws_the_minor_axis_along_phi():
-    from tracker import _seed_code
+    from tracker.studies import _seed_code
 
     P = np.array([[4.0, 0.0], [0.0, 1.0]])  # major axis along x
     a, b, phi = _seed_code.seed_ellipse(P)
@@ -351,7 +351,7 @@ def test_ekf_redo_is_consistent_by_seeded_monte_carlo():
     per-run means' spread; and at each step the run average times 60 is chi^2(180), so
     nearly every step lies inside that step's two-sided 1 - P_FALSE band.
     """
-    from tracker import _seed_code
+    from tracker.studies import _seed_code
 
     lit = _seed_code.path_planning()
     rng = np.random.default_rng(7)

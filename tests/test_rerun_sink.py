@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from common import short_scenario
 
-from tracker import runner
+from tracker.core import runner
 
-rerun_sink = pytest.importorskip("tracker.rerun_sink")
+rerun_sink = pytest.importorskip("tracker.sinks.rerun_sink")
 from rerun.chunk import RrdReader  # noqa: E402
 
 SIGNALS = ("signals/range/true", "signals/range/measured", "signals/nees_robot/value",
@@ -110,7 +110,7 @@ def test_recording_never_changes_the_run(tmp_path):
 
 
 def test_physics_run_adds_slip_and_torque(tmp_path):
-    pytest.importorskip("tracker.world")
+    pytest.importorskip("tracker.worlds.physics")
     physics = runner.run(_short(duration_s=1.0), "physics")
     path = rerun_sink.write_run_recording(physics, tmp_path / "p.rrd")
     indexes, entities, chunks = _read(path)

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from common import CONTRACT_COLUMNS, CONTRACT_METRICS
 
-from tracker import odometry, runner, scenario
-from tracker.backend import IdealBackend, SimulationError
+from tracker.core import runner, scenario
+from tracker.models import odometry
+from tracker.worlds.backend import IdealBackend, SimulationError
 
 WALL_CLOCK = ("loop_wall_time_s", "realtime_factor")
 

@@ -2,7 +2,7 @@ import tomllib
 
 import pytest
 
-from tracker import scenario
+from tracker.core import scenario
 
 
 def test_defaults_round_trip_through_toml():

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tracker import runner, scenario
-from tracker.scenario import ScenarioError
-from tracker.slip_aware import SlipAwareOdometry
-from tracker.state import BackendStep, Pose2D
+from tracker.core import runner, scenario
+from tracker.core.scenario import ScenarioError
+from tracker.core.state import BackendStep, Pose2D
+from tracker.estimation.slip_aware import SlipAwareOdometry
 
 ORIGIN = Pose2D(0.0, 0.0, 0.0)
 

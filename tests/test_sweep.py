@@ -12,9 +12,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import chi2
 
-from tracker import cli, sweep, sweep_stats
-from tracker import scenario as scenario_mod
-from tracker.scenario import ScenarioError
+from tracker import cli
+from tracker.campaigns import stats as sweep_stats
+from tracker.campaigns import sweep
+from tracker.core import scenario as scenario_mod
+from tracker.core.scenario import ScenarioError
 
 # A short chase: capture within a few seconds, so a trial costs ~20 ms.
 SMALL = {

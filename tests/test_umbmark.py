@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tracker import cli, scenario, umbmark
+from tracker import cli
+from tracker.core import scenario
+from tracker.studies import umbmark
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 

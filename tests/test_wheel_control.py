@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from tracker.state import Twist2D
-from tracker.wheel_control import (
+from tracker.core.state import Twist2D
+from tracker.models.wheel_control import (
     PIGains,
     WheelPI,
     WheelPlant,
@@ -129,8 +129,8 @@ def test_unstable_design_is_refused():
 
 
 def test_plant_comes_from_the_compiled_model():
-    world = pytest.importorskip("tracker.world")
-    from tracker import scenario
+    world = pytest.importorskip("tracker.worlds.physics")
+    from tracker.core import scenario
 
     plant = world.wheel_plant(world.compile_model(scenario.Scenario()))
     assert plant.inertia_kgm2 == pytest.approx(PLANT.inertia_kgm2, rel=1e-6)

@@ -10,9 +10,10 @@ import pytest
 
 mujoco = pytest.importorskip("mujoco")
 
-from tracker import scenario, world  # noqa: E402
-from tracker.backend import SimulationError  # noqa: E402
-from tracker.state import WheelCommand, WheelSpeeds  # noqa: E402
+from tracker.core import scenario
+from tracker.core.state import WheelCommand, WheelSpeeds  # noqa: E402
+from tracker.worlds import physics as world  # noqa: E402
+from tracker.worlds.backend import SimulationError  # noqa: E402
 
 STILL = WheelSpeeds(0.0, 0.0)
 NO_NOISE = {"k_left_m": 0.0, "k_right_m": 0.0}
@@ -176,8 +177,8 @@ def test_bad_geometry_and_design_are_refused_as_scenario_errors():
 
 
 def test_core_does_not_import_mujoco():
-    code = ("import sys, tracker.backend, tracker.runner, tracker.scenario, "
-            "tracker.wheel_control; assert 'mujoco' not in sys.modules, 'mujoco imported'")
+    code = ("import sys, tracker.worlds.backend, tracker.core.runner, tracker.core.scenario, "
+            "tracker.models.wheel_control; assert 'mujoco' not in sys.modules, 'mujoco imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

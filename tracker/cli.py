@@ -11,7 +11,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from tracker import scenario as scenario_mod
+from tracker.core import scenario as scenario_mod
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -100,7 +100,8 @@ def cmd_run(args) -> int:
     video_cfg = _video_config(args, sc)  # checked before the run: bad flags write nothing
     if video_cfg is not None and args.quiet:
         video_cfg = dataclasses.replace(video_cfg, progress=False)
-    from tracker import outputs, runner
+    from tracker.core import runner
+    from tracker.sinks import files as outputs
 
     result = runner.run(sc, args.backend)
     outputs.write_run(result, out)
@@ -119,7 +120,7 @@ def cmd_run(args) -> int:
 
 
 def _video_config(args, sc):
-    """The --video settings as a tracker.render.VideoConfig (None without --video).
+    """The --video settings as a tracker.sinks.render.VideoConfig (None without --video).
 
     Raises:
       BadInput: --video-size/--fps/--camera bad, or any of them without --video.
@@ -133,7 +134,7 @@ def _video_config(args, sc):
             raise BadInput(f"{', '.join(given)}: only with --video")
         return None
     try:
-        from tracker import render  # sets MUJOCO_GL before anything imports mujoco
+        from tracker.sinks import render  # sets MUJOCO_GL before anything imports mujoco
     except ImportError as exc:
         raise _NoVideo(str(exc)) from None
 
@@ -159,13 +160,13 @@ def _write_sinks(result, out: Path, video_cfg, rrd: bool) -> bool:
     """D/video.mp4 and D/run.rrd after the run's files; False (with a message) on failure."""
     try:
         if video_cfg is not None:
-            from tracker import render
+            from tracker.sinks import render
 
             stats = render.write_video(result, out / "video.mp4", video_cfg)
             print(f"wrote {stats.path} ({stats.n_frames} frames, {stats.width}x{stats.height}, "
                   f"{stats.size_bytes / 1e6:.1f} MB, {stats.fps_rendered:.0f} frames/s)")
         if rrd:
-            from tracker import rerun_sink
+            from tracker.sinks import rerun_sink
 
             path = rerun_sink.write_run_recording(result, out / "run.rrd")
             print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB; open with: rerun {path})")
@@ -183,14 +184,15 @@ def _check_optional(flag: str, module: str, what: str) -> None:
 
 
 def cmd_compare(args) -> int:
-    """Ideal and physics worlds, one seed (tracker.compare): runs, comparison.json, report."""
+    """Ideal and physics worlds, one seed (tracker.studies.compare): runs, comparison.json, report."""
     sc = load_scenario(args.scenario, _overrides(args))
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-compare"
     check_out_dir(out)
     video_cfg = _video_config(args, sc)
     if args.rrd:
-        _check_optional("--rrd", "tracker.rerun_sink", "the rerun recording")
-    from tracker import compare, world
+        _check_optional("--rrd", "tracker.sinks.rerun_sink", "the rerun recording")
+    from tracker.studies import compare
+    from tracker.worlds import physics as world
 
     try:
         world.compile_model(sc)  # geometry the physics model cannot carry is bad input
@@ -241,7 +243,7 @@ def cmd_compare(args) -> int:
 
 
 def cmd_umbmark(args) -> int:
-    """UMBmark (tracker.umbmark): square both ways, estimate Ed and Eb, correct, drive again."""
+    """UMBmark (tracker.studies.umbmark): square both ways, estimate Ed and Eb, correct, drive again."""
     if args.runs < 1:
         raise BadInput(f"--runs {args.runs}: must be >= 1")
     if not args.side > 0:
@@ -249,10 +251,10 @@ def cmd_umbmark(args) -> int:
     sc = load_scenario(args.scenario, _overrides(args))
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-umbmark"
     check_out_dir(out)
-    from tracker import umbmark
+    from tracker.studies import umbmark
 
     if args.world == "physics":
-        from tracker import world
+        from tracker.worlds import physics as world
 
         try:
             world.compile_model(sc)
@@ -280,7 +282,7 @@ def cmd_umbmark(args) -> int:
 def cmd_reproduce(args) -> int:
     out = Path(args.out)
     check_out_dir(out)
-    from tracker.reproduce import reproduce
+    from tracker.studies.reproduce import reproduce
 
     reproduce(out)
     print(f"wrote {out}/report.html and the seed's figures 6-14")
@@ -288,10 +290,10 @@ def cmd_reproduce(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    """Monte Carlo campaign (tracker.sweep): one row per trial, summary, report."""
+    """Monte Carlo campaign (tracker.campaigns.sweep): one row per trial, summary, report."""
     import os
 
-    from tracker import sweep
+    from tracker.campaigns import sweep
 
     if args.trials < 1:
         raise BadInput(f"--trials {args.trials}: must be >= 1")

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tracker.scenario import SensorConfig
-from tracker.state import Pose2D, wrap_angle
+from tracker.core.scenario import SensorConfig
+from tracker.core.state import Pose2D, wrap_angle
 
 
 @dataclass(frozen=True, slots=True)

@@ -18,7 +18,7 @@ The attribution splits the physics-minus-ideal gap of each metric along the chai
 ``ideal -> physics on a floor that does not slip -> physics``: the first link is
 what actuator limits and lag (motor torque limits, the wheel PI's response, contact
 compliance) cost, the second what slip costs. The floor that does not slip is
-:func:`tracker.world.no_slip_variant` at :func:`no_slip_friction`: floor and patches
+:func:`tracker.worlds.physics.no_slip_variant` at :func:`no_slip_friction`: floor and patches
 raised to 5 times the friction the motors need to break traction (mu N r_w above the
 torque limit). The tyres touch the floor at one point each, so a grippier floor changes
 slip and nothing else (grippy-floor runs at mu 2, 5 and 10 agree to the millimetre).
@@ -41,10 +41,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker import runner
-from tracker import scenario as scenario_mod
-from tracker.runner import RunResult
-from tracker.scenario import Scenario
+from tracker.core import runner
+from tracker.core import scenario as scenario_mod
+from tracker.core.runner import RunResult
+from tracker.core.scenario import Scenario
 
 #: Metrics of the attribution table: key, label, unit.
 ATTRIBUTION_METRICS = (
@@ -109,7 +109,7 @@ def no_slip_friction(scenario: Scenario) -> float:
     """
     import mujoco
 
-    from tracker.world import ROBOT_PREFIX, compile_model
+    from tracker.worlds.physics import ROBOT_PREFIX, compile_model
 
     model = compile_model(scenario)
     body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, ROBOT_PREFIX + "chassis")
@@ -120,7 +120,7 @@ def no_slip_friction(scenario: Scenario) -> float:
 
 def variant_scenarios(scenario: Scenario) -> dict[str, tuple[Scenario, str, str]]:
     """name -> (scenario, backend, what changed) for every run of a comparison."""
-    from tracker.world import no_slip_variant
+    from tracker.worlds.physics import no_slip_variant
 
     out = {"ideal": (scenario, "ideal", "the scenario as given"),
            "physics": (scenario, "physics", "the scenario as given")}
@@ -161,7 +161,7 @@ def compare(scenario: Scenario, *, progress=None) -> Comparison:
         runs[name] = runner.run(sc, backend)
     design = None
     try:
-        from tracker.world import wheel_pi_design
+        from tracker.worlds.physics import wheel_pi_design
 
         design = wheel_pi_design(scenario)
     except Exception:  # noqa: BLE001 - the report says the design is missing
@@ -240,7 +240,7 @@ def slip_summary(result: RunResult) -> dict | None:
 
 def consistency_summary(result: RunResult) -> dict:
     """Robot NEES of one run against its chi-square bounds."""
-    from tracker.report import chi2_interval, nees_bounds
+    from tracker.sinks.report import chi2_interval, nees_bounds
 
     m, t = result.metrics, result.table
     v = t["nees_robot"][np.isfinite(t["nees_robot"])]
@@ -444,7 +444,7 @@ def _shade(ax, spans, label=True) -> None:
 
 
 def figure_trajectories(comp: Comparison):
-    from tracker import report
+    from tracker.sinks import report
 
     fig, (ax,) = report.new_figure(9.5, 7.4, top_in=0.35)
     report.plot_trajectories(ax, comp.runs["ideal"], label_prefix="ideal: ",
@@ -462,7 +462,7 @@ def figure_trajectories(comp: Comparison):
 
 
 def figure_range_divergence(comp: Comparison):
-    from tracker import report
+    from tracker.sinks import report
 
     fig, axes = report.new_figure(9.5, 6.4, 2, top_in=0.35, gap_in=0.35)
     ax = axes[0]
@@ -492,7 +492,7 @@ def figure_range_divergence(comp: Comparison):
 
 
 def figure_drift(comp: Comparison):
-    from tracker import report
+    from tracker.sinks import report
 
     fig, axes = report.new_figure(9.5, 6.4, 2, top_in=0.35, gap_in=0.35)
     for ax, col, title in (
@@ -515,7 +515,7 @@ def figure_drift(comp: Comparison):
 
 
 def figure_wheels(comp: Comparison):
-    from tracker import report
+    from tracker.sinks import report
 
     fig, axes = report.new_figure(9.5, 7.4, 3, top_in=0.35, gap_in=0.3)
     phys = comp.runs["physics"]
@@ -559,7 +559,7 @@ def figure_wheels(comp: Comparison):
 
 
 def figure_nees(comp: Comparison):
-    from tracker import report
+    from tracker.sinks import report
 
     fig, axes = report.new_figure(9.5, 7.0, 2, top_in=0.35, gap_in=0.45)
     suffix = flipped_slip_name(comp.scenario)
@@ -595,8 +595,8 @@ def figure_nees(comp: Comparison):
 
 
 def figure_controller(comp: Comparison):
-    from tracker import report
-    from tracker.wheel_control import _require_control, pi_loop
+    from tracker.models.wheel_control import _require_control, pi_loop
+    from tracker.sinks import report
 
     ct = _require_control()
     d = comp.design
@@ -651,7 +651,7 @@ FIGURES = (
 
 def write_figures(comp: Comparison, out_dir: Path) -> dict[str, Path | str]:
     """DIR/plots/NAME.png for every figure; a figure that fails is returned as its error."""
-    from tracker import report
+    from tracker.sinks import report
 
     plots = Path(out_dir) / "plots"
     plots.mkdir(parents=True, exist_ok=True)
@@ -682,7 +682,7 @@ def _cell(v, unit="", signed=False) -> str:
 
 
 def attribution_table(data: dict) -> str:
-    from tracker.report import esc
+    from tracker.sinks.report import esc
 
     att = data["attribution"]
     guided = any("estimation_guidance" in r for r in att.values())
@@ -735,7 +735,7 @@ def slip_aware_table(data: dict) -> str:
 
 
 def controller_table(design) -> str:
-    from tracker.report import esc
+    from tracker.sinks.report import esc
 
     d = design.as_dict()
     labels = (("gains_kp_Nms_per_rad", "Kp", "N·m·s/rad"), ("gains_ki_Nm_per_rad", "Ki", "N·m/rad"),
@@ -790,7 +790,7 @@ def _slip_html(data: dict) -> str:
 
 
 def report_html(comp: Comparison, plots: dict[str, Path | str]) -> str:
-    from tracker import report
+    from tracker.sinks import report
 
     esc = report.esc
     data, runs, sc = comp.data, comp.runs, comp.scenario
@@ -870,12 +870,12 @@ def write_comparison(comp: Comparison, out_dir: Path, *, video=False,
                      rrd: bool = False, quiet: bool = False) -> Path:
     """Write every file of the comparison into ``out_dir``; returns report.html's path.
 
-    ``video`` (True, or a ``tracker.render.VideoConfig``) adds ``video.mp4`` (ideal
-    and physics side by side, tracker.render),
-    ``rrd`` adds ``run.rrd`` (both worlds, tracker.rerun_sink); ``quiet`` hides the
+    ``video`` (True, or a ``tracker.sinks.render.VideoConfig``) adds ``video.mp4`` (ideal
+    and physics side by side, tracker.sinks.render),
+    ``rrd`` adds ``run.rrd`` (both worlds, tracker.sinks.rerun_sink); ``quiet`` hides the
     renderer's progress bar.
     """
-    from tracker import outputs
+    from tracker.sinks import files as outputs
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -892,14 +892,14 @@ def write_comparison(comp: Comparison, out_dir: Path, *, video=False,
     tmp.replace(path)
     main = {"ideal": comp.runs["ideal"], "physics": comp.runs["physics"]}
     if video:
-        from tracker import render
+        from tracker.sinks import render
 
         cfg = video if isinstance(video, render.VideoConfig) else render.VideoConfig()
         cfg = dataclasses.replace(cfg, progress=not quiet)
         render.write_video([main["ideal"], main["physics"]], out_dir / "video.mp4", cfg,
                            labels=["ideal", "physics"])
     if rrd:
-        from tracker import rerun_sink
+        from tracker.sinks import rerun_sink
 
         rerun_sink.write_recording(main, out_dir / "run.rrd")
     return path

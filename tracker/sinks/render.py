@@ -1,6 +1,6 @@
 """Offscreen MP4 videos of finished runs (``--video``), rendered with ``mujoco.Renderer``.
 
-Both worlds are drawn with the same MuJoCo models (``tracker.world.build_spec``, plus
+Both worlds are drawn with the same MuJoCo models (``tracker.worlds.physics.build_spec``, plus
 two flat meshes the overlays use, see :func:`render_model`):
 a physics run by setting the ``qpos`` it recorded at every row, the ideal world by
 placing the robot and target free joints at the ideal poses (wheels turned by the
@@ -48,9 +48,9 @@ except Exception as _exc:  # a GL platform that cannot load fails inside mujoco'
         "unset MUJOCO_GL to use EGL, or install the platform's GL libraries") from _exc
 import numpy as np  # noqa: E402
 
-from tracker import overlay  # noqa: E402
-from tracker.runner import RunResult  # noqa: E402
-from tracker.state import wrap_angle_array  # noqa: E402
+from tracker.core.runner import RunResult  # noqa: E402
+from tracker.core.state import wrap_angle_array  # noqa: E402
+from tracker.sinks import overlay  # noqa: E402
 
 CAMERAS = ("tracking", "oblique")  # and any camera named in the model
 DEFAULT_SIZE = (640, 480)
@@ -219,8 +219,8 @@ def _unit_fan(n: int, phase: float = 0.0) -> tuple[list[float], list[int]]:
 
 
 def render_model(scenario) -> mujoco.MjModel:
-    """The scenario's model (``tracker.world.build_spec``) plus the overlay meshes."""
-    from tracker import world
+    """The scenario's model (``tracker.worlds.physics.build_spec``) plus the overlay meshes."""
+    from tracker.worlds import physics as world
 
     spec = world.build_spec(scenario)
     for name, (vert, face) in zip(OVERLAY_MESHES, (_unit_fan(ELLIPSE_SEGMENTS), _unit_fan(4)),
@@ -273,7 +273,7 @@ class _MeshFrame:
         mid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MESH, name)
         if mid < 0:
             raise RenderError(f"the model has no mesh {name!r}: build it with "
-                              "tracker.render.render_model")
+                              "tracker.sinks.render.render_model")
         self.dataid = 2 * mid  # mjvGeom.dataid of a mesh: 2 * id (2 * id + 1 is its hull)
         rot = np.zeros(9)
         mujoco.mju_quat2Mat(rot, model.mesh_quat[mid])
@@ -285,7 +285,7 @@ def check_camera(config: VideoConfig, scenario) -> None:
     """Raise ValueError unless ``config.camera`` is a mode or a camera in the scenario's model."""
     if config.camera in CAMERAS:
         return
-    from tracker import world
+    from tracker.worlds import physics as world
 
     model = world.compile_model(scenario)
     names = [model.camera(i).name for i in range(model.ncam)]
@@ -446,7 +446,7 @@ def ideal_qpos(model: mujoco.MjModel, result: RunResult) -> np.ndarray:
     Returns:
       (n_rows, nq) array.
     """
-    from tracker import world
+    from tracker.worlds import physics as world
 
     t = result.table
     n = t["t_s"].size
@@ -505,7 +505,7 @@ class _Panel:
             sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SKIN, f"overlay_ribbon_{name}")
             if sid < 0:
                 raise RenderError(f"the model has no skin overlay_ribbon_{name}: build it "
-                                  "with tracker.render.render_model")
+                                  "with tracker.sinks.render.render_model")
             self.ribbons[name] = (sid, int(model.skin_vertadr[sid]), int(model.skin_vertnum[sid]))
         self.caption_px = caption_px
         self.camera = self._camera()

@@ -28,8 +28,8 @@ Files in the output directory:
   ``results.parquet`` is replaced atomically (temp file + rename) from memory every
   ten seconds or so and at the end, after which the journal is removed.
 - ``sweep.json`` (the campaign), ``scenario.toml`` (the resolved base scenario),
-  ``summary.json`` (:mod:`tracker.sweep_stats`), ``report.html`` and ``plots/``
-  (:mod:`tracker.sweep_report`).
+  ``summary.json`` (:mod:`tracker.campaigns.stats`), ``report.html`` and ``plots/``
+  (:mod:`tracker.campaigns.report`).
 
 Running the same command again loads what is there and runs only what is missing;
 growing the grid or the trial count works the same way. A different base scenario
@@ -61,8 +61,8 @@ from typing import Any
 
 import numpy as np
 
-from tracker import scenario as scenario_mod
-from tracker.scenario import Scenario, ScenarioError
+from tracker.core import scenario as scenario_mod
+from tracker.core.scenario import Scenario, ScenarioError
 
 BACKEND_CHOICES = ("ideal", "physics", "both")
 #: Spacing of the stored NEES series (s); the control step if that is longer.
@@ -140,7 +140,7 @@ def parse_vary(texts: Sequence[str], base: Scenario) -> tuple[Axis, ...]:
     """Axes from ``KEY=V1,V2,...`` texts; items may be ranges ``start:stop:count``.
 
     Each value is validated by applying it to ``base`` with
-    :func:`tracker.scenario.with_overrides` and stored as the scenario holds it
+    :func:`tracker.core.scenario.with_overrides` and stored as the scenario holds it
     (``N=3`` becomes ``3.0``).
 
     Raises:
@@ -291,7 +291,7 @@ def run_trial(trial: Trial) -> dict:
     An exception inside the run becomes a failed row (``failed`` true, ``failure``
     says what was raised) so one broken trial does not stop a campaign.
     """
-    from tracker import runner  # the pool's workers import it once
+    from tracker.core import runner  # the pool's workers import it once
 
     row: dict[str, Any] = {"trial_id": trial.trial_id, "cell": trial.cell, **trial.values,
                            "backend": trial.backend, "trial": trial.trial, "seed": trial.seed}
@@ -479,11 +479,11 @@ def _run_serial(todo: Sequence[Trial], on_row: Callable[[dict], None]) -> None:
 
 def _preload(todo: Sequence[Trial]) -> None:
     """Import what trials need before forking, so each worker does not import it again."""
-    import tracker.estimation  # noqa: F401  (filterpy)
-    import tracker.runner  # noqa: F401
+    import tracker.core.runner  # noqa: F401
+    import tracker.estimation.ekf  # noqa: F401  (filterpy)
 
     if any(t.backend == "physics" for t in todo):
-        import tracker.world  # noqa: F401  (mujoco)
+        import tracker.worlds.physics  # noqa: F401  (mujoco)
 
 
 def _run_pool(todo: Sequence[Trial], workers: int, on_row: Callable[[dict], None]) -> None:
@@ -640,7 +640,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None
     if client is None and scheduler is not None:
         client = own_client = connect(scheduler)
     out_dir.mkdir(parents=True, exist_ok=True)
-    from tracker import outputs
+    from tracker.sinks import files as outputs
 
     record = out_dir / CAMPAIGN_FILE
     code = code_hash()
@@ -707,7 +707,8 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None
                            n_failed=sum(bool(r.get("failed")) for r in rows),
                            interrupted=interrupted, wall_time_s=wall)
     if report and rows:
-        from tracker import sweep_report, sweep_stats
+        from tracker.campaigns import report as sweep_report
+        from tracker.campaigns import stats as sweep_stats
 
         summary = sweep_stats.summarize(rows, campaign, complete=len(rows) == len(plan))
         summary["run"] = {"wall_time_s": wall, "trials_run": outcome.n_run,

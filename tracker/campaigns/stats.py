@@ -11,7 +11,7 @@ Per cell (one value per varied key) and backend, over the trials that did not fa
   two-sided 95 % band is ``[χ²⁻¹(0.025, N_j n), χ²⁻¹(0.975, N_j n)] / N_j``. The
   summary gives the band, the averaged NEES, and the share of time steps inside,
   above (covariance too small: optimistic) and below (too large: pessimistic). The
-  series are those of results.parquet (every ``nees_dt_s``, see :mod:`tracker.sweep`);
+  series are those of results.parquet (every ``nees_dt_s``, see :mod:`tracker.campaigns.sweep`);
   trials stop at capture, so late steps average fewer trials and the band widens.
 - 95 % error-ellipse coverage of the true robot and target positions (share of
   steps inside), averaged over trials; 0.95 for an honest filter.
@@ -167,7 +167,7 @@ def cell_summary(rows: Sequence[dict], values: dict, backend: str) -> dict:
 
 def summarize(rows: Sequence[dict], campaign, *, complete: bool) -> dict:
     """summary.json: the campaign, then one entry per cell and backend (grid order)."""
-    from tracker.sweep import cell_text, grid
+    from tracker.campaigns.sweep import cell_text, grid
 
     by_cell: dict[tuple[str, str], list[dict]] = {}
     for r in rows:

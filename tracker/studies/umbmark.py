@@ -31,7 +31,7 @@ of the left wheel by ``c_L = 2 / (Ed + 1)`` and of the right by ``c_R = 2 / (1/E
 (their mean stays 1: UMBmark cannot see a common scale error) and replaces the
 wheelbase by ``Eb b``.
 
-The driver talks to the world only through the :class:`tracker.backend.Backend`
+The driver talks to the world only through the :class:`tracker.worlds.backend.Backend`
 protocol (``reset``, ``step(WheelCommand)``); the robot's geometry errors come from
 ``physics.left_wheel_radius_error``, ``right_wheel_radius_error`` and
 ``wheelbase_error``. In the physics world they are built into the MuJoCo model; for
@@ -47,11 +47,11 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker import kinematics, odometry
-from tracker.backend import IdealBackend
-from tracker.scenario import Scenario
-from tracker.state import BackendStep, Pose2D, Twist2D, WheelCommand, WheelSpeeds, wrap_angle
-from tracker.wheel_control import twist_to_wheel_speeds
+from tracker.core.scenario import Scenario
+from tracker.core.state import BackendStep, Pose2D, Twist2D, WheelCommand, WheelSpeeds, wrap_angle
+from tracker.models import kinematics, odometry
+from tracker.models.wheel_control import twist_to_wheel_speeds
+from tracker.worlds.backend import IdealBackend
 
 DIRECTIONS = ("cw", "ccw")
 #: Control-law constants of the square driver (dimensionless or per second).
@@ -77,7 +77,7 @@ class KinematicErrorBackend(IdealBackend):
     wheelbase ``b (1 + physics.wheelbase_error)`` would move it (exactly, along the
     arc); the encoders count wheel rotation, reported as travel of the nominal
     radius (with the scenario's Chong-Kleeman noise). The target stands still.
-    Set-up and reset are :class:`tracker.backend.IdealBackend`'s.
+    Set-up and reset are :class:`tracker.worlds.backend.IdealBackend`'s.
     """
 
     def __init__(self, scenario: Scenario, encoder_rng: np.random.Generator):
@@ -104,7 +104,7 @@ class KinematicErrorBackend(IdealBackend):
 def make_backend(scenario: Scenario, world: str, encoder_rng: np.random.Generator):
     """The UMBmark world: "physics" (MuJoCo, errors in the model) or "ideal"."""
     if world == "physics":
-        from tracker.world import MujocoBackend
+        from tracker.worlds.physics import MujocoBackend
 
         return MujocoBackend(scenario, encoder_rng)
     if world == "ideal":
@@ -175,7 +175,7 @@ def drive_square(backend, scenario: Scenario, direction: str, calib: OdometryCal
     Odometry (the only thing the driver sees) is the midpoint model on the encoder
     travel scaled by ``calib``.
     """
-    from tracker.backend import SimulationError
+    from tracker.worlds.backend import SimulationError
 
     dt = scenario.sim.control_dt_s
     v_max = scenario.robot.speed_mps
@@ -488,7 +488,7 @@ def figure_returns(res: UmbmarkResult):
 
 
 def report_html(res: UmbmarkResult, data: dict, plot: Path | str) -> str:
-    from tracker import report
+    from tracker.sinks import report
 
     esc = report.esc
     inj, est = data["injected"], data["estimate"]
@@ -580,8 +580,9 @@ def report_html(res: UmbmarkResult, data: dict, plot: Path | str) -> str:
 
 def write_result(res: UmbmarkResult, out_dir: Path) -> dict:
     """DIR/umbmark.json, DIR/plots/umbmark.png, DIR/report.html, DIR/scenario.toml."""
-    from tracker import outputs, report
-    from tracker import scenario as scenario_mod
+    from tracker.core import scenario as scenario_mod
+    from tracker.sinks import files as outputs
+    from tracker.sinks import report
 
     out_dir = Path(out_dir)
     (out_dir / "plots").mkdir(parents=True, exist_ok=True)

@@ -3,7 +3,7 @@
 These functions exist so ``tracker reproduce`` can show what the seed's MATLAB code
 actually computes, side by side with what the project does instead. Nothing else in
 the project uses them; do not "fix" them here (the fixes live in
-:mod:`tracker.reproduce` and :mod:`tracker.estimation`).
+:mod:`tracker.studies.reproduce` and :mod:`tracker.estimation.ekf`).
 
 Appendix listings (seed, from line ~2017 of the extracted text):
 
@@ -92,7 +92,7 @@ def navlaw(N: float, c_rad: float, *, v_goal_mps: float = 2.0, v_robot_mps: floa
            robot0_m: tuple[float, float] = (0.0, 0.0), h_s: float = 0.25,
            n_steps: int = 400) -> dict[str, np.ndarray]:
     """The seed's navigation-law loop, for reference (the project runs it through
-    :func:`tracker.runner.run` with ``sim.integrator = "seed"``).
+    :func:`tracker.core.runner.run` with ``sim.integrator = "seed"``).
 
     Each step: the goal moves ``vG h`` along its heading; ``psi = atan2(yG - yR,
     xG - xR)`` from the old robot position to the new goal position;

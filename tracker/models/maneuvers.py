@@ -15,8 +15,8 @@ import math
 
 import numpy as np
 
-from tracker.scenario import TargetConfig
-from tracker.state import Twist2D
+from tracker.core.scenario import TargetConfig
+from tracker.core.state import Twist2D
 
 
 class Maneuver:

@@ -44,8 +44,8 @@ from collections import deque
 
 from scipy.stats import chi2
 
-from tracker.scenario import Scenario
-from tracker.state import BackendStep
+from tracker.core.scenario import Scenario
+from tracker.core.state import BackendStep
 
 #: scales above this are clipped (a step with almost no wheel travel and a large
 #: gyro disagreement would otherwise ask for an unbounded one).

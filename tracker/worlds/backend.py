@@ -3,7 +3,7 @@
 A backend takes one wheel-level command per control step (:class:`WheelCommand`)
 for robot and target, advances its world by one control step, and reports truth
 and sensors as a :class:`BackendStep`. The runner never asks which backend it has.
-The physics world (``tracker.world.MujocoBackend``) implements the same protocol.
+The physics world (``tracker.worlds.physics.MujocoBackend``) implements the same protocol.
 """
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ from typing import Protocol
 
 import numpy as np
 
-from tracker import kinematics
-from tracker.scenario import Scenario
-from tracker.state import BackendStep, Pose2D, WheelCommand, WheelSpeeds
-from tracker.wheel_control import wheel_speeds_to_twist
+from tracker.core.scenario import Scenario
+from tracker.core.state import BackendStep, Pose2D, WheelCommand, WheelSpeeds
+from tracker.models import kinematics
+from tracker.models.wheel_control import wheel_speeds_to_twist
 
 
 class Backend(Protocol):
@@ -34,7 +34,7 @@ class Backend(Protocol):
         """Advance one control step under ``command``.
 
         Raises:
-          tracker.backend.SimulationError: the world diverged; the run stops there.
+          tracker.worlds.backend.SimulationError: the world diverged; the run stops there.
         """
 
 

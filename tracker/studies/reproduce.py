@@ -9,11 +9,11 @@ project does instead:
   sigma_psi = 0.4 rad, sigma_r = 0.5 m) against the exact densities and means,
   E[x] = r cos(psi) exp(-sigma_psi^2 / 2);
 - figs 9-10: the linear navigation law theta_R = N psi + c through the project's own
-  loop (:func:`tracker.runner.run`, ``sim.integrator = "seed"``);
+  loop (:func:`tracker.core.runner.run`, ``sim.integrator = "seed"``);
 - fig 11: the appendix's linear Kalman filter with one-sigma error ellipses by the
-  correct formula (:func:`tracker.estimation.error_ellipse`);
+  correct formula (:func:`tracker.estimation.ekf.error_ellipse`);
 - figs 12-14: the appendix's "Kalman filter for path planning" ported literally
-  (:mod:`tracker._seed_code`) and redone with an extended Kalman filter on the same
+  (:mod:`tracker.studies._seed_code`) and redone with an extended Kalman filter on the same
   motion, with the covariance evolution and the ellipses at steps 1 and 15.
 """
 
@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from tracker import _seed_code
-from tracker.state import wrap_angle, wrap_angle_array
+from tracker.core.state import wrap_angle, wrap_angle_array
+from tracker.studies import _seed_code
 
 # ---- the seed's numbers ------------------------------------------------------------
 
@@ -101,7 +101,7 @@ def _log(progress: bool, message: str) -> None:
 # ---- ellipses ------------------------------------------------------------------------
 
 def _error_ellipse(cov_2x2: np.ndarray, probability: float) -> tuple[float, float, float]:
-    from tracker.estimation import error_ellipse
+    from tracker.estimation.ekf import error_ellipse
 
     return error_ellipse(cov_2x2, probability)
 
@@ -216,7 +216,7 @@ def measurement_pdf(n_samples: int, rng: np.random.Generator
 
 def navlaw_scenario(N: float, c_rad: float):
     """The seed's navigation-law case as a project scenario (seed integrator)."""
-    from tracker import scenario
+    from tracker.core import scenario
 
     return scenario.from_dict({
         "name": f"seed_navlaw_N{N:g}_c{c_rad:g}",
@@ -237,7 +237,7 @@ def navlaw_scenario(N: float, c_rad: float):
 
 def navlaw_table(N: float, c_rad: float) -> dict[str, np.ndarray]:
     """One navigation-law run through the project's loop; the navlaw CSV's columns."""
-    from tracker import runner
+    from tracker.core import runner
 
     result = runner.run(navlaw_scenario(N, c_rad), backend="ideal")
     if not result.ok:
@@ -417,7 +417,7 @@ def ekf_redo(motion: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarr
       ``motion`` (index 0 is the prior at row 1, index k the posterior after k steps),
       ``z`` (n-1, 3) observations (row 0: nan), ``nees`` (n-1,) (index 0: prior).
     """
-    from tracker.estimation import ModelEKF
+    from tracker.estimation.ekf import ModelEKF
 
     truth = motion.copy()
     truth[:, 2] = wrap_angle_array(truth[:, 2])
@@ -942,7 +942,7 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
         "path depends on the order of floating-point operations; the figures show the first "
         "10 s after capture faintly.</div>")
     add("<div class='ours'>The project runs these cases through its own loop "
-        "(<code>tracker.runner.run</code>) with <code>sim.integrator = \"seed\"</code>: goal "
+        "(<code>tracker.core.runner.run</code>) with <code>sim.integrator = \"seed\"</code>: goal "
         "moves first, ψ from the old robot position to the new goal position, heading set "
         "instantly, explicit Euler; ψ unwrapped before multiplying by N. Its own scenarios "
         "default to an exact unicycle integrator, a saturated turn rate and a stop at "
@@ -966,7 +966,7 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
     add("<div class='wrong'>" + html.escape(errors["ellipse_angle_squares_variances"]) +
         " The plant is also noise-free and observed exactly (the randn seed is never used), "
         "so the filter tracks a deterministic trajectory.</div>")
-    add("<div class='ours'>The project: <code>tracker.estimation.error_ellipse</code>, "
+    add("<div class='ours'>The project: <code>tracker.estimation.ekf.error_ellipse</code>, "
         "semi-axes k√λ₁ ≥ k√λ₂ with the major one at ½ atan2(2σxy, σx² − σy²), centred on "
         "the updated estimate; k = 1 here (39.4 %). <code>kf_ellipses.csv</code> holds every "
         "step.</div>")
@@ -1022,10 +1022,10 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
         "Its covariance settles within a few steps below the measurement variance, its mean "
         "NEES is checked by seeded Monte Carlo against the χ² band, and its ellipses are tilted because the "
         "heading couples into position. In the project's own runs robot and target share one "
-        "joint EKF (<code>tracker.estimation.JointEstimator</code>) driven by wheel odometry "
+        "joint EKF (<code>tracker.estimation.ekf.JointEstimator</code>) driven by wheel odometry "
         "and range/bearing observations.</div>")
     add(f"<hr><p><small>Generated by <code>tracker reproduce</code> "
-        f"(<code>tracker.reproduce.reproduce</code>), seed {numbers['seed']}, "
+        f"(<code>tracker.studies.reproduce.reproduce</code>), seed {numbers['seed']}, "
         f"{mp['n_samples']:,} Monte Carlo samples, "
         f"{kp['robot']['ekf_consistency']['n_runs']} EKF runs per body for the NEES.</small></p>")
     add("</body></html>")

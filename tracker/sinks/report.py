@@ -37,10 +37,10 @@ from matplotlib.patches import Circle, Ellipse, Patch, Rectangle
 from matplotlib.ticker import FuncFormatter, LogLocator, NullLocator
 from scipy.stats import chi2
 
-from tracker import scenario as scenario_mod
-from tracker.estimation import error_ellipse
-from tracker.runner import PHYSICS_COLUMNS, RunResult
-from tracker.state import wrap_angle_array
+from tracker.core import scenario as scenario_mod
+from tracker.core.runner import PHYSICS_COLUMNS, RunResult
+from tracker.core.state import wrap_angle_array
+from tracker.estimation.ekf import error_ellipse
 
 #: Probability of every bound, band and ellipse in the report.
 PROBABILITY = 0.95

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import math
 
-from tracker.kinematics import los_rate
-from tracker.scenario import GuidanceConfig
-from tracker.state import Twist2D, wrap_angle
+from tracker.core.scenario import GuidanceConfig
+from tracker.core.state import Twist2D, wrap_angle
+from tracker.models.kinematics import los_rate
 
 
 class Guidance:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 
-from tracker.state import Pose2D, Twist2D, wrap_angle
+from tracker.core.state import Pose2D, Twist2D, wrap_angle
 
 _SMALL_TURN_RAD = 1e-9
 

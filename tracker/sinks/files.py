@@ -1,5 +1,5 @@
 """Files a run leaves behind: trajectory.csv, metrics.json, scenario.toml (the resolved,
-re-runnable scenario), and through :mod:`tracker.report` the plots and report.html."""
+re-runnable scenario), and through :mod:`tracker.sinks.report` the plots and report.html."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker import scenario as scenario_mod
-from tracker.runner import RunResult
+from tracker.core import scenario as scenario_mod
+from tracker.core.runner import RunResult
 
 
 def _json_safe(value):
@@ -64,6 +64,6 @@ def write_run(result: RunResult, out_dir: Path, *, report: bool = True) -> None:
     write_json(out_dir / "metrics.json", result.metrics)
     scenario_mod.dump(result.scenario, out_dir / "scenario.toml")
     if report:
-        from tracker import report as report_mod
+        from tracker.sinks import report as report_mod
 
         report_mod.write_run_report(result, out_dir)

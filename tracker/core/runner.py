@@ -1,6 +1,6 @@
 """The one loop: guidance -> wheel command -> backend -> odometry -> sensing -> EKF.
 
-The loop is written against :class:`tracker.backend.Backend` and never asks which
+The loop is written against :class:`tracker.worlds.backend.Backend` and never asks which
 world it drives. Every step's numbers go into a column table (row 0 is the initial
 state); sinks (report, video, rerun) read the finished :class:`RunResult` and
 cannot change the run.
@@ -15,14 +15,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import chi2
 
-from tracker import kinematics, odometry
-from tracker.backend import Backend, IdealBackend, SimulationError
-from tracker.guidance import Guidance
-from tracker.maneuvers import Maneuver
-from tracker.scenario import Scenario
-from tracker.sensing import RangeBearingSensor
-from tracker.state import BackendStep, Pose2D, WheelCommand, wrap_angle_array
-from tracker.wheel_control import twist_to_wheel_speeds
+from tracker.core.scenario import Scenario
+from tracker.core.state import BackendStep, Pose2D, WheelCommand, wrap_angle_array
+from tracker.models import kinematics, odometry
+from tracker.models.guidance import Guidance
+from tracker.models.maneuvers import Maneuver
+from tracker.models.sensing import RangeBearingSensor
+from tracker.models.wheel_control import twist_to_wheel_speeds
+from tracker.worlds.backend import Backend, IdealBackend, SimulationError
 
 BACKENDS = ("ideal", "physics")
 
@@ -78,7 +78,7 @@ def make_backend(scenario: Scenario, name: str, encoder_rng: np.random.Generator
     if name == "ideal":
         return IdealBackend(scenario, encoder_rng)
     if name == "physics":
-        from tracker.world import MujocoBackend  # imports mujoco: only when asked for
+        from tracker.worlds.physics import MujocoBackend  # imports mujoco: only when asked for
 
         return MujocoBackend(scenario, encoder_rng)
     raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
@@ -135,7 +135,7 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
                                 streams["sensor"])
     landmarks = [(lm.x_m, lm.y_m) for lm in est_cfg.landmarks]
     if k_scale_fn is None and scenario.odometry.slip_aware:
-        from tracker import slip_aware  # odometry.slip_aware = true: the built-in hook
+        from tracker.estimation import slip_aware  # odometry.slip_aware = true: the built-in hook
 
         k_scale_fn = slip_aware.build(scenario, wheel_radius_m=r_w, wheelbase_m=base)
     nis_fn = getattr(k_scale_fn, "observe_nis", None)  # a hook may also watch target NIS
@@ -144,7 +144,7 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
     s0 = world.reset()
     estimator = None
     if est_cfg.enabled:
-        from tracker.estimation import JointEstimator  # filterpy: only when filtering
+        from tracker.estimation.ekf import JointEstimator  # filterpy: only when filtering
 
         estimator = JointEstimator(scenario, s0.robot, s0.target, scenario.target.speed_mps,
                                    streams["estimator"])

@@ -1,6 +1,6 @@
 """What the sinks draw, as plain arrays: error-ellipse outlines, measured points, path stops.
 
-Shared by :mod:`tracker.render` (video) and :mod:`tracker.rerun_sink` (recordings), so
+Shared by :mod:`tracker.sinks.render` (video) and :mod:`tracker.sinks.rerun_sink` (recordings), so
 both show the same ellipses and the same measurements. Everything here reads a
 finished run's table (one row per control step) and returns new arrays; nothing
 imports mujoco or rerun.
@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from tracker.estimation import error_ellipse
+from tracker.estimation.ekf import error_ellipse
 
 #: Probability of the drawn error ellipses.
 ELLIPSE_PROBABILITY = 0.95

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from tracker.state import Twist2D, WheelSpeeds
+from tracker.core.state import Twist2D, WheelSpeeds
 
 
 def twist_to_wheel_speeds(twist: Twist2D, *, wheel_radius_m: float, wheelbase_m: float,

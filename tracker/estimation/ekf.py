@@ -25,10 +25,10 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
-from tracker import odometry
-from tracker.scenario import Scenario
-from tracker.sensing import Observation
-from tracker.state import Pose2D, wrap_angle
+from tracker.core.scenario import Scenario
+from tracker.core.state import Pose2D, wrap_angle
+from tracker.models import odometry
+from tracker.models.sensing import Observation
 
 ROBOT = slice(0, 3)
 TARGET_POS = slice(3, 5)

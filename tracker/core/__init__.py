@@ -1,0 +1,1 @@
+"""The core: plain types (``state``), the scenario (``scenario``) and the loop (``runner``)."""

@@ -1,0 +1,139 @@
+"""Wheel odometry with the Chong-Kleeman covariance model.
+
+Encoder ticks -> wheel travel s = 2 pi r_w n / ticks_per_rev. For one step with wheel
+travels dsL, dsR and wheelbase b (Siegwart & Nourbakhsh eq. 5.7-5.11):
+
+  ds = (dsR + dsL)/2,  dth = (dsR - dsL)/b,  th_m = th + dth/2,
+  x += ds cos th_m,  y += ds sin th_m,  th += dth,
+
+  P' = Fp P Fp^T + Fd diag(kR |dsR|, kL |dsL|) Fd^T,
+
+with Fp = d(pose')/d(pose) and Fd = d(pose')/d(dsR, dsL); k is a variance per metre
+of wheel travel (m^2/m).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from tracker.core.state import wrap_angle
+
+
+def ticks_to_travel_m(delta_ticks: int, *, wheel_radius_m: float, ticks_per_rev: int) -> float:
+    """Wheel travel (m) for a change in encoder count."""
+    return 2.0 * math.pi * wheel_radius_m * delta_ticks / ticks_per_rev
+
+
+def step_pose(pose: np.ndarray, d_left_m: float, d_right_m: float,
+              wheelbase_m: float) -> np.ndarray:
+    """The midpoint pose update alone; returns a new (3,) array [x_m, y_m, theta_rad]."""
+    ds = 0.5 * (d_right_m + d_left_m)
+    dth = (d_right_m - d_left_m) / wheelbase_m
+    thm = pose[2] + 0.5 * dth
+    return np.array([pose[0] + ds * math.cos(thm), pose[1] + ds * math.sin(thm),
+                     wrap_angle(pose[2] + dth)])
+
+
+def pose_jacobian(theta_rad: float, d_left_m: float, d_right_m: float,
+                  wheelbase_m: float) -> np.ndarray:
+    """Fp alone (3x3, d pose'/d pose), for callers that do not need Fd."""
+    ds = 0.5 * (d_right_m + d_left_m)
+    thm = theta_rad + 0.5 * (d_right_m - d_left_m) / wheelbase_m
+    return np.array([[1.0, 0.0, -ds * math.sin(thm)], [0.0, 1.0, ds * math.cos(thm)],
+                     [0.0, 0.0, 1.0]])
+
+
+def jacobians(theta_rad: float, d_left_m: float, d_right_m: float,
+              wheelbase_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Fp (3x3, d pose'/d pose) and Fd (3x2, d pose'/d(dsR, dsL)) at one step."""
+    b = wheelbase_m
+    ds = 0.5 * (d_right_m + d_left_m)
+    thm = theta_rad + 0.5 * (d_right_m - d_left_m) / b
+    c, s = math.cos(thm), math.sin(thm)
+    fp = np.array([[1.0, 0.0, -ds * s], [0.0, 1.0, ds * c], [0.0, 0.0, 1.0]])
+    a = ds / (2.0 * b)
+    fd = np.array([
+        [0.5 * c - a * s, 0.5 * c + a * s],
+        [0.5 * s + a * c, 0.5 * s - a * c],
+        [1.0 / b, -1.0 / b],
+    ])
+    return fp, fd
+
+
+def wheel_noise(d_left_m: float, d_right_m: float, k_left_m: float,
+                k_right_m: float) -> np.ndarray:
+    """diag(kR |dsR|, kL |dsL|): the wheel-travel covariance, ordered (right, left)."""
+    # (np.array rather than np.diag: the same matrix, a third of the cost in the loop)
+    return np.array([[k_right_m * abs(d_right_m), 0.0], [0.0, k_left_m * abs(d_left_m)]])
+
+
+def _wheel_noise_terms(c: float, s: float, ds: float, d_left_m: float, d_right_m: float,
+                       b: float, k_left_m: float, k_right_m: float) -> tuple[float, ...]:
+    """Fd diag(kR|dsR|, kL|dsL|) Fd^T as (xx, xy, xt, yy, yt, tt), with c, s the cosine
+    and sine of the mid heading and ds the centre travel."""
+    h = ds / (2.0 * b)
+    ux, vx = 0.5 * c - h * s, 0.5 * c + h * s
+    uy, vy = 0.5 * s + h * c, 0.5 * s - h * c
+    ut, vt = 1.0 / b, -1.0 / b
+    n_r, n_l = k_right_m * abs(d_right_m), k_left_m * abs(d_left_m)
+    return (ux * ux * n_r + vx * vx * n_l, ux * uy * n_r + vx * vy * n_l,
+            ux * ut * n_r + vx * vt * n_l, uy * uy * n_r + vy * vy * n_l,
+            uy * ut * n_r + vy * vt * n_l, ut * ut * n_r + vt * vt * n_l)
+
+
+def wheel_travel_noise(theta_rad: float, d_left_m: float, d_right_m: float, *,
+                       wheelbase_m: float, k_left_m: float, k_right_m: float) -> np.ndarray:
+    """The pose covariance one step of wheel-travel noise adds: Fd diag(kR|dsR|, kL|dsL|) Fd^T.
+
+    Returns a new (3, 3) array (m^2, m rad, rad^2).
+    """
+    b = wheelbase_m
+    ds = 0.5 * (d_right_m + d_left_m)
+    thm = theta_rad + 0.5 * (d_right_m - d_left_m) / b
+    xx, xy, xt, yy, yt, tt = _wheel_noise_terms(math.cos(thm), math.sin(thm), ds, d_left_m,
+                                                d_right_m, b, k_left_m, k_right_m)
+    return np.array([[xx, xy, xt], [xy, yy, yt], [xt, yt, tt]])
+
+
+def propagate(pose, cov, d_left_m: float, d_right_m: float, *, wheelbase_m: float,
+              k_left_m: float, k_right_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """One odometry step: pose and its covariance through the Chong-Kleeman model.
+
+    Args:
+      pose: (3,) [x_m, y_m, theta_rad] in the world frame. Not modified.
+      cov: (3, 3) symmetric pose covariance (m^2, m rad, rad^2). Not modified.
+      d_left_m, d_right_m: wheel travel over the step (m), forward positive.
+      wheelbase_m: distance between the wheels (m), > 0.
+      k_left_m, k_right_m: wheel-travel variance per metre (m^2/m), >= 0.
+
+    Returns:
+      (pose', cov'): new (3,) and (3, 3) arrays.
+    """
+    # The same products as Fp P Fp^T + Fd N Fd^T (see :func:`jacobians`), written out
+    # on floats: this runs every control step, where 3x3 numpy products cost more in
+    # call overhead than in arithmetic. tests/test_odometry.py checks it against the
+    # matrix form.
+    x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
+    (pxx, pxy, pxt), (_, pyy, pyt), (_, _, ptt) = np.asarray(cov, dtype=float).tolist()
+    b = wheelbase_m
+    ds = 0.5 * (d_right_m + d_left_m)
+    dth = (d_right_m - d_left_m) / b
+    thm = th + 0.5 * dth
+    c, s = math.cos(thm), math.sin(thm)
+    fa, fb = -ds * s, ds * c  # Fp[0, 2], Fp[1, 2]
+    # rows of Fp P
+    r0 = (pxx + fa * pxt, pxy + fa * pyt, pxt + fa * ptt)
+    r1 = (pxy + fb * pxt, pyy + fb * pyt, pyt + fb * ptt)
+    qxx, qxy, qxt, qyy, qyt, qtt = _wheel_noise_terms(c, s, ds, d_left_m, d_right_m, b,
+                                                      k_left_m, k_right_m)
+    cxx = r0[0] + fa * r0[2] + qxx
+    cxy = r0[1] + fb * r0[2] + qxy
+    cxt = r0[2] + qxt
+    cyy = r1[1] + fb * r1[2] + qyy
+    cyt = r1[2] + qyt
+    ctt = ptt + qtt
+    new_pose = np.array([x + ds * c, y + ds * s, wrap_angle(th + dth)])
+    new_cov = np.array([[cxx, cxy, cxt], [cxy, cyy, cyt], [cxt, cyt, ctt]])
+    return new_pose, new_cov

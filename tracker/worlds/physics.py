@@ -1,0 +1,472 @@
+"""The physics world: robot and target as MuJoCo models, stepped by the runner.
+
+:func:`compile_model` builds the scene of a scenario from ``models/scene.xml`` and
+two copies of ``models/robot.xml`` (prefixes ``robot_`` and ``target_``) with
+MjSpec: wheels sized from ``[robot]``, initial poses, floor friction, patches of
+other friction, torque limits, and the deliberate geometry errors of ``[physics]``
+(for UMBmark). :class:`MujocoBackend` implements :class:`tracker.worlds.backend.Backend`.
+
+Wheel-speed control, and why it runs in Python. Each wheel has a discrete PI with
+anti-windup (:class:`tracker.models.wheel_control.WheelPI`) updated every physics step,
+its torque held over the step: so the python-control design of
+:func:`wheel_pi_design` (sampled at the physics timestep, ZOH) is exactly what runs.
+MuJoCo 4's ``pid`` actuator integrates *position* error, not speed error; and a
+PI computed once per control step (50 Hz) would have to be slowed from 30 to about
+8 rad/s (settling 0.6 s instead of 0.17 s) to stay stable on a slipping wheel,
+whose inertia is ~5x smaller than the rolling one (``design_wheel_pi`` reports
+``free_wheel_stable``). A plain-float PI per physics step costs about a tenth of an
+``mj_step`` here (bench/bench_physics.py measures the whole backend against it).
+
+Geometry is read back from the compiled model (``true_*`` attributes); the geometry
+the robot *believes* (``wheel_radius_m``, ``wheelbase_m``, what odometry uses) is
+that with the scenario's deliberate errors removed — the same thing when they are 0.
+
+This module imports mujoco; the core imports it only when the physics backend is
+asked for (``tracker.core.runner.make_backend``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from tracker.core.scenario import PatchConfig, Scenario, ScenarioError
+from tracker.core.state import BackendStep, Pose2D, WheelCommand
+from tracker.models.wheel_control import WheelPI, WheelPIDesign, WheelPlant, design_wheel_pi
+from tracker.worlds.backend import EncoderModel, SimulationError
+
+MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
+SCENE_XML = MODELS_DIR / "scene.xml"
+ROBOT_XML = MODELS_DIR / "robot.xml"
+
+# ---- names in models/robot.xml (unprefixed) -------------------------------------
+CHASSIS_BODY = "chassis"
+ROOT_JOINT = "root"
+CHASSIS_GEOM = "chassis_box"
+HEADING_GEOM = "heading_arrow"
+FRONT_CASTER_GEOM = "front_caster"
+BACK_CASTER_GEOM = "back_caster"
+IMU_SITE = "imu"
+FOLLOW_CAMERA = "follow"  # robot_follow, target_follow: top-down, following each robot
+LEFT_HUB_SITE = "left_hub"
+RIGHT_HUB_SITE = "right_hub"
+LEFT_WHEEL_BODY = "left_wheel"
+RIGHT_WHEEL_BODY = "right_wheel"
+LEFT_WHEEL_JOINT = "left_wheel_joint"
+RIGHT_WHEEL_JOINT = "right_wheel_joint"
+LEFT_TYRE_GEOM = "left_tyre"    # visual only (contype = conaffinity = 0): mass, inertia, looks
+RIGHT_TYRE_GEOM = "right_tyre"
+LEFT_TYRE_CONTACT_GEOM = "left_tyre_contact"   # the sphere that touches the floor
+RIGHT_TYRE_CONTACT_GEOM = "right_tyre_contact"
+LEFT_MOTOR = "left_motor"
+RIGHT_MOTOR = "right_motor"
+LEFT_ENCODER_SENSOR = "left_encoder"
+RIGHT_ENCODER_SENSOR = "right_encoder"
+LEFT_WHEEL_SPEED_SENSOR = "left_wheel_speed"
+RIGHT_WHEEL_SPEED_SENSOR = "right_wheel_speed"
+GYRO_SENSOR = "gyro"
+LEFT_HUB_VELOCITY_SENSOR = "left_hub_velocity"
+RIGHT_HUB_VELOCITY_SENSOR = "right_hub_velocity"
+BODY_MATERIAL = "body_paint"
+TYRE_MATERIAL = "tyre_rubber"
+CASTER_MATERIAL = "caster_steel"
+HEADING_MATERIAL = "heading_mark"
+
+# ---- names in models/scene.xml, and what compile_model adds ----------------------
+FLOOR_GEOM = "floor"
+TOP_CAMERA = "top_down"
+SUN_LIGHT = "sun"
+FILL_LIGHT = "fill"
+SKY_TEXTURE = "sky_gradient"
+FLOOR_TEXTURE = "floor_grid"
+FLOOR_MATERIAL = "floor_tiles"
+ICE_MATERIAL = "ice_sheet"
+CARPET_MATERIAL = "carpet_pile"
+PATCH_GEOM_PREFIX = "patch_"  # patch_0, patch_1, ... in [[physics.patches]] order
+
+ROBOT_PREFIX = "robot_"
+TARGET_PREFIX = "target_"
+TARGET_RGBA = (0.85, 0.25, 0.15, 1.0)
+
+PATCH_THICKNESS_M = 0.002   # a patch is a box whose top is this far above the floor
+PATCH_EXTENT_LIMIT_M = 1e3  # infinite patch bounds are clipped to this
+CASTER_RADIUS_M = 0.02
+SLIP_SPEED_FLOOR_MPS = 0.01  # below this rim and hub speed, slip is reported as 0
+WHEEL_RADIUS_RANGE_M = (0.025, 0.3)
+TYRE_HALF_WIDTH_M = 0.0125  # the visual tyre's; the contact is a point under the hub
+MIN_CHASSIS_HALF_WIDTH_M = 0.03
+
+def _yaw_quat(theta_rad: float) -> list[float]:
+    return [math.cos(0.5 * theta_rad), 0.0, 0.0, math.sin(0.5 * theta_rad)]
+
+
+def yaw_from_quat(w: float, x: float, y: float, z: float) -> float:
+    """Yaw (rad, CCW about world z, in [-pi, pi]) of a MuJoCo wxyz quaternion."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _robot_spec(radius_left_m: float, radius_right_m: float, wheelbase_m: float,
+                torque_limit_Nm: float, rgba: tuple[float, ...] | None) -> mujoco.MjSpec:
+    """models/robot.xml, its wheels sized and its motors limited (sizes checked).
+
+    Each wheel's contact sphere has the wheel's radius, centred on the hub: one contact
+    point right under the hub, so the rolling radius is the wheel radius, the
+    wheelbase is the distance between the two contact points, and a turn does not
+    scrub (a cylinder on its side touches at both edges, which fight in a turn).
+    """
+    spec = mujoco.MjSpec.from_file(str(ROBOT_XML))
+    chassis = spec.body(CHASSIS_BODY)
+    half_y = 0.5 * wheelbase_m
+    box = spec.geom(CHASSIS_GEOM)
+    box.size = [box.size[0], min(box.size[1], half_y - TYRE_HALF_WIDTH_M - 0.01), box.size[2]]
+    axle_z = 0.5 * (radius_left_m + radius_right_m)
+    chassis.pos = [0.0, 0.0, axle_z]
+    for name in (FRONT_CASTER_GEOM, BACK_CASTER_GEOM):
+        caster = spec.geom(name)
+        caster.size = [CASTER_RADIUS_M, 0.0, 0.0]
+        caster.pos = [caster.pos[0], 0.0, CASTER_RADIUS_M - axle_z]
+    for side, radius in ((1.0, radius_left_m), (-1.0, radius_right_m)):
+        body, geom, contact, site = (
+            (LEFT_WHEEL_BODY, LEFT_TYRE_GEOM, LEFT_TYRE_CONTACT_GEOM, LEFT_HUB_SITE) if side > 0
+            else (RIGHT_WHEEL_BODY, RIGHT_TYRE_GEOM, RIGHT_TYRE_CONTACT_GEOM, RIGHT_HUB_SITE))
+        # Unequal radii tilt the axle slightly; the hub sits on its own tyre.
+        spec.body(body).pos = [0.0, side * half_y, radius - axle_z]
+        spec.site(site).pos = [0.0, side * half_y, radius - axle_z]
+        spec.geom(geom).size = [radius, TYRE_HALF_WIDTH_M, 0.0]
+        spec.geom(contact).size = [radius, 0.0, 0.0]
+    for name in (LEFT_MOTOR, RIGHT_MOTOR):
+        motor = spec.actuator(name)
+        motor.ctrlrange = [-torque_limit_Nm, torque_limit_Nm]
+        motor.forcerange = [-torque_limit_Nm, torque_limit_Nm]
+    if rgba is not None:
+        spec.material(BODY_MATERIAL).rgba = list(rgba)
+    return spec
+
+
+def _add_patch(spec: mujoco.MjSpec, index: int, patch: PatchConfig, floor_friction: float
+               ) -> None:
+    lim = PATCH_EXTENT_LIMIT_M
+    x0, x1 = max(patch.x_min_m, -lim), min(patch.x_max_m, lim)
+    y0, y1 = max(patch.y_min_m, -lim), min(patch.y_max_m, lim)
+    half_z = 0.5 * PATCH_THICKNESS_M
+    spec.worldbody.add_geom(
+        name=f"{PATCH_GEOM_PREFIX}{index}", type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[0.5 * (x1 - x0), 0.5 * (y1 - y0), half_z],
+        pos=[0.5 * (x0 + x1), 0.5 * (y0 + y1), PATCH_THICKNESS_M - half_z],
+        friction=[patch.friction, 0.005, 0.0001], contype=1, conaffinity=2,
+        material=ICE_MATERIAL if patch.friction < floor_friction else CARPET_MATERIAL)
+
+
+def _check_geometry(scenario: Scenario) -> None:
+    """Refuse wheel sizes models/robot.xml cannot carry, naming the scenario key."""
+    phys, robot = scenario.physics, scenario.robot
+    lo, hi = WHEEL_RADIUS_RANGE_M
+    where = f"scenario {scenario.name!r}"
+    for err_key, err in (("left_wheel_radius_error", phys.left_wheel_radius_error),
+                         ("right_wheel_radius_error", phys.right_wheel_radius_error)):
+        r = robot.wheel_radius_m * (1.0 + err)
+        if not lo <= r <= hi:
+            scaled = f" (x (1 + physics.{err_key}) = {r:.4g} m)" if err else ""
+            raise ScenarioError(
+                f"{where}: robot.wheel_radius_m = {robot.wheel_radius_m}{scaled}: the physics "
+                f"world's robot model carries wheel radii from {lo} to {hi} m")
+    narrowest = 2.0 * (MIN_CHASSIS_HALF_WIDTH_M + TYRE_HALF_WIDTH_M + 0.01)
+    b = robot.wheelbase_m * (1.0 + min(phys.wheelbase_error, 0.0))
+    if b < narrowest:
+        raise ScenarioError(
+            f"{where}: robot.wheelbase_m = {robot.wheelbase_m}: the physics world's robot "
+            f"model needs a wheelbase of at least {narrowest:.3f} m")
+
+
+def build_spec(scenario: Scenario) -> mujoco.MjSpec:
+    """The scene of a scenario as an (uncompiled) MjSpec; see :func:`compile_model`.
+
+    Raises:
+      tracker.core.scenario.ScenarioError: wheel geometry models/robot.xml cannot carry.
+    """
+    _check_geometry(scenario)
+    phys, robot, target = scenario.physics, scenario.robot, scenario.target
+    spec = mujoco.MjSpec.from_file(str(SCENE_XML))
+    spec.option.timestep = phys.timestep_s
+    spec.option.noslip_iterations = phys.noslip_iterations
+    floor = spec.geom(FLOOR_GEOM)
+    floor.friction = [phys.floor_friction, floor.friction[1], floor.friction[2]]
+    for i, patch in enumerate(phys.patches):
+        _add_patch(spec, i, patch, phys.floor_friction)
+    r, b = robot.wheel_radius_m, robot.wheelbase_m
+    bodies = (
+        (ROBOT_PREFIX, robot.x_m, robot.y_m, robot.theta_rad,
+         _robot_spec(r * (1.0 + phys.left_wheel_radius_error),
+                     r * (1.0 + phys.right_wheel_radius_error),
+                     b * (1.0 + phys.wheelbase_error), phys.motor_torque_limit_Nm, None)),
+        (TARGET_PREFIX, target.x_m, target.y_m, target.theta_rad,
+         _robot_spec(r, r, b, phys.motor_torque_limit_Nm, TARGET_RGBA)),
+    )
+    for prefix, x, y, theta, child in bodies:
+        frame = spec.worldbody.add_frame(pos=[x, y, 0.0], quat=_yaw_quat(theta))
+        frame.attach_body(child.body(CHASSIS_BODY), prefix, "")
+    # Camera straight down over both starting points, wide enough for both and a margin.
+    cx, cy = 0.5 * (robot.x_m + target.x_m), 0.5 * (robot.y_m + target.y_m)
+    half_extent = 0.5 * max(abs(robot.x_m - target.x_m), abs(robot.y_m - target.y_m)) + 3.0
+    camera = spec.camera(TOP_CAMERA)
+    camera.pos = [cx, cy, half_extent / math.tan(math.radians(0.5 * camera.fovy))]
+    return spec
+
+
+def compile_model(scenario: Scenario) -> mujoco.MjModel:
+    """The MuJoCo model the physics backend steps for ``scenario``.
+
+    Robot and target are models/robot.xml attached with prefixes ``robot_`` and
+    ``target_`` at their initial poses; wheels sized from ``robot.wheel_radius_m``
+    and ``robot.wheelbase_m`` (the robot's also scaled by ``physics.*_error``);
+    floor friction, patches (``patch_<i>`` boxes) and torque limits from
+    ``[physics]``. Variants (a floor that does not slip, say) are scenario variants:
+    see :func:`no_slip_variant`.
+
+    Raises:
+      tracker.core.scenario.ScenarioError: wheel geometry models/robot.xml cannot carry.
+    """
+    return build_spec(scenario).compile()
+
+
+def no_slip_variant(scenario: Scenario, friction: float = 5.0) -> Scenario:
+    """The same scenario on a floor (and patches) too grippy for the motors to slip."""
+    phys = scenario.physics
+    patches = tuple(dataclasses.replace(p, friction=max(p.friction, friction))
+                    for p in phys.patches)
+    return dataclasses.replace(scenario, physics=dataclasses.replace(
+        phys, floor_friction=max(phys.floor_friction, friction), patches=patches))
+
+
+# ---- reading the compiled model ------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class _RobotIds:
+    qpos_root: int
+    dof_root: int
+    qpos_wheels: tuple[int, int]
+    dof_wheels: tuple[int, int]
+    actuators: tuple[int, int]
+    gyro: int
+    hub_velocity: tuple[int, int]
+    wheel_speed: tuple[int, int]
+    tyres: tuple[int, int]  # the contact spheres: their radius is the rolling radius
+    wheel_bodies: tuple[int, int]
+    chassis: int
+
+
+def _ids(model: mujoco.MjModel, prefix: str) -> _RobotIds:
+    def obj(kind: mujoco.mjtObj, name: str) -> int:
+        i = mujoco.mj_name2id(model, kind, prefix + name)
+        if i < 0:
+            raise ValueError(f"compiled model has no {kind.name} named {prefix + name!r}")
+        return i
+
+    j = mujoco.mjtObj.mjOBJ_JOINT
+    joints = (obj(j, LEFT_WHEEL_JOINT), obj(j, RIGHT_WHEEL_JOINT))
+    s = mujoco.mjtObj.mjOBJ_SENSOR
+    g = mujoco.mjtObj.mjOBJ_GEOM
+    b = mujoco.mjtObj.mjOBJ_BODY
+    a = mujoco.mjtObj.mjOBJ_ACTUATOR
+    return _RobotIds(
+        qpos_root=int(model.jnt_qposadr[obj(j, ROOT_JOINT)]),
+        dof_root=int(model.jnt_dofadr[obj(j, ROOT_JOINT)]),
+        qpos_wheels=tuple(int(model.jnt_qposadr[i]) for i in joints),
+        dof_wheels=tuple(int(model.jnt_dofadr[i]) for i in joints),
+        actuators=(obj(a, LEFT_MOTOR), obj(a, RIGHT_MOTOR)),
+        gyro=int(model.sensor_adr[obj(s, GYRO_SENSOR)]),
+        wheel_speed=(int(model.sensor_adr[obj(s, LEFT_WHEEL_SPEED_SENSOR)]),
+                     int(model.sensor_adr[obj(s, RIGHT_WHEEL_SPEED_SENSOR)])),
+        hub_velocity=(int(model.sensor_adr[obj(s, LEFT_HUB_VELOCITY_SENSOR)]),
+                      int(model.sensor_adr[obj(s, RIGHT_HUB_VELOCITY_SENSOR)])),
+        tyres=(obj(g, LEFT_TYRE_CONTACT_GEOM), obj(g, RIGHT_TYRE_CONTACT_GEOM)),
+        wheel_bodies=(obj(b, LEFT_WHEEL_BODY), obj(b, RIGHT_WHEEL_BODY)),
+        chassis=obj(b, CHASSIS_BODY),
+    )
+
+
+def wheel_plant(model: mujoco.MjModel, prefix: str = ROBOT_PREFIX) -> WheelPlant:
+    """The wheel-speed plant of one robot, from the compiled model.
+
+    The wheel's own inertia about its axle (armature included) is the diagonal of
+    the joint-space inertia at that dof; the chassis mass it pushes is half the
+    robot's, reflected through the mean wheel radius: J = J_wheel + m r^2 / 2.
+    """
+    ids = _ids(model, prefix)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    dense = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, dense)
+    dof = ids.dof_wheels[0]
+    free = float(dense[dof, dof])
+    radius = float(np.mean([model.geom_size[g, 0] for g in ids.tyres]))
+    mass = float(model.body_subtreemass[ids.chassis])
+    act = ids.actuators[0]
+    return WheelPlant(inertia_kgm2=free + 0.5 * mass * radius**2, free_inertia_kgm2=free,
+                      damping_Nms_per_rad=float(model.dof_damping[dof]),
+                      torque_limit_Nm=float(model.actuator_ctrlrange[act, 1]))
+
+
+def wheel_pi_design(scenario: Scenario, model: mujoco.MjModel | None = None) -> WheelPIDesign:
+    """The wheel-speed PI the physics backend runs for ``scenario``, with its checks."""
+    model = compile_model(scenario) if model is None else model
+    return design_wheel_pi(wheel_plant(model), period_s=float(model.opt.timestep),
+                           bandwidth_radps=scenario.physics.wheel_pi_bandwidth_radps,
+                           damping_ratio=scenario.physics.wheel_pi_damping_ratio)
+
+
+class MujocoBackend:
+    """Robot and target as MuJoCo robots on a floor with friction patches.
+
+    Per control step it steps the model ``control_dt / timestep`` times, updating
+    each wheel's PI before every ``mj_step``, then reads encoders (wheel ``qpos``,
+    with the scenario's Chong-Kleeman noise, quantised), true chassis poses, the
+    gyro, per-wheel slip, torques and wheel speeds.
+
+    Truth (poses, wheel speeds, wheel angles for the encoders) is the state at the
+    end of the control step. The gyro and the slip inputs are MuJoCo sensor samples,
+    which mj_step takes before it integrates: 1 physics step older, as a real IMU
+    sample is never quite at the control instant.
+
+    Slip, per wheel: (rim speed - hub speed) / max(|rim|, |hub|) along the chassis'
+    forward axis, clipped to [-1, 1]: 0 rolling, 1 spinning in place, -1 locked and
+    sliding (0 when both speeds are below 1 cm/s). It is longitudinal slip only: a
+    robot skidding sideways in a turn shows in ``lateral_velocity_mps`` and as gyro
+    against encoder yaw rate.
+
+    Attributes:
+      model, data: the compiled model and its state (the renderer reads them).
+      wheel_radius_m, wheelbase_m: the geometry the robot believes (odometry's).
+      true_wheel_radii_m, true_wheelbase_m: the robot's compiled geometry.
+      max_wheel_speed_radps: the speed at which axle damping takes half the motor
+        torque, leaving the other half to accelerate and turn.
+      pi_design: the wheel-speed PI in use and its python-control figures.
+    """
+
+    name = "physics"
+
+    def __init__(self, scenario: Scenario, encoder_rng: np.random.Generator):
+        self._scenario = scenario
+        self.model = compile_model(scenario)
+        self.data = mujoco.MjData(self.model)
+        m, phys = self.model, scenario.physics
+        self._robot = _ids(m, ROBOT_PREFIX)
+        self._target = _ids(m, TARGET_PREFIX)
+        r = self._robot
+        self.true_wheel_radii_m = tuple(float(m.geom_size[g, 0]) for g in r.tyres)
+        pos_l, pos_r = (m.body_pos[i] for i in r.wheel_bodies)
+        self.true_wheelbase_m = float(pos_l[1] - pos_r[1])
+        self.wheel_radius_m = 0.5 * (
+            self.true_wheel_radii_m[0] / (1.0 + phys.left_wheel_radius_error)
+            + self.true_wheel_radii_m[1] / (1.0 + phys.right_wheel_radius_error))
+        self.wheelbase_m = self.true_wheelbase_m / (1.0 + phys.wheelbase_error)
+        try:
+            self.pi_design = wheel_pi_design(scenario, m)
+        except ValueError as exc:
+            raise ScenarioError(
+                f"scenario {scenario.name!r}: physics.wheel_pi_bandwidth_radps = "
+                f"{phys.wheel_pi_bandwidth_radps}: {exc}") from None
+        plant = self.pi_design.plant
+        self.max_wheel_speed_radps = 0.5 * plant.torque_limit_Nm / plant.damping_Nms_per_rad
+        self._n_sub = scenario.physics_steps_per_control
+        self._pi = WheelPI(self.pi_design.gains, 4)
+        # Control order = actuator order; speeds and targets are gathered in that order.
+        wheels = [(a, d, k) for ids, k0 in ((r, 0), (self._target, 2))
+                  for a, d, k in zip(ids.actuators, ids.dof_wheels, (k0, k0 + 1), strict=True)]
+        wheels.sort()
+        if [a for a, _, _ in wheels] != list(range(m.nu)):
+            raise ValueError(f"expected 4 wheel motors as the only actuators, nu = {m.nu}")
+        self._dofs = tuple(d for _, d, _ in wheels)
+        self._command_slot = tuple(k for _, _, k in wheels)
+        self._encoders = EncoderModel(
+            wheel_radius_m=self.wheel_radius_m, ticks_per_rev=scenario.odometry.ticks_per_rev,
+            k_left_m=scenario.odometry.k_left_m, k_right_m=scenario.odometry.k_right_m,
+            rng=encoder_rng)
+        self._wheel_angle = [0.0, 0.0]
+
+    # -- protocol -------------------------------------------------------------------
+
+    def reset(self) -> BackendStep:
+        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_forward(self.model, self.data)
+        self._pi.reset()
+        self._encoders.reset()
+        self._wheel_angle = [0.0, 0.0]
+        self._control_steps = 0
+        return self._report(0, 0, 0)
+
+    def step(self, command: WheelCommand) -> BackendStep:
+        m, d = self.model, self.data
+        c = (command.robot.left_radps, command.robot.right_radps,
+             command.target.left_radps, command.target.right_radps)
+        targets = [c[k] for k in self._command_slot]
+        qvel, ctrl, update, mj_step = d.qvel, d.ctrl, self._pi.update, mujoco.mj_step
+        d0, d1, d2, d3 = self._dofs
+        for _ in range(self._n_sub):
+            v = qvel.tolist()  # plain floats: numpy scalars would slow the PI down
+            ctrl[:] = update(targets, (v[d0], v[d1], v[d2], v[d3]))
+            mj_step(m, d)
+        self._control_steps += 1
+        self._check()
+        q = d.qpos
+        angle = (q.item(self._robot.qpos_wheels[0]), q.item(self._robot.qpos_wheels[1]))
+        r = self.wheel_radius_m
+        left, right = self._encoders.advance((angle[0] - self._wheel_angle[0]) * r,
+                                             (angle[1] - self._wheel_angle[1]) * r)
+        self._wheel_angle = list(angle)
+        return self._report(left, right, self._n_sub)
+
+    # -- internals ------------------------------------------------------------------
+
+    def _check(self) -> None:
+        """Raise if MuJoCo warned since reset.
+
+        MuJoCo checks qpos, qvel and qacc itself (NaN, or beyond 1e10) and, when they
+        are bad, warns and resets the state: so any warning means the run diverged.
+        """
+        d = self.data
+        if d.warning.number.any():
+            raised = [f"{mujoco.mjtWarning(i).name} x{n} (index {d.warning[i].lastinfo})"
+                      for i, n in enumerate(d.warning.number) if n]
+            t_end = self._control_steps * self._scenario.sim.control_dt_s
+            raise SimulationError(
+                f"physics diverged in the control step ending at t = {t_end:.3f} s: MuJoCo "
+                f"warned {', '.join(raised)}; timestep {self.model.opt.timestep} s, torque "
+                f"limit {self.pi_design.plant.torque_limit_Nm} N m")
+
+    @staticmethod
+    def _pose(q: list[float], ids: _RobotIds) -> Pose2D:
+        a = ids.qpos_root
+        return Pose2D(q[a], q[a + 1], yaw_from_quat(q[a + 3], q[a + 4], q[a + 5], q[a + 6]))
+
+    def _report(self, left_ticks: int, right_ticks: int, n_steps: int) -> BackendStep:
+        # Plain lists: indexing numpy arrays one scalar at a time costs more than this.
+        d, ids = self.data, self._robot
+        qpos = d.qpos
+        q, v, sensors, force = qpos.tolist(), d.qvel.tolist(), d.sensordata.tolist(), \
+            d.actuator_force.tolist()
+        slips = []
+        for k in range(2):
+            # Sensor pair of one instant: jointvel and the hub's velocimeter (body x).
+            rim = sensors[ids.wheel_speed[k]] * self.true_wheel_radii_m[k]
+            hub = sensors[ids.hub_velocity[k]]
+            scale = max(abs(rim), abs(hub))
+            slip = 0.0 if scale < SLIP_SPEED_FLOOR_MPS else (rim - hub) / scale
+            slips.append(min(1.0, max(-1.0, slip)))
+        robot = self._pose(q, ids)
+        vx, vy = v[ids.dof_root], v[ids.dof_root + 1]  # world frame
+        lateral = -vx * math.sin(robot.theta_rad) + vy * math.cos(robot.theta_rad)
+        return BackendStep(
+            robot=robot, target=self._pose(q, self._target),
+            encoder_left_ticks=left_ticks, encoder_right_ticks=right_ticks,
+            gyro_z_radps=sensors[ids.gyro + 2],
+            slip_left=slips[0], slip_right=slips[1],
+            torque_left_Nm=force[ids.actuators[0]], torque_right_Nm=force[ids.actuators[1]],
+            wheel_speed_left_radps=v[ids.dof_wheels[0]],
+            wheel_speed_right_radps=v[ids.dof_wheels[1]],
+            n_physics_steps=n_steps, qpos=qpos.copy(), lateral_velocity_mps=lateral)
