@@ -10,7 +10,7 @@ import pytest
 
 mujoco = pytest.importorskip("mujoco")
 
-from tracker.core import scenario
+from tracker.core import scenario  # noqa: E402
 from tracker.core.state import WheelCommand, WheelSpeeds  # noqa: E402
 from tracker.worlds import physics as world  # noqa: E402
 from tracker.worlds.backend import SimulationError  # noqa: E402
