@@ -89,7 +89,7 @@ def _check_report(out):
     assert html.count("data:image/png;base64,") >= 6
     assert "src=\"http" not in html and "src='http" not in html
     for heading in ("Error attribution", "Trajectories", "Range and divergence",
-                    "Drift and estimation error", "Slip and torque",
+                    "Drift and estimation error", "Slip, skid and torque",
                     "NEES and slip-aware odometry", "Wheel-speed controller"):
         assert heading in html, heading
     assert "This plot could not be drawn" not in html

@@ -290,13 +290,15 @@ def test_run_without_filter_gets_a_report(tmp_path):
 
 
 def _as_physics(result: runner.RunResult, sc: scenario.Scenario) -> runner.RunResult:
-    """An ideal run dressed as a physics run: the four physics columns, made up."""
+    """An ideal run dressed as a physics run: the physics columns, made up."""
     t = dict(result.table)
     ts = t["t_s"]
     t["slip_left"] = np.clip(0.3 * np.sin(ts), 0, None)
     t["slip_right"] = np.clip(0.3 * np.cos(ts), 0, None)
     t["torque_left_Nm"] = 0.5 * np.sin(2 * ts)
     t["torque_right_Nm"] = 0.5 * np.cos(2 * ts)
+    t["skid_left_mps"] = t["skid_right_mps"] = -0.2 * np.sin(ts) ** 2
+    t["sideslip_rad"] = -0.3 * np.sin(ts) ** 2
     return dataclasses.replace(result, scenario=sc, backend="physics", table=t)
 
 
@@ -310,20 +312,22 @@ def test_physics_run_gets_wheel_plot_and_friction_patches(tmp_path):
     assert len(_attributes(doc, "src")) == len(BASE_PLOTS) + 1
     assert "Wheels (physics)" in doc
     ax = report.figure_trajectory(result).axes[0]
-    assert sum(isinstance(p, Rectangle) and p.get_label() == "friction patch"
+    assert sum(isinstance(p, Rectangle) and p.get_label() == "ice (μ = 0.1)"
                for p in ax.patches) == 1
     wheels = report.figure_wheels(result)
-    slip_ax, torque_ax, _speed_ax = wheels.axes
+    slip_ax, sideslip_ax, torque_ax, _speed_ax = wheels.axes
+    beta = next(ln for ln in sideslip_ax.get_lines() if ln.get_label() == "chassis side slip (°)")
+    np.testing.assert_allclose(beta.get_ydata(), np.degrees(result.table["sideslip_rad"]))
     limit = sc.physics.motor_torque_limit_Nm
     levels = {round(float(ln.get_ydata()[0]), 9) for ln in torque_ax.get_lines()
               if isinstance(ln, Line2D) and len(ln.get_ydata()) == 2}
     assert {limit, -limit} <= levels
     assert len(slip_ax.get_lines()) == 2
-    # slip-aware odometry that inflated the wheel noise gets a fourth panel
+    # slip-aware odometry that inflated the wheel noise gets a fifth panel
     k = np.ones_like(result.table["t_s"])
     k[50:80] = 25.0
     inflated = dataclasses.replace(result, table=dict(result.table, odo_k_scale=k))
-    assert len(report.figure_wheels(inflated).axes) == 4
+    assert len(report.figure_wheels(inflated).axes) == 5
 
 
 # ---- speed ---------------------------------------------------------------------------------

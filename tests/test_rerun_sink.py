@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from common import short_scenario
 
-from tracker.core import runner
+from tracker.core import runner, scenario
 
 rerun_sink = pytest.importorskip("tracker.sinks.rerun_sink")
 from rerun.chunk import RrdReader  # noqa: E402
@@ -109,13 +109,37 @@ def test_recording_never_changes_the_run(tmp_path):
         np.testing.assert_array_equal(recorded.table[k], before[k], err_msg=k)
 
 
+def test_patches_are_world_geometry_of_the_physics_world_only(tmp_path):
+    pytest.importorskip("tracker.worlds.physics")
+    sc = scenario.from_dict({"duration_s": 0.5, "physics": {"floor_friction": 1.0, "patches": [
+        {"x_min_m": 0.5, "x_max_m": 4.0, "y_min_m": -2.0, "y_max_m": 2.0, "friction": 0.05},
+        {"x_min_m": 500.0, "x_max_m": 501.0, "y_min_m": 0.0, "y_max_m": 1.0, "friction": 2.0}]}})
+    results = {"ideal": runner.run(sc, "ideal"), "physics": runner.run(sc, "physics")}
+    path = rerun_sink.write_recording(results, tmp_path / "both.rrd")
+    _indexes, entities, chunks = _read(path)
+    assert "/ideal/world/floor" in entities and "/physics/world/floor" in entities
+    assert not any(e.startswith("/ideal/world/patches") for e in entities)
+    assert "/physics/world/patches/0" in entities
+    assert "/physics/world/patches/1" not in entities  # 500 m away from the run
+    (patch,) = [c for c in chunks["/physics/world/patches/0"] if c.is_static]
+    rb = patch.to_record_batch()
+    (color,) = rb.column("Boxes3D:colors").to_pylist()[0]
+    assert color == 0x8CCCFFFF  # ice, as the video draws it (RGBA packed)
+    (half,) = rb.column("Boxes3D:half_sizes").to_pylist()[0]
+    assert half[0] == pytest.approx(1.75)  # x from 0.5 to 4 m, inside the floor's reach
+
+
 def test_physics_run_adds_slip_and_torque(tmp_path):
     pytest.importorskip("tracker.worlds.physics")
     physics = runner.run(_short(duration_s=1.0), "physics")
     path = rerun_sink.write_run_recording(physics, tmp_path / "p.rrd")
     indexes, entities, chunks = _read(path)
     assert sorted(indexes) == ["sim_time", "step"]
-    for leaf in ("slip/left", "slip/right", "torque/left_Nm", "torque/right_Nm"):
+    for leaf in ("slip/left", "slip/right", "torque/left_Nm", "torque/right_Nm",
+                 "skid/left_mps", "skid/right_mps", "skid/sideslip_rad"):
         assert f"/physics/signals/{leaf}" in entities
+    assert "/physics/world/floor" in entities
+    steps, beta = _column(chunks["/physics/signals/skid/sideslip_rad"], "Scalars:scalars")
+    np.testing.assert_array_equal(beta, physics.table["sideslip_rad"][steps])
     steps, torque = _column(chunks["/physics/signals/torque/left_Nm"], "Scalars:scalars")
     np.testing.assert_array_equal(torque, physics.table["torque_left_Nm"][steps])

@@ -277,3 +277,28 @@ def test_lateral_velocity_shows_a_skid_on_ice():
 
     grippy, ice = peak_skid(1.0), peak_skid(0.05)  # 0.034 and 0.19 m/s
     assert grippy < 0.05 and ice > 0.15 and ice > 4 * grippy
+
+
+def test_skid_and_side_slip_measure_the_sideways_slide():
+    # Rolling straight, nothing slides sideways. In the hard turn of the test above the
+    # chassis is a rigid body turning about z, so both hubs (and the contact points under
+    # them) share the axle centre's sideways velocity, and the side-slip angle is that
+    # velocity against the forward one.
+    def turn(friction):
+        b = _backend({"physics": {"floor_friction": friction}})
+        straight = _drive(b, WheelSpeeds(20.0, 20.0), 75)
+        assert abs(straight.skid_left_mps) < 1e-6 and abs(straight.sideslip_rad) < 1e-6
+        return [b.step(WheelCommand(robot=WheelSpeeds(10.0, 30.0), target=STILL))
+                for _ in range(25)]
+
+    for friction in (1.0, 0.05):
+        steps = turn(friction)
+        for s in steps[5:]:
+            assert s.skid_left_mps == pytest.approx(s.skid_right_mps, abs=2e-3)
+            assert s.skid_left_mps == pytest.approx(s.lateral_velocity_mps, abs=0.01)
+    grippy = max(abs(s.sideslip_rad) for s in turn(1.0))   # 0.034 rad
+    ice = turn(0.05)
+    peak = max(abs(s.sideslip_rad) for s in ice)           # 0.28 rad
+    assert grippy < 0.05 and peak > 0.2
+    # Turning left (right wheel faster), the chassis slides outwards: to its right, -y.
+    assert ice[-1].skid_left_mps < -0.1 and ice[-1].sideslip_rad < -0.1

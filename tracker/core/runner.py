@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import chi2
 
+from tracker.core import slip
 from tracker.core.scenario import Scenario
 from tracker.core.state import BackendStep, Pose2D, WheelCommand, wrap_angle_array
 from tracker.models import kinematics, odometry
@@ -47,7 +48,8 @@ COLUMNS = (
     "encoder_left_ticks", "encoder_right_ticks",
     "odo_k_scale",  # the wheel-noise multiplier the EKF used at this step (k_scale_fn)
 )
-PHYSICS_COLUMNS = ("slip_left", "slip_right", "torque_left_Nm", "torque_right_Nm")
+PHYSICS_COLUMNS = ("slip_left", "slip_right", "torque_left_Nm", "torque_right_Nm",
+                   "skid_left_mps", "skid_right_mps", "sideslip_rad")
 
 
 @dataclass
@@ -193,6 +195,8 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
         if physics:
             c["slip_left"][i], c["slip_right"][i] = s.slip_left, s.slip_right
             c["torque_left_Nm"][i], c["torque_right_Nm"][i] = s.torque_left_Nm, s.torque_right_Nm
+            c["skid_left_mps"][i], c["skid_right_mps"][i] = s.skid_left_mps, s.skid_right_mps
+            c["sideslip_rad"][i] = s.sideslip_rad
         if estimator is not None:
             x, p = estimator.x, estimator.P
             c["est_robot_x_m"][i], c["est_robot_y_m"][i], c["est_robot_theta_rad"][i] = (
@@ -428,5 +432,6 @@ def compute_metrics(scenario: Scenario, table: dict[str, np.ndarray], *,
         m["nis_mean"] = _nanmean_or_none(table["nis"])
         m["ellipse95_coverage_target"] = _ellipse_coverage(table, "target", tx, ty, chi2_95)
         m["n_observations"] = int(np.sum(np.isfinite(table["meas_range_m"])))
+    m.update(slip.slip_metrics(table))  # physics only: {} without slip columns
     m.update(extras)
     return m

@@ -82,6 +82,12 @@ class BackendStep:
       qpos: the full MuJoCo generalised position, for rendering (None in the ideal world).
       lateral_velocity_mps: the robot chassis' sideways velocity (body y, m/s): 0 for a
         differential drive that rolls, non-zero when it skids in a turn (physics only).
+      skid_left_mps, skid_right_mps: sideways (body y, + left) velocity of each wheel's
+        contact point over the floor, m/s: 0 while the tyre grips, the lateral skid
+        when it does not (physics only; 0 in the ideal world).
+      sideslip_rad: chassis side-slip angle, the angle from the body's longitudinal
+        axis to the velocity of the axle centre, atan2(v_lat, |v_long|) in
+        [-pi/2, pi/2], + when sliding left (0 below 5 cm/s, and in the ideal world).
     """
 
     robot: Pose2D
@@ -98,3 +104,6 @@ class BackendStep:
     n_physics_steps: int = 0
     qpos: np.ndarray | None = None
     lateral_velocity_mps: float = 0.0
+    skid_left_mps: float = 0.0
+    skid_right_mps: float = 0.0
+    sideslip_rad: float = 0.0

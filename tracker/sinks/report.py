@@ -33,14 +33,14 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.patches import Circle, Ellipse, Patch, Rectangle
-from matplotlib.ticker import FuncFormatter, LogLocator, NullLocator
+from matplotlib.patches import Circle, Ellipse, Patch
 from scipy.stats import chi2
 
 from tracker.core import scenario as scenario_mod
 from tracker.core.runner import PHYSICS_COLUMNS, RunResult
 from tracker.core.state import wrap_angle_array
 from tracker.estimation.ekf import error_ellipse
+from tracker.sinks import plotting
 
 #: Probability of every bound, band and ellipse in the report.
 PROBABILITY = 0.95
@@ -48,7 +48,7 @@ PROBABILITY = 0.95
 N_ELLIPSES = 18
 #: Length of the moving window of the NEES/NIS averages, seconds.
 WINDOW_S = 2.0
-DPI = 100
+DPI = plotting.DPI
 
 ROBOT_DOF = 3
 NIS_DOF = 2
@@ -177,26 +177,8 @@ DEFAULT_PALETTE = Palette()
 #: A second palette for overlaying another run (e.g. physics over ideal).
 ALT_PALETTE = Palette(robot="#2a9d5c", target="#8e44ad", odometry="#b08d57", measured="#c2185b")
 
-_TEXT = "#333333"
-_GRID = dict(color="#dddddd", linewidth=0.6)
-
-
-def _style_axes(ax) -> None:
-    ax.grid(True, **_GRID)
-    ax.set_axisbelow(True)
-    for side in ("top", "right"):
-        ax.spines[side].set_visible(False)
-    ax.tick_params(labelsize=8.5, colors=_TEXT)
-    ax.xaxis.label.set_size(9.5)
-    ax.yaxis.label.set_size(9.5)
-
-
-def _log_y(ax) -> None:
-    """Log y axis with plain decade labels (0.1, 1, 10): no mathtext, no minor ticks (fast)."""
-    ax.set_yscale("log")
-    ax.yaxis.set_major_locator(LogLocator(base=10.0, numticks=12))
-    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
-    ax.yaxis.set_minor_locator(NullLocator())
+_style_axes = plotting.style_axes
+_log_y = plotting.log_y
 
 
 def _col(table: Mapping[str, np.ndarray], name: str) -> np.ndarray | None:
@@ -223,9 +205,7 @@ def capture_index(result: RunResult) -> int | None:
     return int(np.argmin(np.abs(t - ct)))
 
 
-def _empty_note(ax, text: str) -> None:
-    ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center",
-            color="#888888", fontsize=9, style="italic")
+_empty_note = plotting.empty_note
 
 
 def _status_text(result: RunResult) -> str:
@@ -341,34 +321,12 @@ def plot_trajectories(ax, result: RunResult, *, label_prefix: str = "",
 
 def _track_bounds(t: Mapping[str, np.ndarray]) -> tuple[float, float, float, float]:
     """(x_min, x_max, y_min, y_max) of every track in the table (truth, estimate, odometry)."""
-    xs = [t[c] for c in ("robot_x_m", "target_x_m", "est_robot_x_m", "est_target_x_m", "odo_x_m")]
-    ys = [t[c] for c in ("robot_y_m", "target_y_m", "est_robot_y_m", "est_target_y_m", "odo_y_m")]
-    x, y = np.concatenate(xs), np.concatenate(ys)
-    x, y = x[np.isfinite(x)], y[np.isfinite(y)]
-    if not x.size or not y.size:
-        return 0.0, 1.0, 0.0, 1.0
-    return float(x.min()), float(x.max()), float(y.min()), float(y.max())
+    return plotting.track_bounds(t)
 
 
 def _draw_patches(ax, result: RunResult, bounds: tuple[float, float, float, float]) -> None:
-    """Friction patches, without letting them set the view (they may extend far off the tracks)."""
-    patches = result.scenario.physics.patches
-    if not patches or result.backend == "ideal":
-        return
-    x0, x1, y0, y1 = bounds
-    for j, pt in enumerate(patches):
-        # add_artist, not add_patch: drawn and in the legend, but no autoscaling to it
-        ax.add_artist(Rectangle((pt.x_min_m, pt.y_min_m), pt.x_max_m - pt.x_min_m,
-                                pt.y_max_m - pt.y_min_m, facecolor="#f5d76e", alpha=0.35,
-                                edgecolor="#c9a227", hatch="//", lw=0.8, zorder=1,
-                                label="friction patch" if j == 0 else None))
-        # label the part that is in view
-        lx0, lx1 = max(pt.x_min_m, x0), min(pt.x_max_m, x1)
-        ly0, ly1 = max(pt.y_min_m, y0), min(pt.y_max_m, y1)
-        if lx0 <= lx1 and ly0 <= ly1:
-            ax.text(0.5 * (lx0 + lx1), ly1, f"μ = {pt.friction:g}", ha="center", va="bottom",
-                    fontsize=8.5, color="#7a5c00", zorder=2, clip_on=True,
-                    bbox=dict(boxstyle="round,pad=0.15", fc="#fff8dc", ec="none", alpha=0.8))
+    """The run's world under its tracks (friction patches of the physics world)."""
+    plotting.draw_world(ax, result.scenario, result.backend, bounds)
 
 
 def _draw_end(ax, result: RunResult, palette: Palette, pre: str) -> None:
@@ -509,7 +467,7 @@ def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window:
       {"mean", "n", "inside_share", "bounds", "window_bounds"} or None if no samples.
     """
     _style_axes(ax)
-    ax.set_title(title, fontsize=10, loc="left", color=_TEXT)
+    ax.set_title(title, fontsize=10, loc="left", color=plotting.TEXT)
     ok = np.isfinite(values)
     if not np.any(ok):
         _empty_note(ax, "no values in this run")
@@ -589,45 +547,63 @@ def plot_drift_panels(axes: Sequence, result: RunResult, *, palette: Palette = D
     ax.legend(fontsize=8, loc="upper left", frameon=False)
 
 
+def wheel_panel_names(result: RunResult) -> list[str]:
+    """The panels :func:`plot_wheel_panels` draws for this run, top to bottom."""
+    names = ["slip"]
+    if "sideslip_rad" in result.table:
+        names.append("sideslip")
+    names += ["torque", "speed"]
+    if _k_scale_varies(result):
+        names.append("k_scale")
+    return names
+
+
 def plot_wheel_panels(axes: Sequence, result: RunResult) -> None:
-    """Physics runs: slip ratio, motor torque (with its limit), wheel speeds, and on a
-    fourth axes if given the wheel-noise scale of the slip-aware odometry (odo_k_scale)."""
+    """Physics runs, one panel an axes (see :func:`wheel_panel_names`): slip ratio along
+    the wheels; the chassis side slip and the wheels' sideways skid; motor torque (with
+    its limit); wheel speeds; the wheel-noise scale of the slip-aware odometry."""
     t = result.table
     ts = t["t_s"]
     left, right = "#1f6fb4", "#e08a00"
-    ax = axes[0]
-    _style_axes(ax)
-    ax.plot(ts, t["slip_left"], color=left, lw=1.0, label="left")
-    ax.plot(ts, t["slip_right"], color=right, lw=1.0, label="right")
-    ax.set_ylabel("slip ratio", fontsize=8.5)
-    ax.legend(fontsize=8, loc="upper right", frameon=False, ncol=2)
-    ax = axes[1]
-    _style_axes(ax)
-    ax.plot(ts, t["torque_left_Nm"], color=left, lw=1.0, label="left")
-    ax.plot(ts, t["torque_right_Nm"], color=right, lw=1.0, label="right")
-    lim = result.scenario.physics.motor_torque_limit_Nm
-    ax.axhline(lim, color="#b00020", lw=0.9, ls="--", label=f"limit ±{lim:g} N·m")
-    ax.axhline(-lim, color="#b00020", lw=0.9, ls="--")
-    ax.set_ylabel("torque (N·m)", fontsize=8.5)
-    ax.legend(fontsize=8, loc="upper right", frameon=False, ncol=3)
-    if len(axes) > 2:
-        ax = axes[2]
+    for ax, name in zip(axes, wheel_panel_names(result), strict=False):
         _style_axes(ax)
-        for side, color in (("left", left), ("right", right)):
-            ax.plot(ts, t[f"cmd_wheel_{side}_radps"], color=color, lw=0.9, ls="--",
-                    label=f"{side} commanded")
-            ax.plot(ts, t[f"wheel_speed_{side}_radps"], color=color, lw=1.1,
-                    label=f"{side} measured")
-        ax.set_ylabel("wheel speed (rad/s)", fontsize=8.5)
-        ax.legend(fontsize=8, loc="upper right", frameon=False, ncol=4)
-    if len(axes) > 3:
-        ax = axes[3]
-        _style_axes(ax)
-        ax.plot(ts, t["odo_k_scale"], color="#8e44ad", lw=1.2, drawstyle="steps-post")
-        ax.axhline(1.0, color="#555555", lw=0.7)
-        ax.set_ylabel("EKF wheel-noise\nscale (slip-aware)", fontsize=8.5)
-        if np.nanmax(t["odo_k_scale"]) > 10 * max(np.nanmin(t["odo_k_scale"]), 1e-12):
-            _log_y(ax)
+        if name == "slip":
+            ax.plot(ts, t["slip_left"], color=left, lw=1.0, label="left")
+            ax.plot(ts, t["slip_right"], color=right, lw=1.0, label="right")
+            ax.set_ylabel("slip ratio", fontsize=8.5)
+            ax.legend(fontsize=8, loc="upper right", frameon=False, ncol=2)
+        elif name == "sideslip":
+            ax.plot(ts, np.degrees(t["sideslip_rad"]), color="#b00020", lw=1.1,
+                    label="chassis side slip (°)")
+            ax.plot(ts, t["skid_left_mps"] * 100.0, color=left, lw=0.8, alpha=0.8,
+                    label="left contact, sideways (cm/s)")
+            ax.plot(ts, t["skid_right_mps"] * 100.0, color=right, lw=0.8, alpha=0.8, ls="--",
+                    label="right contact, sideways (cm/s)")
+            ax.axhline(0.0, color="#555555", lw=0.6)
+            ax.set_ylabel("side slip (°)\nskid (cm/s)", fontsize=8.5)
+            ax.legend(fontsize=8, loc="upper right", frameon=False, ncol=3)
+        elif name == "torque":
+            ax.plot(ts, t["torque_left_Nm"], color=left, lw=1.0, label="left")
+            ax.plot(ts, t["torque_right_Nm"], color=right, lw=1.0, label="right")
+            lim = result.scenario.physics.motor_torque_limit_Nm
+            ax.axhline(lim, color="#b00020", lw=0.9, ls="--", label=f"limit ±{lim:g} N·m")
+            ax.axhline(-lim, color="#b00020", lw=0.9, ls="--")
+            ax.set_ylabel("torque (N·m)", fontsize=8.5)
+            ax.legend(fontsize=8, loc="upper right", frameon=False, ncol=3)
+        elif name == "speed":
+            for side, color in (("left", left), ("right", right)):
+                ax.plot(ts, t[f"cmd_wheel_{side}_radps"], color=color, lw=0.9, ls="--",
+                        label=f"{side} commanded")
+                ax.plot(ts, t[f"wheel_speed_{side}_radps"], color=color, lw=1.1,
+                        label=f"{side} measured")
+            ax.set_ylabel("wheel speed (rad/s)", fontsize=8.5)
+            ax.legend(fontsize=8, loc="upper right", frameon=False, ncol=4)
+        elif name == "k_scale":
+            ax.plot(ts, t["odo_k_scale"], color="#8e44ad", lw=1.2, drawstyle="steps-post")
+            ax.axhline(1.0, color="#555555", lw=0.7)
+            ax.set_ylabel("EKF wheel-noise\nscale (slip-aware)", fontsize=8.5)
+            if np.nanmax(t["odo_k_scale"]) > 10 * max(np.nanmin(t["odo_k_scale"]), 1e-12):
+                _log_y(ax)
     axes[-1].set_xlabel("t (s)")
 
 
@@ -644,19 +620,7 @@ def _title(result: RunResult) -> str:
     return f"{result.scenario.name} [{result.backend}] — {_status_text(result)}"
 
 
-def new_figure(width_in: float, height_in: float, nrows: int = 1, *, top_in: float = 0.45,
-               gap_in: float = 0.25, left_in: float = 0.8, bottom_in: float = 0.55):
-    """A Figure with ``nrows`` stacked axes (shared x) at fixed margins, in inches.
-
-    Fixed margins instead of constrained layout: the layout engine would cost more than
-    drawing the data. Returns (fig, axes list).
-    """
-    fig = Figure(figsize=(width_in, height_in))
-    panel = (height_in - top_in - bottom_in - gap_in * (nrows - 1)) / nrows
-    axes = fig.subplots(nrows, 1, sharex=True, squeeze=False, gridspec_kw=dict(
-        left=left_in / width_in, right=1 - 0.2 / width_in, bottom=bottom_in / height_in,
-        top=1 - top_in / height_in, hspace=gap_in / panel))[:, 0]
-    return fig, list(axes)
+new_figure = plotting.new_figure
 
 
 def _fit_equal_limits(ax, bounds: tuple[float, float, float, float], pad: float = 0.04) -> None:
@@ -838,11 +802,10 @@ def figure_drift(result: RunResult) -> Figure:
 
 
 def figure_wheels(result: RunResult) -> Figure:
-    k_panel = _k_scale_varies(result)
-    fig, axes = new_figure(9.5, 8.4 if k_panel else 6.6, 4 if k_panel else 3, top_in=0.45,
-                           gap_in=0.12)
+    n = len(wheel_panel_names(result))
+    fig, axes = new_figure(9.5, 0.6 + 1.9 * n, n, top_in=0.45, gap_in=0.12)
     plot_wheel_panels(axes, result)
-    fig.suptitle("Wheels: slip, motor torque, speed", fontsize=11, x=0.01, ha="left")
+    fig.suptitle("Wheels: slip, side slip, motor torque, speed", fontsize=11, x=0.01, ha="left")
     return fig
 
 
@@ -883,9 +846,11 @@ PLOTS = (
              "Chong–Kleeman covariance predicts. Bottom: the position error of dead reckoning "
              "and of the EKF.", figure_drift),
     PlotSpec("wheels", "Wheels (physics)",
-             "Slip ratio (0 rolling, 1 spinning in place), motor torque against its limit, "
-             "and commanded against measured wheel speed; with slip-aware odometry, the factor "
-             "by which the EKF inflated its wheel noise.", figure_wheels),
+             "Slip ratio along each wheel (0 rolling, 1 spinning in place); the chassis side "
+             "slip (the angle between heading and velocity, negative sliding right) with each "
+             "contact point's sideways speed over the floor; motor torque against its limit; "
+             "commanded against measured wheel speed; with slip-aware odometry, the factor by "
+             "which the EKF inflated its wheel noise.", figure_wheels),
 )
 
 
@@ -1025,8 +990,8 @@ class MetricInfo:
     kind: str = "float"  # float | bool | int | share | rad | factor | text
 
 
-GROUPS = ("Outcome", "Estimation quality", "Consistency", "Gate counts", "Slip-aware odometry",
-          "Performance", "Other")
+GROUPS = ("Outcome", "Estimation quality", "Consistency", "Gate counts", "Slip and skid",
+          "Slip-aware odometry", "Performance", "Other")
 
 METRICS = (
     MetricInfo("captured", "Outcome", "Captured", "", "the robot came within the capture radius",
@@ -1070,6 +1035,22 @@ METRICS = (
                "ranges/bearings to known beacons used to update", "int"),
     MetricInfo("n_landmark_rejected", "Gate counts", "Landmark observations rejected", "",
                "outside the χ² gate, ignored", "int"),
+    MetricInfo("slip_peak", "Slip and skid", "Peak slip ratio", "",
+               "largest |rim − hub speed| / max of the two, along a wheel (1 = spinning in place)"),
+    MetricInfo("slip_mean", "Slip and skid", "Mean slip ratio", "",
+               "mean over steps of the larger wheel's |slip ratio|"),
+    MetricInfo("slip_time_share", "Slip and skid", "Time slipping along the wheels", "",
+               "share of steps with a wheel's |slip ratio| above 0.1", "share"),
+    MetricInfo("sideslip_peak_rad", "Slip and skid", "Peak side slip", "rad",
+               "largest angle between the chassis' heading and its velocity", "rad"),
+    MetricInfo("sideslip_mean_rad", "Slip and skid", "Mean side slip", "rad",
+               "mean over steps of |side-slip angle|", "rad"),
+    MetricInfo("sideslip_time_share", "Slip and skid", "Time skidding sideways", "",
+               "share of steps with |side slip| above 0.05 rad (2.9°)", "share"),
+    MetricInfo("skid_peak_mps", "Slip and skid", "Peak sideways skid", "m/s",
+               "largest sideways speed of a wheel's contact point over the floor"),
+    MetricInfo("slipping_time_share", "Slip and skid", "Time slipping (either kind)", "",
+               "share of steps slipping along a wheel or skidding sideways", "share"),
     MetricInfo("slip_aware_gyro_steps", "Slip-aware odometry", "Steps inflated by the gyro", "",
                "steps whose wheel noise was widened because encoders and gyro disagreed", "int"),
     MetricInfo("slip_aware_innovation_steps", "Slip-aware odometry",

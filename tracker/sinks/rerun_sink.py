@@ -19,9 +19,14 @@ into one recording)::
     ROOT/world/ellipses/robot|target   95 % error ellipses of the estimates (line strips)
     ROOT/world/line_of_sight           robot -> target (line strip)
     ROOT/world/measurements            where each range/bearing reading puts the target
+    ROOT/world/floor                   the floor (a flat box around everything the run
+                                       touched), and in the physics world
+    ROOT/world/patches/<i>             each friction patch (ice light blue, carpet brown,
+                                       as in the video)
     ROOT/signals/...                   scalars: range, NEES and NIS with their 95 %
                                        bounds, position errors, commands, wheel speeds,
-                                       gyro, and for physics runs slip and torques
+                                       gyro, and for physics runs slip, skid (sideways
+                                       contact speeds, side-slip angle) and torques
 
 Timelines: ``step`` (control step, the table's row) and ``sim_time`` (seconds).
 Quaternions are converted here from yaw to rerun's ``xyzw``.
@@ -95,8 +100,21 @@ _SIGNALS = {
     "gyro": [("z_radps", "gyro_z_radps")],
     "bearing": [("los_rad", "los_rad"), ("measured_rad", "meas_bearing_rad")],
     "slip": [("left", "slip_left"), ("right", "slip_right")],
+    "skid": [("left_mps", "skid_left_mps"), ("right_mps", "skid_right_mps"),
+             ("sideslip_rad", "sideslip_rad")],
     "torque": [("left_Nm", "torque_left_Nm"), ("right_Nm", "torque_right_Nm")],
 }
+
+
+#: Signal groups only physics runs have.
+PHYSICS_SIGNALS = ("slip", "skid", "torque")
+#: Colours of the world geometry: the floor, and patches as the video draws them
+#: (models/scene.xml's ice_sheet and carpet_pile materials).
+FLOOR_RGB = (150, 150, 146)
+ICE_RGB = (140, 204, 255)
+CARPET_RGB = (140, 77, 51)
+#: How far the floor box reaches beyond everything the run touched, m.
+FLOOR_MARGIN_M = 3.0
 
 
 def nees_bounds(dim: int, probability: float = 0.95) -> tuple[float, float]:
@@ -161,12 +179,42 @@ class _Logger:
             rec.log(self.path(f"world/{body}/heading"),
                     rr.Arrows3D(origins=[[0, 0, half[2]]], vectors=[[1.5 * half[0], 0, 0]],
                                 colors=[(240, 240, 240)]), static=True)
+        self.log_geometry()
         rec.log(self.path("world/robot_estimate/body"),
                 rr.Boxes3D(half_sizes=[half], colors=[COLORS["robot_estimate"]],
                            fill_mode=rr.components.FillMode.MajorWireframe), static=True)
         rec.log(self.path("world/robot_estimate/heading"),
                 rr.Arrows3D(origins=[[0, 0, 0]], vectors=[[1.5 * half[0], 0, 0]],
                             colors=[COLORS["robot_estimate"]]), static=True)
+
+    def log_geometry(self) -> None:
+        """The floor and the friction patches as static boxes under ROOT/world/.
+
+        Patches exist only in the physics world: the ideal world drives on one floor.
+        """
+        from tracker.sinks import plotting
+
+        sc, physics = self.result.scenario, "slip_left" in self.t
+        patches = plotting.patches_in(sc, self.result.backend)
+        t, rec = self.t, self.rec
+        x0, x1, y0, y1 = plotting.track_bounds(t)
+        m = FLOOR_MARGIN_M
+        floor = f"floor, mu = {sc.physics.floor_friction:g}" if physics else "floor"
+        rec.log(self.path("world/floor"), rr.Boxes3D(
+            centers=[[0.5 * (x0 + x1), 0.5 * (y0 + y1), -0.001]],
+            half_sizes=[[0.5 * (x1 - x0) + m, 0.5 * (y1 - y0) + m, 0.001]], colors=[FLOOR_RGB],
+            fill_mode=rr.components.FillMode.Solid, labels=[floor]), static=True)
+        for i, p in enumerate(patches):
+            px0, px1, py0, py1 = plotting.clip_box((p.x_min_m, p.x_max_m, p.y_min_m, p.y_max_m),
+                                                   (x0 - m, x1 + m, y0 - m, y1 + m))
+            if px0 >= px1 or py0 >= py1:
+                continue  # nowhere near the run
+            rgb = ICE_RGB if p.friction < sc.physics.floor_friction else CARPET_RGB
+            rec.log(self.path(f"world/patches/{i}"), rr.Boxes3D(
+                centers=[[0.5 * (px0 + px1), 0.5 * (py0 + py1), 0.001]],
+                half_sizes=[[0.5 * (px1 - px0), 0.5 * (py1 - py0), 0.001]], colors=[rgb],
+                fill_mode=rr.components.FillMode.Solid, labels=[f"mu = {p.friction:g}"]),
+                static=True)
 
     # -- world -----------------------------------------------------------------------
 
@@ -300,7 +348,7 @@ def blueprint(roots: list[str], physics_roots: list[str] | None = None) -> rrb.B
     views_3d = [rrb.Spatial3DView(origin=f"/{r}/world", name=f"{r} world") for r in roots]
     tabs = []
     for group in _SIGNALS:
-        owners = physics_roots if group in ("slip", "torque") else roots
+        owners = physics_roots if group in PHYSICS_SIGNALS else roots
         if not owners:
             continue
         tabs.append(rrb.TimeSeriesView(origin="/", name=group,

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker.core import runner
+from tracker.core import runner, slip
 from tracker.core import scenario as scenario_mod
 from tracker.core.runner import RunResult
 from tracker.core.scenario import Scenario
@@ -55,9 +55,13 @@ ATTRIBUTION_METRICS = (
     ("odometry_pos_rmse_m", "robot position RMSE (dead reckoning)", "m"),
     ("odometry_final_error_m", "dead-reckoning final error", "m"),
     ("nees_robot_mean", "robot NEES, mean (3 dof)", ""),
+    ("sideslip_peak_rad", "peak side slip", "rad"),
+    ("slipping_time_share", "share of time slipping", ""),
 )
+#: Metrics the ideal world has by definition (0: its wheels roll), not in its metrics.json.
+ZERO_IN_IDEAL = frozenset(slip.SLIP_METRIC_KEYS)
 #: Slip ratio above which a wheel counts as slipping in the slip summary.
-SLIP_THRESHOLD = 0.1
+SLIP_THRESHOLD = slip.SLIP_THRESHOLD
 ROBOT_DOF = 3
 PROBABILITY = 0.95
 
@@ -223,12 +227,12 @@ def slip_summary(result: RunResult) -> dict | None:
     t = result.table
     if "slip_left" not in t:
         return None
-    s = np.maximum(np.abs(t["slip_left"]), np.abs(t["slip_right"]))
+    s = slip.wheel_slip(t)
     s = s[np.isfinite(s)]
     tau = np.maximum(np.abs(t["torque_left_Nm"]), np.abs(t["torque_right_Nm"]))
     tau = tau[np.isfinite(tau)]
     lim = result.scenario.physics.motor_torque_limit_Nm
-    return {
+    out = {
         "mean_abs_slip": float(np.mean(s)) if s.size else None,
         "max_abs_slip": float(np.max(s)) if s.size else None,
         f"share_steps_slip_over_{SLIP_THRESHOLD:g}": float(np.mean(s > SLIP_THRESHOLD))
@@ -236,6 +240,8 @@ def slip_summary(result: RunResult) -> dict | None:
         "share_steps_torque_saturated": float(np.mean(tau >= 0.999 * lim)) if tau.size else None,
         "max_abs_torque_Nm": float(np.max(tau)) if tau.size else None,
     }
+    out.update(slip.slip_metrics(t))
+    return out
 
 
 def consistency_summary(result: RunResult) -> dict:
@@ -269,6 +275,8 @@ def attribution(runs: dict[str, RunResult]) -> dict:
     m = {k: r.metrics for k, r in runs.items()}
     for key, label, unit in ATTRIBUTION_METRICS:
         a, b, c = (_num(m[k].get(key)) for k in ("ideal", "physics_no_slip", "physics"))
+        if key in ZERO_IN_IDEAL and a is None and runs["ideal"].ok:
+            a = 0.0  # the ideal world's wheels roll: no slip, no skid
         row = {"label": label, "unit": unit, "ideal": a, "physics_no_slip": b, "physics": c,
                "actuators_and_lag": (b - a) if a is not None and b is not None else None,
                "slip": (c - b) if b is not None and c is not None else None,
@@ -325,6 +333,40 @@ def _share(part, total) -> str:
     return f" ({100 * share:.0f} % of the gap)" if 0.0 <= share <= 1.0 else ""
 
 
+def skid_sentence(data: dict) -> str | None:
+    """What the physics run's slip and skid were, and what they did to odometry and filter."""
+    s = data["slip"].get("physics")
+    if not s or s.get("sideslip_peak_rad") is None:
+        return None
+    ns = data["slip"].get("physics_no_slip") or {}
+    beta = s["sideslip_peak_rad"]
+    out = (f"Slip in the physics run: side slip peaks at {beta:.3g} rad "
+           f"({math.degrees(beta):.0f}°), the contact points skid sideways at up to "
+           f"{_fmt(s['skid_peak_mps'], 'm/s')}, the wheels slip along their axis up to "
+           f"{_fmt(s['slip_peak'])} (slip ratio), and the robot is slipping one way or the "
+           f"other {100 * s['slipping_time_share']:.0f} % of the time")
+    if ns.get("sideslip_peak_rad") is not None:
+        out += (f" (on the floor that does not slip: side slip {ns['sideslip_peak_rad']:.3g} rad, "
+                f"slipping {100 * ns['slipping_time_share']:.0f} % of the time)")
+    att = data["attribution"]
+    od, ne = att["odometry_final_error_m"], att["nees_robot_mean"]
+    effects = []
+    if od["slip"] is not None:
+        effects.append(f"dead reckoning's final error by {od['slip']:+.3g} m "
+                       f"({_fmt(od['physics_no_slip'], 'm')} -> {_fmt(od['physics'], 'm')})")
+    if ne["slip"] is not None:
+        effects.append(f"the robot NEES mean by {ne['slip']:+.3g} "
+                       f"({_fmt(ne['physics_no_slip'])} -> {_fmt(ne['physics'])}; an honest "
+                       "filter averages 3)")
+    if effects:
+        out += ". Against that floor, slip changes " + " and ".join(effects)
+        if ne["physics"] is not None and ne["physics_no_slip"] is not None \
+                and ne["physics"] > 3 * max(ne["physics_no_slip"], 3.0):
+            out += (": the filter believes the wheels rolled, so its covariance does not "
+                    "cover the skid and it grows overconfident")
+    return out + "."
+
+
 def attribution_prose(data: dict) -> list[str]:
     """Sentences that read the attribution table (plain text, one per paragraph)."""
     att = data["attribution"]
@@ -365,6 +407,9 @@ def attribution_prose(data: dict) -> list[str]:
                   "(encoder noise integrated along it) changes with the course, so the slip "
                   "link here is not slip alone and should be read with care.")
         out.append(s)
+    skid = skid_sentence(data)
+    if skid:
+        out.append(skid)
     rm, dr = att["robot_pos_rmse_m"], att["odometry_pos_rmse_m"]
     if rm["physics"] is not None and dr["physics"] is not None and dr["physics"] > 0:
         out.append(
@@ -444,9 +489,12 @@ def _shade(ax, spans, label=True) -> None:
 
 
 def figure_trajectories(comp: Comparison):
-    from tracker.sinks import report
+    from tracker.sinks import plotting, report
 
     fig, (ax,) = report.new_figure(9.5, 7.4, top_in=0.35)
+    # the physics world's floor under both: the ideal world drives the same ground, grip aside
+    plotting.draw_world(ax, comp.scenario, "physics",
+                        plotting.track_bounds(comp.runs["ideal"].table, comp.runs["physics"].table))
     report.plot_trajectories(ax, comp.runs["ideal"], label_prefix="ideal: ",
                              palette=report.DEFAULT_PALETTE, n_ellipses=8)
     report.plot_trajectories(ax, comp.runs["physics"], label_prefix="physics: ",
@@ -517,7 +565,7 @@ def figure_drift(comp: Comparison):
 def figure_wheels(comp: Comparison):
     from tracker.sinks import report
 
-    fig, axes = report.new_figure(9.5, 7.4, 3, top_in=0.35, gap_in=0.3)
+    fig, axes = report.new_figure(9.5, 9.6, 4, top_in=0.35, gap_in=0.3)
     phys = comp.runs["physics"]
     spans = _patch_spans(phys)
     t = phys.table
@@ -534,6 +582,25 @@ def figure_wheels(comp: Comparison):
     ax.set_title("Slip (0 rolling, 1 spinning in place) — physics", fontsize=10, loc="left")
     ax.legend(fontsize=8, frameon=False, ncol=4, loc="upper right")
     ax = axes[1]
+    ax.plot(t["t_s"], np.degrees(t["sideslip_rad"]), color="#b00020", lw=1.2,
+            label="chassis side slip (°)")
+    if ns is not None:
+        ax.plot(ns.table["t_s"], np.degrees(ns.table["sideslip_rad"]), color="#555555", lw=0.9,
+                ls="--", label="no-slip floor")
+    ax.axhspan(-math.degrees(slip.SIDESLIP_THRESHOLD_RAD), math.degrees(slip.SIDESLIP_THRESHOLD_RAD),
+               color="#cccccc", alpha=0.4, lw=0, label="counted as gripping")
+    _shade(ax, spans, label=False)
+    ax.set_ylabel("side slip (°)")
+    skid_ax = ax.twinx()
+    skid_ax.plot(t["t_s"], slip.wheel_skid(t), color="#e08a00", lw=0.8, alpha=0.8)
+    skid_ax.set_ylabel("max |skid| (m/s)", color="#e08a00", fontsize=8)
+    skid_ax.tick_params(axis="y", labelcolor="#e08a00", labelsize=7)
+    skid_ax.set_ylim(bottom=0)
+    ax.plot([], [], color="#e08a00", lw=0.8, label="sideways contact speed, larger wheel (right axis)")
+    ax.set_title("Side slip: the angle between heading and velocity — physics", fontsize=10,
+                 loc="left")
+    ax.legend(fontsize=8, frameon=False, ncol=2, loc="upper left")
+    ax = axes[2]
     ax.plot(t["t_s"], t["torque_left_Nm"], color="#1f6fb4", lw=1.0, label="left")
     ax.plot(t["t_s"], t["torque_right_Nm"], color="#e08a00", lw=1.0, label="right")
     lim = comp.scenario.physics.motor_torque_limit_Nm
@@ -543,7 +610,7 @@ def figure_wheels(comp: Comparison):
     ax.set_ylabel("torque (N·m)")
     ax.set_title("Motor torque", fontsize=10, loc="left")
     ax.legend(fontsize=8, frameon=False, ncol=3, loc="upper right")
-    ax = axes[2]
+    ax = axes[3]
     for name in ("physics", f"physics_{flipped_slip_name(comp.scenario)}"):
         r = comp.runs.get(name)
         if r is not None and r.scenario.odometry.slip_aware:
@@ -636,9 +703,10 @@ FIGURES = (
     ("drift", "Dead-reckoning drift and estimation error", figure_drift,
      "Top: |dead reckoning − truth| (odometry alone). Bottom: |EKF estimate − truth|. "
      "Physics world with and without slip, and the ideal world."),
-    ("wheels", "Slip and torque", figure_wheels,
-     "Physics world: per-wheel slip ratio, motor torque against its limit, and the factor by "
-     "which slip-aware odometry inflated the wheel noise."),
+    ("wheels", "Slip, skid and torque", figure_wheels,
+     "Physics world: per-wheel slip ratio along the wheel; the chassis side slip (heading "
+     "against velocity) and the wheels' sideways skid at the contact; motor torque against "
+     "its limit; and the factor by which slip-aware odometry inflated the wheel noise."),
     ("nees", "NEES over time", figure_nees,
      "Robot NEES per step (faint) and its moving mean (bold), with the 95 % χ² bounds of one "
      "sample (green) and of the window mean (purple; it treats consecutive steps as "
@@ -775,17 +843,19 @@ def _divergence_html(data: dict) -> str:
 
 
 def _slip_html(data: dict) -> str:
-    rows = ["<tr><th>run</th><th>mean max(|slip|)</th><th>peak |slip|</th>"
-            f"<th>steps with |slip| &gt; {SLIP_THRESHOLD:g}</th><th>steps torque-saturated</th>"
-            "</tr>"]
+    head = ("run", "slip ratio: mean of the larger wheel's", "peak slip ratio",
+            f"time with slip ratio &gt; {SLIP_THRESHOLD:g}", "peak side slip",
+            "mean side slip", f"time with side slip &gt; {slip.SIDESLIP_THRESHOLD_RAD:g} rad",
+            "peak sideways skid", "time torque-saturated")
+    rows = ["<tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr>"]
     key = f"share_steps_slip_over_{SLIP_THRESHOLD:g}"
     for name, s in data["slip"].items():
-        rows.append(f"<tr><td>{name}</td><td class='val'>{_cell(s['mean_abs_slip'])}</td>"
-                    f"<td class='val'>{_cell(s['max_abs_slip'])}</td>"
-                    f"<td class='val'>{_cell(100 * s[key] if s[key] is not None else None, '%')}"
-                    f"</td><td class='val'>"
-                    f"{_cell(100 * s['share_steps_torque_saturated'] if s['share_steps_torque_saturated'] is not None else None, '%')}"  # noqa: E501
-                    "</td></tr>")
+        cells = (_cell(s["mean_abs_slip"]), _cell(s["max_abs_slip"]), _pct(s[key]),
+                 _cell(s.get("sideslip_peak_rad"), "rad"), _cell(s.get("sideslip_mean_rad"), "rad"),
+                 _pct(s.get("sideslip_time_share")), _cell(s.get("skid_peak_mps"), "m/s"),
+                 _pct(s["share_steps_torque_saturated"]))
+        rows.append(f"<tr><td>{name.replace('_', ' ')}</td>"
+                    + "".join(f"<td class='val'>{c}</td>" for c in cells) + "</tr>")
     return "<table class='metrics'>" + "".join(rows) + "</table>"
 
 
@@ -827,7 +897,7 @@ def report_html(comp: Comparison, plots: dict[str, Path | str]) -> str:
     sections.append(("Trajectories", fig("trajectories")))
     sections.append(("Range and divergence", _divergence_html(data) + fig("range_divergence")))
     sections.append(("Drift and estimation error", fig("drift")))
-    sections.append(("Slip and torque", _slip_html(data) + fig("wheels")))
+    sections.append(("Slip, skid and torque", _slip_html(data) + fig("wheels")))
     sections.append((
         "NEES and slip-aware odometry",
         "<p>Slip-aware odometry (<code>[odometry] slip_aware</code>) widens the wheel noise "

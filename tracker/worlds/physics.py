@@ -96,6 +96,7 @@ PATCH_THICKNESS_M = 0.002   # a patch is a box whose top is this far above the f
 PATCH_EXTENT_LIMIT_M = 1e3  # infinite patch bounds are clipped to this
 CASTER_RADIUS_M = 0.02
 SLIP_SPEED_FLOOR_MPS = 0.01  # below this rim and hub speed, slip is reported as 0
+SIDESLIP_SPEED_FLOOR_MPS = 0.05  # below this axle-centre speed, side slip is reported as 0
 WHEEL_RADIUS_RANGE_M = (0.025, 0.3)
 TYRE_HALF_WIDTH_M = 0.0125  # the visual tyre's; the contact is a point under the hub
 MIN_CHASSIS_HALF_WIDTH_M = 0.03
@@ -335,9 +336,15 @@ class MujocoBackend:
 
     Slip, per wheel: (rim speed - hub speed) / max(|rim|, |hub|) along the chassis'
     forward axis, clipped to [-1, 1]: 0 rolling, 1 spinning in place, -1 locked and
-    sliding (0 when both speeds are below 1 cm/s). It is longitudinal slip only: a
-    robot skidding sideways in a turn shows in ``lateral_velocity_mps`` and as gyro
-    against encoder yaw rate.
+    sliding (0 when both speeds are below 1 cm/s).
+
+    Skid, per wheel: the sideways (body y) velocity of the wheel's contact point over
+    the floor, from the same hub velocimeter: the hub's own y velocity plus the roll
+    rate times the wheel radius (the contact point is one radius below the hub; the
+    wheel's spin about its axle moves the contact point along x only). Side slip: the
+    angle from the chassis' longitudinal axis to the velocity of the axle centre (the
+    mean of the two hubs', a rigid body), ``atan2(v_lat, |v_long|)`` (0 below 5 cm/s). Both are 0 for a
+    differential drive that rolls and grows as a turn outruns the tyres' grip.
 
     Attributes:
       model, data: the compiled model and its state (the renderer reads them).
@@ -450,14 +457,21 @@ class MujocoBackend:
         qpos = d.qpos
         q, v, sensors, force = qpos.tolist(), d.qvel.tolist(), d.sensordata.tolist(), \
             d.actuator_force.tolist()
-        slips = []
+        slips, skids = [], []
+        roll_rate = sensors[ids.gyro]  # chassis x, rad/s (the hub sites share its frame)
         for k in range(2):
-            # Sensor pair of one instant: jointvel and the hub's velocimeter (body x).
+            # Sensor pair of one instant: jointvel and the hub's velocimeter (body x, y).
             rim = sensors[ids.wheel_speed[k]] * self.true_wheel_radii_m[k]
             hub = sensors[ids.hub_velocity[k]]
             scale = max(abs(rim), abs(hub))
             slip = 0.0 if scale < SLIP_SPEED_FLOOR_MPS else (rim - hub) / scale
             slips.append(min(1.0, max(-1.0, slip)))
+            skids.append(sensors[ids.hub_velocity[k] + 1]
+                         + roll_rate * self.true_wheel_radii_m[k])
+        v_long = 0.5 * (sensors[ids.hub_velocity[0]] + sensors[ids.hub_velocity[1]])
+        v_lat = 0.5 * (sensors[ids.hub_velocity[0] + 1] + sensors[ids.hub_velocity[1] + 1])
+        sideslip = (0.0 if math.hypot(v_long, v_lat) < SIDESLIP_SPEED_FLOOR_MPS
+                    else math.atan2(v_lat, abs(v_long)))
         robot = self._pose(q, ids)
         vx, vy = v[ids.dof_root], v[ids.dof_root + 1]  # world frame
         lateral = -vx * math.sin(robot.theta_rad) + vy * math.cos(robot.theta_rad)
@@ -469,4 +483,5 @@ class MujocoBackend:
             torque_left_Nm=force[ids.actuators[0]], torque_right_Nm=force[ids.actuators[1]],
             wheel_speed_left_radps=v[ids.dof_wheels[0]],
             wheel_speed_right_radps=v[ids.dof_wheels[1]],
-            n_physics_steps=n_steps, qpos=qpos.copy(), lateral_velocity_mps=lateral)
+            n_physics_steps=n_steps, qpos=qpos.copy(), lateral_velocity_mps=lateral,
+            skid_left_mps=skids[0], skid_right_mps=skids[1], sideslip_rad=sideslip)
