@@ -18,7 +18,7 @@ from scipy.stats import chi2
 from tracker.core import slip
 from tracker.core.scenario import Scenario
 from tracker.core.state import BackendStep, Pose2D, WheelCommand, wrap_angle_array
-from tracker.models import kinematics, odometry
+from tracker.models import kinematics, odometry, se2
 from tracker.models.guidance import Guidance
 from tracker.models.maneuvers import Maneuver
 from tracker.models.sensing import RangeBearingSensor
@@ -47,6 +47,9 @@ COLUMNS = (
     "wheel_speed_left_radps", "wheel_speed_right_radps", "gyro_z_radps",
     "encoder_left_ticks", "encoder_right_ticks",
     "odo_k_scale",  # the wheel-noise multiplier the EKF used at this step (k_scale_fn)
+    # the rest of the dead-reckoning covariance, in the coordinates odometry.uncertainty
+    # names (Cartesian for chong_kleeman, body exponential coordinates for se2)
+    "odo_cov_xt_mrad", "odo_cov_yt_mrad", "odo_cov_tt_rad2",
 )
 PHYSICS_COLUMNS = ("slip_left", "slip_right", "torque_left_Nm", "torque_right_Nm",
                    "skid_left_mps", "skid_right_mps", "sideslip_rad")
@@ -128,6 +131,8 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
     metres_per_tick = odometry.ticks_to_travel_m(1, wheel_radius_m=r_w,
                                                  ticks_per_rev=ticks_per_rev)
     k_left, k_right = scenario.odometry.k_left_m, scenario.odometry.k_right_m
+    odo_se2 = scenario.odometry.uncertainty == "se2"
+    odo_propagate = se2.propagate if odo_se2 else odometry.propagate
 
     maneuver = Maneuver(scenario.target, dt, streams["maneuver"])
     guidance = Guidance(scenario.guidance, speed_mps=scenario.robot.speed_mps,
@@ -155,6 +160,8 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
     if estimator is not None:
         odo_cov[:] = estimator.P[:3, :3]
         odo_pose = estimator.x[:3].copy()
+        if odo_se2:
+            odo_cov = se2.cartesian_to_body_cov(odo_pose, odo_cov)
 
     chi2_95 = float(chi2.ppf(0.95, 2))
     capture_radius = scenario.sim.capture_radius_m
@@ -187,6 +194,8 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
             odo_pose[0], odo_pose[1], odo_pose[2])
         c["odo_cov_xx_m2"][i], c["odo_cov_xy_m2"][i], c["odo_cov_yy_m2"][i] = (
             odo_cov[0, 0], odo_cov[0, 1], odo_cov[1, 1])
+        c["odo_cov_xt_mrad"][i], c["odo_cov_yt_mrad"][i], c["odo_cov_tt_rad2"][i] = (
+            odo_cov[0, 2], odo_cov[1, 2], odo_cov[2, 2])
         c["wheel_speed_left_radps"][i] = s.wheel_speed_left_radps
         c["wheel_speed_right_radps"][i] = s.wheel_speed_right_radps
         c["gyro_z_radps"][i] = s.gyro_z_radps
@@ -288,9 +297,9 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *,
         d_left = (step.encoder_left_ticks - last_ticks[0]) * metres_per_tick
         d_right = (step.encoder_right_ticks - last_ticks[1]) * metres_per_tick
         last_ticks = (step.encoder_left_ticks, step.encoder_right_ticks)
-        odo_pose, odo_cov = odometry.propagate(odo_pose, odo_cov, d_left, d_right,
-                                               wheelbase_m=base, k_left_m=k_left,
-                                               k_right_m=k_right)
+        odo_pose, odo_cov = odo_propagate(odo_pose, odo_cov, d_left, d_right,
+                                          wheelbase_m=base, k_left_m=k_left,
+                                          k_right_m=k_right)
         i = k + 1
         if estimator is not None:
             scale = 1.0
@@ -383,6 +392,36 @@ def _ellipse_coverage(table: dict[str, np.ndarray], who: str, ex: np.ndarray, ey
     return float(np.mean(d2 <= chi2_95))
 
 
+def dead_reckoning_mahalanobis2(table: dict[str, np.ndarray], uncertainty: str) -> np.ndarray:
+    """Per row, the true pose's squared Mahalanobis distance in the dead-reckoning model.
+
+    chong_kleeman: e = truth - odo (heading wrapped), e^T P^-1 e; se2: xi =
+    log(X_odo^-1 X_true), xi^T Sigma^-1 xi (tracker.models.se2). NaN where the
+    covariance is not positive definite (e.g. row 0 without an estimator prior).
+    """
+    truth = np.stack([table["robot_x_m"], table["robot_y_m"], table["robot_theta_rad"]], 1)
+    odo = np.stack([table["odo_x_m"], table["odo_y_m"], table["odo_theta_rad"]], 1)
+    if uncertainty == "se2":
+        err = se2.body_error(odo, truth)
+    else:
+        err = truth - odo
+        err[:, 2] = wrap_angle_array(err[:, 2])
+    xx, xy, xt = table["odo_cov_xx_m2"], table["odo_cov_xy_m2"], table["odo_cov_xt_mrad"]
+    yy, yt, tt = table["odo_cov_yy_m2"], table["odo_cov_yt_mrad"], table["odo_cov_tt_rad2"]
+    cov = np.stack([np.stack([xx, xy, xt], 1), np.stack([xy, yy, yt], 1),
+                    np.stack([xt, yt, tt], 1)], 1)
+    out = np.full(err.shape[0], np.nan)
+    ok = np.all(np.isfinite(cov.reshape(-1, 9)), axis=1) & np.all(np.isfinite(err), axis=1)
+    if np.any(ok):
+        lam, vec = np.linalg.eigh(cov[ok])
+        pd = lam[:, 0] > 1e-12 * np.maximum(lam[:, -1], 1e-300)
+        proj = np.einsum("nij,ni->nj", vec, err[ok])  # error along the eigenvectors
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d2 = np.sum(proj**2 / lam, axis=1)
+        out[np.flatnonzero(ok)[pd]] = d2[pd]
+    return out
+
+
 def _nanmean_or_none(values: np.ndarray) -> float | None:
     finite = values[np.isfinite(values)]
     return float(finite.mean()) if finite.size else None
@@ -423,6 +462,10 @@ def compute_metrics(scenario: Scenario, table: dict[str, np.ndarray], *,
     odo_ey = table["odo_y_m"] - ry
     m["odometry_pos_rmse_m"] = float(np.sqrt(np.mean(odo_ex**2 + odo_ey**2)))
     m["ellipse95_coverage_robot"] = _ellipse_coverage(table, "robot", ex, ey, chi2_95)
+    d2_odo = dead_reckoning_mahalanobis2(table, scenario.odometry.uncertainty)
+    valid = np.isfinite(d2_odo)
+    m["dead_reckoning_coverage95"] = (float(np.mean(d2_odo[valid] <= chi2.ppf(0.95, 3)))
+                                      if np.any(valid) else None)
     if has_estimate:
         tx = table["est_target_x_m"] - table["target_x_m"]
         ty = table["est_target_y_m"] - table["target_y_m"]

@@ -98,6 +98,11 @@ class OdometryConfig:
     ticks_per_rev: int = _f(2048, gt=0, integer=True)
     k_left_m: float = _f(1e-5, "variance per metre of left-wheel travel (m^2/m)", ge=0.0)
     k_right_m: float = _f(1e-5, "variance per metre of right-wheel travel (m^2/m)", ge=0.0)
+    uncertainty: str = _f(
+        "chong_kleeman",
+        "dead-reckoning pose uncertainty: 'chong_kleeman' (Cartesian, first order) or 'se2' "
+        "(exponential coordinates of SE(2), second order: tracker.models.se2); names the "
+        "coordinates of the odo_cov_* columns", choices=("chong_kleeman", "se2"))
     # Slip-aware odometry (tracker.estimation.slip_aware): inflate k for the steps where the
     # wheels slip. Off by default: the nominal Chong-Kleeman model.
     slip_aware: bool = _f(False, "inflate the EKF's wheel noise while encoders and gyro "

@@ -520,8 +520,15 @@ def plot_drift_panels(axes: Sequence, result: RunResult, *, palette: Palette = D
     t = result.table
     ts = t["t_s"]
     ex, ey = t["odo_x_m"] - t["robot_x_m"], t["odo_y_m"] - t["robot_y_m"]
-    for ax, err, var, name in ((axes[0], ex, t["odo_cov_xx_m2"], "x"),
-                               (axes[1], ey, t["odo_cov_yy_m2"], "y")):
+    var_x, var_y = t["odo_cov_xx_m2"], t["odo_cov_yy_m2"]
+    if result.scenario.odometry.uncertainty == "se2":
+        # Body exponential coordinates: the world x, y variances of the tangent ellipse.
+        th = t["odo_theta_rad"]
+        c, s = np.cos(th), np.sin(th)
+        sxx, sxy, syy = t["odo_cov_xx_m2"], t["odo_cov_xy_m2"], t["odo_cov_yy_m2"]
+        var_x = c * c * sxx - 2 * c * s * sxy + s * s * syy
+        var_y = s * s * sxx + 2 * c * s * sxy + c * c * syy
+    for ax, err, var, name in ((axes[0], ex, var_x, "x"), (axes[1], ey, var_y, "y")):
         _style_axes(ax)
         sigma = np.sqrt(np.clip(var, 0, None))
         inside = _band(ax, ts, err, sigma, palette.odometry, "dead reckoning − truth")
