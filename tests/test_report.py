@@ -254,6 +254,7 @@ class _FailingBackend:
         self.wheel_radius_m = self._inner.wheel_radius_m
         self.wheelbase_m = self._inner.wheelbase_m
         self.max_wheel_speed_radps = self._inner.max_wheel_speed_radps
+        self.extra_columns = self._inner.extra_columns
         self._fail_at, self._n = fail_at_step, 0
 
     def reset(self):

@@ -188,6 +188,7 @@ class RecordingBackend:
         self.wheel_radius_m = self._inner.wheel_radius_m
         self.wheelbase_m = self._inner.wheelbase_m
         self.max_wheel_speed_radps = self._inner.max_wheel_speed_radps
+        self.extra_columns = self._inner.extra_columns
         self.resets, self.steps, self._fail_at = 0, 0, fail_at
 
     def reset(self):

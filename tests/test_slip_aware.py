@@ -33,7 +33,7 @@ def _feed(sc, hook, d_left_ticks, d_right_ticks, gyro, n, start=0):
                            encoder_left_ticks=start + i * d_left_ticks,
                            encoder_right_ticks=start + i * d_right_ticks, gyro_z_radps=gyro)
         dl, dr = d_left_ticks * m, d_right_ticks * m
-        scales.append(hook(step, (dr - dl) / b / dt))
+        scales.append(hook.k_scale(step, (dr - dl) / b / dt))
         travel.append((dl, dr))
     return np.array(scales), np.array(travel)
 

@@ -31,8 +31,9 @@ error, so a target maneuver the motion model did not expect inflates the robot's
 noise too: the price of the trigger, visible as NEES below its mean.
 
 The runner builds a :class:`SlipAwareOdometry` when ``odometry.slip_aware = true``
-and calls it every step through its ``k_scale_fn`` hook (and its
-:meth:`SlipAwareOdometry.observe_nis` after each target update). The estimator has
+and drives it through the :class:`OdometryNoiseHook` protocol: :meth:`~OdometryNoiseHook.k_scale`
+every step, :meth:`~OdometryNoiseHook.observe_nis` after each target update, and
+:meth:`~OdometryNoiseHook.counters` into the metrics at the end. The estimator has
 one scale for both wheels, so the added variance is expressed as the scale
 ``1 + added / (kR|dR| + kL|dL|)`` that raises the two wheels' total by ``added``.
 """
@@ -41,19 +42,39 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import Protocol
 
 from scipy.stats import chi2
 
 from tracker.core.scenario import Scenario
 from tracker.core.state import BackendStep
+from tracker.models.odometry import EncoderOdometry
 
 #: scales above this are clipped (a step with almost no wheel travel and a large
 #: gyro disagreement would otherwise ask for an unbounded one).
 MAX_K_SCALE = 1e8
 
 
+class OdometryNoiseHook(Protocol):
+    """What the loop asks of a hook that adapts the wheel noise the filter assumes."""
+
+    def k_scale(self, step: BackendStep, odo_omega_radps: float) -> float:
+        """Multiplier of the wheel-noise variance k for this step (1.0 = nominal).
+
+        Args:
+          step: the backend's report after the step (cumulative encoder ticks, gyro).
+          odo_omega_radps: the encoders' yaw rate over the step, (dR - dL) / (b dt).
+        """
+
+    def observe_nis(self, nis: float) -> None:
+        """One target observation's NIS (2 dof, before its gate)."""
+
+    def counters(self) -> dict[str, int]:
+        """Counts for ``metrics.json`` (names are metric keys)."""
+
+
 class SlipAwareOdometry:
-    """The runner's ``k_scale_fn``: per-step multiplier of the wheel-noise variance k.
+    """An :class:`OdometryNoiseHook`: per-step multiplier of the wheel-noise variance k.
 
     Args:
       scenario: the resolved scenario (its ``[odometry]`` slip keys and control step).
@@ -68,7 +89,9 @@ class SlipAwareOdometry:
         odo = scenario.odometry
         self._dt = scenario.sim.control_dt_s
         self._b = wheelbase_m
-        self._m_per_tick = 2.0 * math.pi * wheel_radius_m / odo.ticks_per_rev
+        self._encoders = EncoderOdometry(wheel_radius_m=wheel_radius_m,
+                                         ticks_per_rev=odo.ticks_per_rev)
+        self._m_per_tick = self._encoders.metres_per_tick
         self._k = (odo.k_left_m, odo.k_right_m)
         self._gyro_var = odo.slip_gyro_sigma_radps ** 2
         self._gyro_gate = float(chi2.ppf(odo.slip_gyro_gate_probability, 1))
@@ -77,7 +100,6 @@ class SlipAwareOdometry:
         self._innov_gate = float(chi2.ppf(odo.slip_innovation_probability, 2))
         self._innov_scale = odo.slip_innovation_k_scale
         self._hold_steps = int(round(odo.slip_innovation_hold_s / self._dt))
-        self._last_ticks = (0, 0)
         self._episode_error_rad = 0.0
         self._episode_added_m2 = 0.0  # wheel variance added this episode (both wheels)
         self._quiet_steps = 0
@@ -91,16 +113,15 @@ class SlipAwareOdometry:
         self.n_gyro_steps = 0
         self.n_innovation_steps = 0
 
-    def __call__(self, step: BackendStep, odo_omega_radps: float) -> float:
+    def k_scale(self, step: BackendStep, odo_omega_radps: float) -> float:
         """Scale of k for this step, from the step's encoder ticks and gyro.
 
         Args:
           step: the backend's report after the step (cumulative encoder ticks, gyro).
           odo_omega_radps: the encoders' yaw rate over the step (dR - dL) / (b dt).
         """
-        d_left = (step.encoder_left_ticks - self._last_ticks[0]) * self._m_per_tick
-        d_right = (step.encoder_right_ticks - self._last_ticks[1]) * self._m_per_tick
-        self._last_ticks = (step.encoder_left_ticks, step.encoder_right_ticks)
+        d_left, d_right = self._encoders.travel(step.encoder_left_ticks,
+                                                step.encoder_right_ticks)
         kl, kr = self._k
         nominal = kr * abs(d_right) + kl * abs(d_left)  # m^2, the two wheels' variance
         # The disagreement test: encoder yaw-rate noise (Chong-Kleeman plus the
@@ -155,6 +176,10 @@ class SlipAwareOdometry:
         """Note one target observation's NIS (before its gate); a large one starts a hold."""
         if math.isfinite(nis) and nis > self._innov_gate:
             self._hold_left = self._hold_steps
+
+    def counters(self) -> dict[str, int]:
+        return {"slip_aware_gyro_steps": self.n_gyro_steps,
+                "slip_aware_innovation_steps": self.n_innovation_steps}
 
 
 def build(scenario: Scenario, *, wheel_radius_m: float, wheelbase_m: float

@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 from tracker.core.state import wrap_angle
+from tracker.models import se2
 
 
 def ticks_to_travel_m(delta_ticks: int, *, wheel_radius_m: float, ticks_per_rev: int) -> float:
@@ -137,3 +138,67 @@ def propagate(pose, cov, d_left_m: float, d_right_m: float, *, wheelbase_m: floa
     new_pose = np.array([x + ds * c, y + ds * s, wrap_angle(th + dth)])
     new_cov = np.array([[cxx, cxy, cxt], [cxy, cyy, cyt], [cxt, cyt, ctt]])
     return new_pose, new_cov
+
+
+class EncoderOdometry:
+    """Cumulative encoder counts -> wheel travel per step, the one place ticks become metres.
+
+    Args:
+      wheel_radius_m: the wheel radius odometry believes (m).
+      ticks_per_rev: encoder counts per wheel revolution.
+      left_scale, right_scale: calibration factors applied to each wheel's travel
+        (UMBmark's correction; 1.0 = nominal).
+    """
+
+    __slots__ = ("metres_per_tick", "_scales", "_last")
+
+    def __init__(self, *, wheel_radius_m: float, ticks_per_rev: int, left_scale: float = 1.0,
+                 right_scale: float = 1.0):
+        self.metres_per_tick = ticks_to_travel_m(1, wheel_radius_m=wheel_radius_m,
+                                                 ticks_per_rev=ticks_per_rev)
+        self._scales = (left_scale, right_scale)
+        self._last = (0, 0)
+
+    def reset(self, left_ticks: int = 0, right_ticks: int = 0) -> None:
+        self._last = (left_ticks, right_ticks)
+
+    def travel(self, left_ticks: int, right_ticks: int) -> tuple[float, float]:
+        """Wheel travel (left, right) in metres since the previous call (or reset)."""
+        d_left = (left_ticks - self._last[0]) * self.metres_per_tick * self._scales[0]
+        d_right = (right_ticks - self._last[1]) * self.metres_per_tick * self._scales[1]
+        self._last = (left_ticks, right_ticks)
+        return d_left, d_right
+
+
+class DeadReckoning:
+    """The pose from wheel travel alone, and its covariance.
+
+    Args:
+      pose: (3,) initial [x_m, y_m, theta_rad]; copied.
+      cov: (3, 3) initial covariance in Cartesian coordinates (m^2, m rad, rad^2); copied.
+      wheelbase_m, k_left_m, k_right_m: as :func:`propagate`.
+      uncertainty: "chong_kleeman" (Cartesian, first order: :func:`propagate`) or "se2"
+        (body exponential coordinates of SE(2), second order: :func:`tracker.models.se2.propagate`);
+        ``cov`` is held in the coordinates it names.
+    """
+
+    __slots__ = ("pose", "cov", "_b", "_k", "_propagate")
+
+    def __init__(self, pose, cov, *, wheelbase_m: float, k_left_m: float, k_right_m: float,
+                 uncertainty: str = "chong_kleeman"):
+        self.pose = np.array(pose, dtype=float)
+        self.cov = np.array(cov, dtype=float)
+        self._b = wheelbase_m
+        self._k = (k_left_m, k_right_m)
+        self._propagate = propagate
+        if uncertainty == "se2":
+            self._propagate = se2.propagate
+            self.cov = se2.cartesian_to_body_cov(self.pose, self.cov)
+        elif uncertainty != "chong_kleeman":
+            raise ValueError(f"uncertainty must be 'chong_kleeman' or 'se2', got {uncertainty!r}")
+
+    def advance(self, d_left_m: float, d_right_m: float) -> None:
+        """One step of wheel travel (m)."""
+        self.pose, self.cov = self._propagate(self.pose, self.cov, d_left_m, d_right_m,
+                                              wheelbase_m=self._b, k_left_m=self._k[0],
+                                              k_right_m=self._k[1])

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from tracker.core import scenario as scenario_mod
-from tracker.core.runner import RunResult
+from tracker.core.run_data import RunResult
 
 
 def _json_safe(value):

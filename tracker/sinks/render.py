@@ -48,7 +48,7 @@ except Exception as _exc:  # a GL platform that cannot load fails inside mujoco'
         "unset MUJOCO_GL to use EGL, or install the platform's GL libraries") from _exc
 import numpy as np  # noqa: E402
 
-from tracker.core.runner import RunResult  # noqa: E402
+from tracker.core.run_data import RunResult  # noqa: E402
 from tracker.core.state import wrap_angle_array  # noqa: E402
 from tracker.sinks import overlay  # noqa: E402
 

@@ -37,7 +37,7 @@ from matplotlib.patches import Circle, Ellipse, Patch
 from scipy.stats import chi2
 
 from tracker.core import scenario as scenario_mod
-from tracker.core.runner import PHYSICS_COLUMNS, RunResult
+from tracker.core.run_data import PHYSICS_COLUMNS, RunResult
 from tracker.core.state import wrap_angle_array
 from tracker.estimation.ekf import error_ellipse
 from tracker.sinks import plotting

@@ -1,7 +1,7 @@
 """Rerun recordings of finished runs (``--rrd``): every signal of a run, scrubbable in time.
 
 The only module that imports ``rerun``. It reads a finished
-:class:`tracker.core.runner.RunResult` and writes an ``.rrd`` file headless (no viewer is
+:class:`tracker.core.run_data.RunResult` and writes an ``.rrd`` file headless (no viewer is
 spawned); it cannot change the run. Open a recording with ``rerun run.rrd`` (the
 viewer comes with ``pip install rerun-sdk``).
 
@@ -44,7 +44,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from tracker.core import scenario as scenario_mod
-from tracker.core.runner import RunResult
+from tracker.core.run_data import RunResult
 from tracker.sinks import overlay
 
 try:

@@ -43,7 +43,7 @@ import numpy as np
 
 from tracker.core import runner, slip
 from tracker.core import scenario as scenario_mod
-from tracker.core.runner import RunResult
+from tracker.core.run_data import RunResult
 from tracker.core.scenario import Scenario
 
 #: Metrics of the attribution table: key, label, unit.

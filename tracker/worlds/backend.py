@@ -26,6 +26,9 @@ class Backend(Protocol):
     wheel_radius_m: float
     wheelbase_m: float
     max_wheel_speed_radps: float
+    #: The trajectory columns this world adds, each the name of a BackendStep field
+    #: (the ideal world: none; the physics world: slip and torques).
+    extra_columns: tuple[str, ...]
 
     def reset(self) -> BackendStep:
         """Put the world at the scenario's initial state and report it."""
@@ -83,6 +86,7 @@ class IdealBackend:
     """
 
     name = "ideal"
+    extra_columns: tuple[str, ...] = ()
 
     def __init__(self, scenario: Scenario, encoder_rng: np.random.Generator):
         self._scenario = scenario

@@ -34,6 +34,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from tracker.core.run_data import PHYSICS_COLUMNS
 from tracker.core.scenario import PatchConfig, Scenario, ScenarioError
 from tracker.core.state import BackendStep, Pose2D, WheelCommand
 from tracker.models.wheel_control import WheelPI, WheelPIDesign, WheelPlant, design_wheel_pi
@@ -356,6 +357,7 @@ class MujocoBackend:
     """
 
     name = "physics"
+    extra_columns = PHYSICS_COLUMNS
 
     def __init__(self, scenario: Scenario, encoder_rng: np.random.Generator):
         self._scenario = scenario

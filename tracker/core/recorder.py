@@ -1,0 +1,128 @@
+"""The per-step table writer: what the loop saw at each control step, one row each.
+
+The loop (:mod:`tracker.core.runner`) hands the recorder what it has — the backend's
+report, dead reckoning, the filter, the command, an observation — and the recorder
+writes it into preallocated columns (:data:`tracker.core.run_data.COLUMNS` plus the
+backend's ``extra_columns``). NEES is solved for all rows at once at the end: a batched
+solve gives the same bits as one solve per row, at a fraction of the per-call cost.
+"""
+
+from __future__ import annotations
+
+import operator
+
+import numpy as np
+
+from tracker.core.run_data import COLUMNS, batched_nees
+from tracker.core.state import BackendStep
+from tracker.models import kinematics
+
+
+class Recorder:
+    """Preallocated columns for ``n_rows`` rows; rows are written in place, trimmed at the end.
+
+    Args:
+      n_rows: the most rows the run can have (control steps + 1).
+      control_dt_s: the control step (s); row i is at ``i * control_dt_s``.
+      extra_columns: the backend's own columns, each the name of a
+        :class:`~tracker.core.state.BackendStep` field.
+      estimator: the filter, or None (the estimate columns then hold dead reckoning).
+    """
+
+    def __init__(self, n_rows: int, control_dt_s: float, extra_columns: tuple[str, ...] = (),
+                 estimator=None):
+        self.columns = COLUMNS + tuple(extra_columns)
+        self.cols = {c: np.full(n_rows, np.nan) for c in self.columns}
+        self.n = 0
+        self._dt = control_dt_s
+        self._extra = tuple(extra_columns)
+        self._extra_values = operator.attrgetter(*self._extra) if self._extra else None
+        self._est = estimator
+        if estimator is not None:
+            d = estimator.dim_x
+            self._err = np.empty((n_rows, d))
+            self._p_robot = np.empty((n_rows, 3, 3))
+            self._p_target = np.empty((n_rows, d - 3, d - 3))
+
+    def line_of_sight(self, i: int) -> tuple[float, float]:
+        """Range (m) and line-of-sight angle (rad) of row i (truth)."""
+        return float(self.cols["range_m"][i]), float(self.cols["los_rad"][i])
+
+    def command(self, i: int, twist, wheels) -> None:
+        """The command decided at row i (it acts over the step from i to i + 1)."""
+        c = self.cols
+        c["cmd_v_mps"][i], c["cmd_omega_radps"][i] = twist.v_mps, twist.omega_radps
+        c["cmd_wheel_left_radps"][i] = wheels.left_radps
+        c["cmd_wheel_right_radps"][i] = wheels.right_radps
+
+    def k_scale(self, i: int, scale: float) -> None:
+        self.cols["odo_k_scale"][i] = scale
+
+    def observation(self, i: int, obs, nis: float | None = None,
+                    accepted: bool | None = None) -> None:
+        """A target observation at row i, and the filter's NIS and gate verdict if any."""
+        c = self.cols
+        c["meas_range_m"][i], c["meas_bearing_rad"][i] = obs.range_m, obs.bearing_rad
+        if nis is not None:
+            c["nis"][i] = nis
+            c["gate_accepted"][i] = 1.0 if accepted else 0.0
+
+    def state(self, i: int, s: BackendStep, dead_reckoning, target_twist) -> None:
+        """Row i's truth, sensors, dead reckoning and estimate; the table then has i + 1 rows."""
+        c = self.cols
+        r, g = s.robot, s.target
+        c["t_s"][i] = i * self._dt
+        c["robot_x_m"][i], c["robot_y_m"][i], c["robot_theta_rad"][i] = r.x_m, r.y_m, r.theta_rad
+        c["target_x_m"][i], c["target_y_m"][i], c["target_theta_rad"][i] = (
+            g.x_m, g.y_m, g.theta_rad)
+        rng_m, psi = kinematics.line_of_sight(r, g)
+        c["range_m"][i], c["los_rad"][i] = rng_m, psi
+        odo_pose, odo_cov = dead_reckoning.pose, dead_reckoning.cov
+        # (element by element: unpacking a numpy array costs ten times as much)
+        c["odo_x_m"][i], c["odo_y_m"][i], c["odo_theta_rad"][i] = (
+            odo_pose[0], odo_pose[1], odo_pose[2])
+        c["odo_cov_xx_m2"][i], c["odo_cov_xy_m2"][i], c["odo_cov_yy_m2"][i] = (
+            odo_cov[0, 0], odo_cov[0, 1], odo_cov[1, 1])
+        c["odo_cov_xt_mrad"][i], c["odo_cov_yt_mrad"][i], c["odo_cov_tt_rad2"][i] = (
+            odo_cov[0, 2], odo_cov[1, 2], odo_cov[2, 2])
+        c["wheel_speed_left_radps"][i] = s.wheel_speed_left_radps
+        c["wheel_speed_right_radps"][i] = s.wheel_speed_right_radps
+        c["gyro_z_radps"][i] = s.gyro_z_radps
+        c["encoder_left_ticks"][i] = s.encoder_left_ticks
+        c["encoder_right_ticks"][i] = s.encoder_right_ticks
+        if self._extra_values is not None:
+            values = self._extra_values(s)
+            if len(self._extra) == 1:
+                values = (values,)
+            for name, v in zip(self._extra, values, strict=True):
+                c[name][i] = v
+        est = self._est
+        if est is not None:
+            x, p = est.x, est.P
+            c["est_robot_x_m"][i], c["est_robot_y_m"][i], c["est_robot_theta_rad"][i] = (
+                x[0], x[1], x[2])
+            c["est_target_x_m"][i], c["est_target_y_m"][i] = x[3], x[4]
+            vx, vy = est.target_velocity()
+            c["est_target_vx_mps"][i], c["est_target_vy_mps"][i] = vx, vy
+            c["est_robot_cov_xx_m2"][i], c["est_robot_cov_xy_m2"][i] = p[0, 0], p[0, 1]
+            c["est_robot_cov_yy_m2"][i], c["est_robot_cov_thth_rad2"][i] = p[1, 1], p[2, 2]
+            c["est_target_cov_xx_m2"][i], c["est_target_cov_xy_m2"][i] = p[3, 3], p[3, 4]
+            c["est_target_cov_yy_m2"][i] = p[4, 4]
+            truth = est.target_truth_vector(g, target_twist.v_mps, target_twist.omega_radps)
+            self._err[i] = est.errors(r, truth)
+            self._p_robot[i] = p[:3, :3]
+            self._p_target[i] = p[3:, 3:]
+        else:
+            c["est_robot_x_m"][i], c["est_robot_y_m"][i], c["est_robot_theta_rad"][i] = odo_pose
+            c["est_robot_cov_xx_m2"][i], c["est_robot_cov_xy_m2"][i] = odo_cov[0, 0], odo_cov[0, 1]
+            c["est_robot_cov_yy_m2"][i] = odo_cov[1, 1]
+            c["est_robot_cov_thth_rad2"][i] = odo_cov[2, 2]
+        self.n = i + 1
+
+    def table(self) -> dict[str, np.ndarray]:
+        """The finished table: NEES filled in, every column trimmed to the rows written."""
+        n = self.n
+        if self._est is not None:
+            self.cols["nees_robot"][:n] = batched_nees(self._err[:n, :3], self._p_robot[:n])
+            self.cols["nees_target"][:n] = batched_nees(self._err[:n, 3:], self._p_target[:n])
+        return {c: v[:n].copy() for c, v in self.cols.items()}
