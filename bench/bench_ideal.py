@@ -27,17 +27,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tracker.core import (
-    runner,
-    scenario,  # noqa: E402
-)
+from tracker.core import runner, scenario  # noqa: E402
 
 #: (stage, [(file suffix, function name), ...]) -- cumulative times are summed.
 STAGES = (
     ("guidance", [("guidance.py", "command"), ("wheel_control.py", "twist_to_wheel_speeds")]),
     ("backend", [("backend.py", "step")]),
     ("odometry", [("odometry.py", "propagate")]),
-    ("filter", [("estimation.py", "predict"), ("estimation.py", "update")]),
+    ("filter", [("ekf.py", "predict"), ("ekf.py", "update")]),
     ("sensing", [("sensing.py", "measure"), ("sensing.py", "due")]),
     ("recording", [("runner.py", "record")]),
 )

@@ -37,12 +37,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from tracker.sinks import gl  # noqa: E402
+
+gl.choose_gl()  # before mujoco is imported
+
 from tracker.cli import SCENARIO_DIR  # noqa: E402
-from tracker.core import (
-    runner,
-    scenario,  # noqa: E402  (render first: MUJOCO_GL)
-)
-from tracker.sinks import render
+from tracker.core import runner, scenario  # noqa: E402
+from tracker.sinks import render  # noqa: E402
 
 TARGET_RATIO = 0.8
 

@@ -167,7 +167,10 @@ def test_bad_video_flags_on_compare_are_exit_2_before_any_run(tmp_path, capsys, 
 
 def test_cli_compare_writes_the_side_by_side_video_and_recording(tmp_path, capsys):
     """The README's newcomer command, on the short scenario: video, recording, and says so."""
-    try:  # sets MUJOCO_GL=egl before mujoco loads
+    from tracker.sinks import gl
+
+    gl.choose_gl()
+    try:
         from tracker.sinks import render
     except ImportError as exc:
         pytest.skip(str(exc))

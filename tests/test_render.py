@@ -15,8 +15,10 @@ from common import short_scenario
 from tracker import cli
 from tracker.cli import SCENARIO_DIR
 from tracker.core import runner, scenario
+from tracker.sinks import gl
 
-try:  # sets MUJOCO_GL=egl before mujoco loads
+gl.choose_gl()  # EGL unless MUJOCO_GL is set, before mujoco loads
+try:
     from tracker.sinks import render
 except ImportError as exc:  # its message says why no GL context can be made
     pytest.skip(str(exc), allow_module_level=True)

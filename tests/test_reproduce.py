@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2, norm
 
+from tracker.models import kinematics
 from tracker.studies import reproduce as rp
 
 N_SAMPLES = 20_000
@@ -370,15 +371,15 @@ def test_ekf_redo_is_consistent_by_seeded_monte_carlo():
 def test_ekf_redo_jacobians_by_finite_differences():
     x = np.array([0.3, -1.2, 2.9])
     u = np.array([0.45, 1.1])
-    fx, fu = rp._unicycle_jacobians(x, u)
+    fx, fu = kinematics.seed_step_jacobians(x, u)
     eps = 1e-6
     for j in range(3):
         dx = np.zeros(3)
         dx[j] = eps
-        num = (rp._unicycle_step(x + dx, u) - rp._unicycle_step(x - dx, u)) / (2 * eps)
+        num = (kinematics.seed_step(x + dx, u) - kinematics.seed_step(x - dx, u)) / (2 * eps)
         np.testing.assert_allclose(fx[:, j], num, rtol=1e-5, atol=1e-8)
     for j in range(2):
         du = np.zeros(2)
         du[j] = eps
-        num = (rp._unicycle_step(x, u + du) - rp._unicycle_step(x, u - du)) / (2 * eps)
+        num = (kinematics.seed_step(x, u + du) - kinematics.seed_step(x, u - du)) / (2 * eps)
         np.testing.assert_allclose(fu[:, j], num, rtol=1e-5, atol=1e-8)

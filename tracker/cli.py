@@ -133,8 +133,11 @@ def _video_config(args, sc):
         if given:
             raise BadInput(f"{', '.join(given)}: only with --video")
         return None
+    from tracker.sinks import gl
+
+    gl.choose_gl()  # before anything imports mujoco
     try:
-        from tracker.sinks import render  # sets MUJOCO_GL before anything imports mujoco
+        from tracker.sinks import render
     except ImportError as exc:
         raise _NoVideo(str(exc)) from None
 

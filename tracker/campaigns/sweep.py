@@ -299,8 +299,8 @@ def run_trial(trial: Trial) -> dict:
     stride = nees_stride(sc.sim.control_dt_s)
     row_extra = {
         "nees_dt_s": stride * sc.sim.control_dt_s,
-        "nees_robot_dof": 3,
-        "nees_target_dof": 5 if sc.estimation.target_model == "ctrv" else 4,
+        "nees_robot_dof": sc.estimation.ROBOT_STATE_DIM,
+        "nees_target_dof": sc.estimation.target_state_dim,
     }
     try:
         result = runner.run(sc, trial.backend)

@@ -25,7 +25,7 @@ from tracker.models.maneuvers import Maneuver
 from tracker.models.odometry import DeadReckoning, EncoderOdometry
 from tracker.models.sensing import RangeBearingSensor
 from tracker.models.wheel_control import twist_to_wheel_speeds
-from tracker.worlds.backend import Backend, IdealBackend, SimulationError
+from tracker.worlds.backend import Backend, SimulationError, make_backend, step_world
 
 __all__ = ["BACKENDS", "COLUMNS", "PHYSICS_COLUMNS", "RunResult", "make_backend", "rng_streams",
            "run", "step_world"]
@@ -36,29 +36,6 @@ def rng_streams(seed: int) -> dict[str, np.random.Generator]:
     names = ("maneuver", "sensor", "encoders", "estimator")
     children = np.random.SeedSequence(seed).spawn(len(names))
     return {n: np.random.default_rng(c) for n, c in zip(names, children, strict=True)}
-
-
-def make_backend(scenario: Scenario, name: str, encoder_rng: np.random.Generator) -> Backend:
-    """The world called ``name`` ("ideal" or "physics"; physics imports mujoco)."""
-    if name == "ideal":
-        return IdealBackend(scenario, encoder_rng)
-    if name == "physics":
-        from tracker.worlds.physics import MujocoBackend  # imports mujoco: only when asked for
-
-        return MujocoBackend(scenario, encoder_rng)
-    raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
-
-
-def step_world(world: Backend, command: WheelCommand, encoders: EncoderOdometry
-               ) -> tuple[BackendStep, float, float]:
-    """One control step of a world and what its encoders say: (report, d_left_m, d_right_m).
-
-    The step every driver of a world shares (this loop and UMBmark's square driver).
-    Raises :class:`~tracker.worlds.backend.SimulationError` when the world diverges.
-    """
-    step = world.step(command)
-    d_left, d_right = encoders.travel(step.encoder_left_ticks, step.encoder_right_ticks)
-    return step, d_left, d_right
 
 
 def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=None) -> RunResult:

@@ -156,6 +156,15 @@ class EstimationConfig:
     init_target_vel_sigma_mps: float = _f(0.2, gt=0.0)
     landmarks: tuple[LandmarkConfig, ...] = _f((), "known beacons the robot ranges to")
 
+    #: State dimension of the robot block of the filter: x, y, theta.
+    ROBOT_STATE_DIM = 3
+
+    @property
+    def target_state_dim(self) -> int:
+        """Dimension of the filter's target block: 4 for cv (x, y, vx, vy), 5 for ctrv
+        (x, y, theta, v, omega)."""
+        return 5 if self.target_model == "ctrv" else 4
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PatchConfig:

@@ -240,7 +240,7 @@ class JointEstimator:
         self._R = np.diag([max(sr, 1e-6) ** 2, max(sb, 1e-6) ** 2])
         self.gate = float(chi2.ppf(est.gate_probability, 2))
         self.ctrv = est.target_model == "ctrv"
-        n = 8 if self.ctrv else 7
+        n = est.ROBOT_STATE_DIM + est.target_state_dim
         self.dim_x = n
 
         ps, ts = est.init_target_pos_sigma_m, est.init_target_vel_sigma_mps

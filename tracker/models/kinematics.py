@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from tracker.core.state import Pose2D, Twist2D, wrap_angle
 
 _SMALL_TURN_RAD = 1e-9
@@ -48,10 +50,36 @@ def integrate_seed(pose_world: Pose2D, twist_body: Twist2D, duration_s: float) -
     With omega = (theta_cmd - theta)/h this sets the heading instantly to theta_cmd
     and moves the robot v*h along it, as the seed's MATLAB loop does.
     """
-    th = pose_world.theta_rad + twist_body.omega_radps * duration_s
-    ds = twist_body.v_mps * duration_s
-    return Pose2D(pose_world.x_m + ds * math.cos(th), pose_world.y_m + ds * math.sin(th),
-                  wrap_angle(th))
+    return Pose2D(*_seed_move(pose_world.x_m, pose_world.y_m, pose_world.theta_rad,
+                              twist_body.v_mps * duration_s, twist_body.omega_radps * duration_s))
+
+
+def _seed_move(x: float, y: float, theta: float, ds: float, dth: float
+               ) -> tuple[float, float, float]:
+    th = theta + dth
+    return x + ds * math.cos(th), y + ds * math.sin(th), wrap_angle(th)
+
+
+def seed_step(pose: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """:func:`integrate_seed` by increments: turn by ``u[1]`` (rad), then move ``u[0]`` (m).
+
+    Args:
+      pose: (3,) [x_m, y_m, theta_rad]. Not modified.
+      u: (2,) [distance_m, turn_rad].
+
+    Returns:
+      A new (3,) pose.
+    """
+    return np.array(_seed_move(pose[0], pose[1], pose[2], u[0], u[1]))
+
+
+def seed_step_jacobians(pose: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """d seed_step / d pose (3x3) and d seed_step / d u (3x2)."""
+    th = pose[2] + u[1]
+    c, s = math.cos(th), math.sin(th)
+    fx = np.array([[1.0, 0.0, -u[0] * s], [0.0, 1.0, u[0] * c], [0.0, 0.0, 1.0]])
+    fu = np.array([[c, -u[0] * s], [s, u[0] * c], [0.0, 1.0]])
+    return fx, fu
 
 
 def integrate_euler(pose_world: Pose2D, twist_body: Twist2D, duration_s: float) -> Pose2D:

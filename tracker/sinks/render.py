@@ -24,7 +24,8 @@ is the same from 60 degrees; a camera of the model (``top_down``, ``robot_follow
 
 Frames go to ffmpeg (imageio-ffmpeg's binary, libx264) from a writer thread, so
 encoding overlaps rendering. Sinks observe: nothing here changes a run.
-``MUJOCO_GL`` is set to ``egl`` before mujoco is imported unless the user set it.
+GL is chosen by :func:`tracker.sinks.gl.choose_gl` (EGL unless the user set ``MUJOCO_GL``),
+called by the CLI before this module is imported and again before a renderer is made.
 """
 
 from __future__ import annotations
@@ -35,22 +36,18 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-_USER_GL = os.environ.get("MUJOCO_GL") or None  # an empty value counts as unset
-if _USER_GL is None:
-    os.environ["MUJOCO_GL"] = "egl"
-
 try:
-    import mujoco  # noqa: E402
+    import mujoco
 except Exception as _exc:  # a GL platform that cannot load fails inside mujoco's import
     raise ImportError(
         f"no OpenGL context for offscreen rendering: mujoco could not be imported with "
         f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} ({type(_exc).__name__}: {_exc}); "
         "unset MUJOCO_GL to use EGL, or install the platform's GL libraries") from _exc
-import numpy as np  # noqa: E402
+import numpy as np
 
-from tracker.core.run_data import RunResult  # noqa: E402
-from tracker.core.state import wrap_angle_array  # noqa: E402
-from tracker.sinks import overlay  # noqa: E402
+from tracker.core.run_data import RunResult
+from tracker.core.state import wrap_angle_array
+from tracker.sinks import gl, overlay
 
 CAMERAS = ("tracking", "oblique")  # and any camera named in the model
 DEFAULT_SIZE = (640, 480)
@@ -297,29 +294,10 @@ def check_camera(config: VideoConfig, scenario) -> None:
 # ---- GL ----------------------------------------------------------------------------
 
 
-def _gl_context_class():
-    """The GL context class mujoco.Renderer will use, switched to EGL if need be.
-
-    If mujoco was imported before this module (the physics world imports it) and the
-    user did not set MUJOCO_GL, mujoco chose GLFW, which needs a display; then use
-    EGL, as setting MUJOCO_GL=egl before the import would have.
-    """
-    from mujoco.rendering.classic import gl_context
-
-    chosen = getattr(gl_context, "_MUJOCO_GL", "egl")
-    if _USER_GL is None and chosen == "" and sys.platform.startswith("linux"):
-        try:
-            from mujoco.egl import GLContext
-        except (ImportError, AttributeError, OSError):
-            return getattr(gl_context, "GLContext", None)
-        gl_context.GLContext = GLContext
-    return getattr(gl_context, "GLContext", None)
-
-
 def make_renderer(model: mujoco.MjModel, width: int, height: int, *,
                   max_geom: int = 10000) -> mujoco.Renderer:
     """A ``mujoco.Renderer``, or RenderError saying why no GL context could be made."""
-    _gl_context_class()
+    gl.choose_gl()
     if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
         raise RenderError(
             f"video size {width}x{height} exceeds the model's offscreen buffer "

@@ -112,7 +112,7 @@ def moving_mean(t: np.ndarray, values: np.ndarray, window: int) -> tuple[np.ndar
 
 def target_dof(scenario) -> int:
     """Dimension of the filter's target block: 4 (cv) or 5 (ctrv)."""
-    return 5 if scenario.estimation.target_model == "ctrv" else 4
+    return scenario.estimation.target_state_dim
 
 
 @dataclass(frozen=True, slots=True)

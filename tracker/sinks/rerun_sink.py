@@ -124,7 +124,7 @@ def nees_bounds(dim: int, probability: float = 0.95) -> tuple[float, float]:
 
 
 def _target_state_dim(result: RunResult) -> int:
-    return 5 if result.scenario.estimation.target_model == "ctrv" else 4
+    return result.scenario.estimation.target_state_dim
 
 
 def _yaw_quaternions_xyzw(theta_rad: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from tracker.core.state import wrap_angle, wrap_angle_array
+from tracker.models import kinematics
 from tracker.studies import _seed_code
 
 # ---- the seed's numbers ------------------------------------------------------------
@@ -374,21 +375,6 @@ def kf_summary(cols: dict[str, np.ndarray], kf: dict[str, np.ndarray]) -> dict[s
 
 # ---- figs 12-14: the path-planning filter, literal and redone ------------------------
 
-def _unicycle_step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """The seed's motion: turn by u[1], then move u[0] along the new heading."""
-    th = x[2] + u[1]
-    return np.array([x[0] + u[0] * math.cos(th), x[1] + u[0] * math.sin(th), wrap_angle(th)])
-
-
-def _unicycle_jacobians(x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """d f / d x (3x3) and d f / d u (3x2) of :func:`_unicycle_step`."""
-    th = x[2] + u[1]
-    c, s = math.cos(th), math.sin(th)
-    fx = np.array([[1.0, 0.0, -u[0] * s], [0.0, 1.0, u[0] * c], [0.0, 0.0, 1.0]])
-    fu = np.array([[c, -u[0] * s], [s, u[0] * c], [0.0, 1.0]])
-    return fx, fu
-
-
 def _pose_residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
     y = np.asarray(z, dtype=float) - hx
     y[2] = wrap_angle(y[2])
@@ -422,7 +408,7 @@ def ekf_redo(motion: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarr
     truth = motion.copy()
     truth[:, 2] = wrap_angle_array(truth[:, 2])
     R = EKF_MEAS_VARIANCE * np.eye(3)
-    ekf = ModelEKF(3, 3, _unicycle_step)
+    ekf = ModelEKF(3, 3, kinematics.seed_step)
     sigma_u = np.diag([EKF_STEP_SIGMA_M**2, EKF_TURN_SIGMA_RAD**2])
     # An honest prior: the initial estimate is drawn from N(truth, P0).
     ekf.x = truth[1] + math.sqrt(EKF_P0_DIAG) * rng.standard_normal(3)
@@ -435,7 +421,7 @@ def ekf_redo(motion: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarr
         d = truth[k + 1, :2] - truth[k, :2]
         u_true = np.array([math.hypot(*d), wrap_angle(truth[k + 1, 2] - truth[k, 2])])
         u = u_true + rng.standard_normal(2) * (EKF_STEP_SIGMA_M, EKF_TURN_SIGMA_RAD)
-        fx, fu = _unicycle_jacobians(ekf.x, u)
+        fx, fu = kinematics.seed_step_jacobians(ekf.x, u)
         ekf.F, ekf.Q = fx, fu @ sigma_u @ fu.T
         ekf.predict(u=u)
         z = truth[k + 1] + rng.standard_normal(3) * math.sqrt(EKF_MEAS_VARIANCE)

@@ -50,7 +50,9 @@ import numpy as np
 from tracker.core.scenario import Scenario
 from tracker.core.state import BackendStep, Pose2D, Twist2D, WheelCommand, WheelSpeeds, wrap_angle
 from tracker.models import kinematics, odometry
+from tracker.models.odometry import EncoderOdometry
 from tracker.models.wheel_control import twist_to_wheel_speeds
+from tracker.worlds import backend as worlds
 from tracker.worlds.backend import IdealBackend
 
 DIRECTIONS = ("cw", "ccw")
@@ -104,9 +106,7 @@ class KinematicErrorBackend(IdealBackend):
 def make_backend(scenario: Scenario, world: str, encoder_rng: np.random.Generator):
     """The UMBmark world: "physics" (MuJoCo, errors in the model) or "ideal"."""
     if world == "physics":
-        from tracker.worlds.physics import MujocoBackend
-
-        return MujocoBackend(scenario, encoder_rng)
+        return worlds.make_backend(scenario, "physics", encoder_rng)
     if world == "ideal":
         return KinematicErrorBackend(scenario, encoder_rng)
     raise ValueError(f"world must be 'ideal' or 'physics', got {world!r}")
@@ -181,7 +181,9 @@ def drive_square(backend, scenario: Scenario, direction: str, calib: OdometryCal
     v_max = scenario.robot.speed_mps
     w_max = min(scenario.robot.max_turn_rate_radps, 1.0)
     r_belief, b_belief = backend.wheel_radius_m, backend.wheelbase_m
-    m_per_tick = 2.0 * math.pi * r_belief / scenario.odometry.ticks_per_rev
+    encoders = EncoderOdometry(wheel_radius_m=r_belief, ticks_per_rev=scenario.odometry.ticks_per_rev,
+                               left_scale=calib.left_scale, right_scale=calib.right_scale)
+    m_per_tick = encoders.metres_per_tick
     # Odometry resolves heading only to about one tick of one wheel (both wheels can
     # tick together, a jump of two): a turn ends within a little more than one tick.
     turn_done_rad = max(TURN_DONE_RAD, 1.05 * m_per_tick / calib.wheelbase_m)
@@ -189,7 +191,7 @@ def drive_square(backend, scenario: Scenario, direction: str, calib: OdometryCal
     s0 = backend.reset()
     start = s0.robot
     pose = np.zeros(3)  # odometry, start frame
-    last = (s0.encoder_left_ticks, s0.encoder_right_ticks)
+    encoders.reset(s0.encoder_left_ticks, s0.encoder_right_ticks)
     still = WheelCommand(robot=WheelSpeeds(0.0, 0.0), target=WheelSpeeds(0.0, 0.0))
     true_path, odo_path = [_to_start_frame(start, start)[:2]], [pose[:2].copy()]
     n = 0
@@ -199,11 +201,8 @@ def drive_square(backend, scenario: Scenario, direction: str, calib: OdometryCal
     failure = None
 
     def advance(cmd: WheelCommand):
-        nonlocal pose, last, n, step
-        step = backend.step(cmd)
-        d_left = (step.encoder_left_ticks - last[0]) * m_per_tick * calib.left_scale
-        d_right = (step.encoder_right_ticks - last[1]) * m_per_tick * calib.right_scale
-        last = (step.encoder_left_ticks, step.encoder_right_ticks)
+        nonlocal pose, n, step
+        step, d_left, d_right = worlds.step_world(backend, cmd, encoders)
         pose = odometry.step_pose(pose, d_left, d_right, calib.wheelbase_m)
         n += 1
         true_path.append(_to_start_frame(step.robot, start)[:2])

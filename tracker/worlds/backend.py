@@ -16,6 +16,7 @@ import numpy as np
 from tracker.core.scenario import Scenario
 from tracker.core.state import BackendStep, Pose2D, WheelCommand, WheelSpeeds
 from tracker.models import kinematics
+from tracker.models.odometry import EncoderOdometry
 from tracker.models.wheel_control import wheel_speeds_to_twist
 
 
@@ -127,3 +128,26 @@ class IdealBackend:
             robot=self._robot, target=self._target, encoder_left_ticks=left,
             encoder_right_ticks=right, gyro_z_radps=twist.omega_radps,
             wheel_speed_left_radps=w.left_radps, wheel_speed_right_radps=w.right_radps)
+
+
+def make_backend(scenario: Scenario, name: str, encoder_rng: np.random.Generator) -> Backend:
+    """The world called ``name`` ("ideal" or "physics"; physics imports mujoco)."""
+    if name == "ideal":
+        return IdealBackend(scenario, encoder_rng)
+    if name == "physics":
+        from tracker.worlds.physics import MujocoBackend  # imports mujoco: only when asked for
+
+        return MujocoBackend(scenario, encoder_rng)
+    raise ValueError(f"backend must be one of ('ideal', 'physics'), got {name!r}")
+
+
+def step_world(world: Backend, command: WheelCommand, encoders: EncoderOdometry
+               ) -> tuple[BackendStep, float, float]:
+    """One control step of a world and what its encoders say: (report, d_left_m, d_right_m).
+
+    The step every driver of a world shares (the runner's loop and UMBmark's square driver).
+    Raises :class:`~tracker.worlds.backend.SimulationError` when the world diverges.
+    """
+    step = world.step(command)
+    d_left, d_right = encoders.travel(step.encoder_left_ticks, step.encoder_right_ticks)
+    return step, d_left, d_right
