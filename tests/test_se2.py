@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.stats import binom, chi2
 
-from tracker.core import runner, scenario
+from tracker.core import run_data, runner, scenario
 from tracker.models import odometry, se2
 
 B = 0.3
@@ -171,7 +171,7 @@ def test_runner_writes_the_se2_covariance_and_the_coverage_metric():
     assert t["odo_cov_yy_m2"][-1] == pytest.approx(cov[1, 1], rel=1e-9)
     assert t["odo_cov_tt_rad2"][-1] == pytest.approx(cov[2, 2], rel=1e-9)
     assert t["odo_x_m"][-1] == pytest.approx(pose[0], abs=1e-9)
-    d2 = runner.dead_reckoning_mahalanobis2(t, "se2")
+    d2 = run_data.dead_reckoning_mahalanobis2(t, "se2")
     assert res.metrics["dead_reckoning_coverage95"] == pytest.approx(
         float(np.mean(d2[np.isfinite(d2)] <= chi2.ppf(0.95, 3))))
     ck = runner.run(scenario.with_overrides(sc, {"odometry.uncertainty": "chong_kleeman"}))
