@@ -79,7 +79,7 @@ def test_missing_and_unreadable_files(tmp_path, capsys):
     folder = tmp_path / "a_folder.toml"
     folder.mkdir()
     code, _, err = _main(["run", folder, "--out", out_dir], capsys)
-    assert code == 2 and "cannot read" in err and "a_folder.toml" in err
+    assert code == 2 and "a_folder.toml: is a directory" in err
     if os.geteuid() != 0:  # root reads anything
         locked = tmp_path / "locked.toml"
         locked.write_text(SHORT)
@@ -157,7 +157,7 @@ def test_validate_and_list(tmp_path, capsys):
     good = tmp_path / "good.toml"
     good.write_text(SHORT)
     code, out, _ = _main(["validate", good], capsys)
-    assert code == 0 and "ok (cli_short, 150 control steps of 0.02 s)" in out
+    assert code == 0 and "ok (cli_short, 150 control steps of 0.02 s; ideal and physics" in out
     bad = tmp_path / "bad.toml"
     bad.write_text("[robot]\nspeed_mps = 0\n")
     code, _, err = _main(["validate", good, bad], capsys)
@@ -181,5 +181,6 @@ def test_console_entry_point_exit_codes(tmp_path):
                            str(tmp_path / "o")], capture_output=True, text=True, timeout=120,
                           cwd=Path(__file__).resolve().parent.parent)
     assert proc.returncode == 2
-    assert "robot.wheelbase_m = -0.3: must be > 0" in proc.stderr
+    assert "robot.wheelbase_m = -0.3: must be >= 0.01 (allowed: a finite number >= 0.01" \
+        in proc.stderr
     assert "Traceback" not in proc.stderr and not (tmp_path / "o").exists()

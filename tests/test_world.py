@@ -1,5 +1,6 @@
 """The MuJoCo world: models, compile_model, and the physics backend's physics."""
 
+import dataclasses
 import math
 import re
 import subprocess
@@ -258,12 +259,17 @@ def test_gyro_and_wheel_speeds_report_a_spin():
 
 
 def test_divergence_raises_simulation_error(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # MuJoCo logs its warnings to ./MUJOCO_LOG.TXT
-    b = _backend({"physics": {"motor_torque_limit_Nm": 1e9}})
+    monkeypatch.chdir(tmp_path)  # MuJoCo's own handler would write ./MUJOCO_LOG.TXT
+    # 1e9 N m is beyond what validation allows (<= 1000): built around it, to diverge
+    sc = scenario.Scenario()
+    sc = dataclasses.replace(sc, physics=dataclasses.replace(sc.physics,
+                                                             motor_torque_limit_Nm=1e9))
+    b = world.MujocoBackend(sc, np.random.default_rng(0))
     b.reset()
     with pytest.raises(SimulationError, match=r"physics diverged .* mjWARN_BADQACC"):
         for _ in range(10):
             b.step(WheelCommand(robot=WheelSpeeds(1e9, -1e9), target=STILL))
+    assert list(tmp_path.iterdir()) == []  # no MUJOCO_LOG.TXT
 
 
 def test_lateral_velocity_shows_a_skid_on_ice():

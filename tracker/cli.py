@@ -1,4 +1,4 @@
-"""Command line: tracker run | compare | sweep | reproduce | validate | list.
+"""Command line: tracker run | compare | umbmark | reproduce | sweep | validate | keys | list.
 
 Exit codes: 0 done; 2 bad input (one message naming the file, key, value and what
 is allowed; nothing written); 1 a run that failed (its files are kept).
@@ -8,12 +8,19 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
+import os
+import re
 import sys
+import tempfile
 from pathlib import Path
 
 from tracker.core import scenario as scenario_mod
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+#: umbmark's options: runs per direction and the square's side (its budget is checked too).
+MAX_UMBMARK_RUNS = 100
+MAX_UMBMARK_SIDE_M = 100.0
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -22,16 +29,45 @@ class BadInput(Exception):
     """Raised for anything the user must fix; becomes one message and exit 2."""
 
 
+#: A bundled scenario's name: a file name in scenarios/, never a path.
+_BUNDLED_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_+-]*(\.[A-Za-z0-9_+-]+)*")
+#: Longest name a run folder gets from a scenario name.
+MAX_FOLDER_NAME = 100
+
+
+def _exists(path: Path) -> bool:
+    try:
+        return path.exists()
+    except (OSError, ValueError):  # a name too long, a NUL
+        return False
+
+
 def resolve_scenario_path(text: str) -> Path:
-    """A path, or the name of a bundled scenario (``tracker list`` shows them)."""
+    """A path, or the name of a bundled scenario (``tracker list`` shows them).
+
+    A bundled name is looked up only inside scenarios/ (no separators, no ``..``).
+    """
+    shown = text if text.isprintable() and len(text) <= 200 else repr(text[:200])
+    if not text.strip():
+        raise BadInput("scenario '': give a scenario file or a bundled scenario's name")
     path = Path(text)
-    if path.exists():
+    if _exists(path):
         return path
-    bundled = SCENARIO_DIR / f"{text.removesuffix('.toml')}.toml"
-    if bundled.exists():
-        return bundled
+    name = text.removesuffix(".toml")
+    if _BUNDLED_NAME.fullmatch(name):
+        bundled = SCENARIO_DIR / f"{name}.toml"
+        if bundled.parent.resolve() == SCENARIO_DIR.resolve() and bundled.is_file():
+            return bundled
     names = ", ".join(p.stem for p in bundled_scenarios())
-    raise BadInput(f"{text}: no such file, nor a bundled scenario (bundled: {names})")
+    raise BadInput(f"{shown}: no such file, nor a bundled scenario (bundled: {names})")
+
+
+def safe_folder_name(name: str) -> str:
+    """A scenario name as one folder name: letters, digits and ``_.+-`` kept, anything
+    else (separators, ``..``, spaces, control characters) as ``_``; at most
+    MAX_FOLDER_NAME characters, never hidden, never empty."""
+    safe = re.sub(r"[^A-Za-z0-9_.+-]", "_", name)[:MAX_FOLDER_NAME].lstrip(".")
+    return safe or "unnamed"
 
 
 def bundled_scenarios() -> list[Path]:
@@ -60,19 +96,80 @@ def load_scenario(text: str, overrides: dict | None = None) -> scenario_mod.Scen
     return sc
 
 
+def out_dir(args, default: str) -> Path:
+    """``--out`` checked (or ``default`` under runs/ when it is not given).
+
+    Raises:
+      BadInput: an empty or unusable path, an existing non-directory, or a place this
+        process cannot write (nothing is created here).
+    """
+    text = getattr(args, "out", None)
+    if text is None:
+        out = Path("runs") / default
+    else:
+        if not text.strip():
+            raise BadInput("--out '': give a directory")
+        out = Path(text)
+    check_out_dir(out)
+    return out
+
+
 def check_out_dir(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise BadInput(f"--out {out}: exists and is not a directory")
+    """Refuse an ``--out`` that cannot become a directory this process writes into."""
+    text = str(out)
+    if "\0" in text:
+        raise BadInput(f"--out {text!r}: holds a NUL character")
+    try:
+        if out.exists() and not out.is_dir():
+            raise BadInput(f"--out {out}: exists and is not a directory")
+        probe = out.absolute()
+        while not probe.exists():
+            probe = probe.parent
+    except OSError as exc:
+        raise BadInput(f"--out {out}: unusable path: {exc.strerror or exc}") from None
+    if any(len(part.encode()) > 255 for part in out.parts):
+        raise BadInput(f"--out {out}: a folder name is longer than 255 bytes")
+    if not probe.is_dir():
+        raise BadInput(f"--out {out}: {probe} is not a directory")
+    try:  # a real probe (os.access cannot see read-only mounts for root, nor ACLs)
+        os.rmdir(tempfile.mkdtemp(prefix=".tracker-probe-", dir=probe))
+    except OSError as exc:
+        raise BadInput(f"--out {out}: {probe} is not writable ({exc.strerror or exc})") from None
 
 
 # ---- commands -------------------------------------------------------------------
 
 
+def check_world(sc: scenario_mod.Scenario, source: str, backend: str) -> None:
+    """The rules a world adds (physics: the robot model carries the wheel geometry and
+    the wheel PI is stable). Raises BadInput naming the key."""
+    if backend != "physics":
+        return
+    import numpy as np
+
+    from tracker.worlds import physics as world
+
+    try:
+        world.MujocoBackend(sc, np.random.default_rng(0))
+    except (ValueError, scenario_mod.ScenarioError) as exc:
+        raise BadInput(f"{source}: the physics world cannot be built: {exc}") from None
+
+
 def cmd_validate(args) -> int:
+    worlds = ("ideal", "physics") if args.backend == "both" else (args.backend,)
     for text in args.scenarios:
         sc = load_scenario(text)
+        for w in worlds:
+            check_world(sc, text, w)
         print(f"{text}: ok ({sc.name}, {sc.n_control_steps} control steps of "
-              f"{sc.sim.control_dt_s} s)")
+              f"{sc.sim.control_dt_s} s; {' and '.join(worlds)} world)")
+    return EXIT_OK
+
+
+def cmd_keys(args) -> int:
+    from tracker.core import reference
+
+    sys.stdout.write(reference.markdown() if args.markdown else reference.text())
     return EXIT_OK
 
 
@@ -95,8 +192,7 @@ def _overrides(args) -> dict:
 
 def cmd_run(args) -> int:
     sc = load_scenario(args.scenario, _overrides(args))
-    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-{args.backend}"
-    check_out_dir(out)
+    out = out_dir(args, f"{safe_folder_name(sc.name)}-{args.backend}")
     video_cfg = _video_config(args, sc)  # checked before the run: bad flags write nothing
     if video_cfg is not None and args.quiet:
         video_cfg = dataclasses.replace(video_cfg, progress=False)
@@ -189,18 +285,12 @@ def _check_optional(flag: str, module: str, what: str) -> None:
 def cmd_compare(args) -> int:
     """Ideal and physics worlds, one seed (tracker.studies.compare): runs, comparison.json, report."""
     sc = load_scenario(args.scenario, _overrides(args))
-    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-compare"
-    check_out_dir(out)
+    out = out_dir(args, f"{safe_folder_name(sc.name)}-compare")
+    check_world(sc, args.scenario, "physics")  # geometry the physics model cannot carry
     video_cfg = _video_config(args, sc)
     if args.rrd:
         _check_optional("--rrd", "tracker.sinks.rerun_sink", "the rerun recording")
     from tracker.studies import compare
-    from tracker.worlds import physics as world
-
-    try:
-        world.compile_model(sc)  # geometry the physics model cannot carry is bad input
-    except ValueError as exc:
-        raise BadInput(f"{args.scenario}: the physics world cannot be built: {exc}") from None
     comp = compare.compare(sc, progress=None if args.quiet else
                            (lambda name: print(f"running {name} ...", file=sys.stderr)))
     extra_error = None
@@ -247,22 +337,23 @@ def cmd_compare(args) -> int:
 
 def cmd_umbmark(args) -> int:
     """UMBmark (tracker.studies.umbmark): square both ways, estimate Ed and Eb, correct, drive again."""
-    if args.runs < 1:
-        raise BadInput(f"--runs {args.runs}: must be >= 1")
-    if not args.side > 0:
-        raise BadInput(f"--side {args.side}: must be > 0 (metres)")
+    if not 1 <= args.runs <= MAX_UMBMARK_RUNS:
+        raise BadInput(f"--runs {args.runs}: must be an integer from 1 to {MAX_UMBMARK_RUNS}")
+    if not (math.isfinite(args.side) and 0.0 < args.side <= MAX_UMBMARK_SIDE_M):
+        raise BadInput(f"--side {args.side}: must be > 0 and <= {MAX_UMBMARK_SIDE_M:g} (metres)")
     sc = load_scenario(args.scenario, _overrides(args))
-    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-umbmark"
-    check_out_dir(out)
+    out = out_dir(args, f"{safe_folder_name(sc.name)}-umbmark")
     from tracker.studies import umbmark
 
-    if args.world == "physics":
-        from tracker.worlds import physics as world
-
-        try:
-            world.compile_model(sc)
-        except ValueError as exc:
-            raise BadInput(f"{args.scenario}: the physics world cannot be built: {exc}") from None
+    steps = 4 * args.runs * umbmark.square_max_steps(sc, args.side)  # 2 phases x 2 directions
+    physics_steps = steps * (sc.physics_steps_per_control if args.world == "physics" else 0)
+    if steps > scenario_mod.MAX_CONTROL_STEPS or physics_steps > scenario_mod.MAX_PHYSICS_STEPS:
+        raise BadInput(
+            f"--side {args.side} --runs {args.runs}: up to {steps} control steps "
+            f"({physics_steps} physics steps) exceed the run budget "
+            f"({scenario_mod.MAX_CONTROL_STEPS} control, {scenario_mod.MAX_PHYSICS_STEPS} "
+            "physics steps): a smaller square or fewer runs")
+    check_world(sc, args.scenario, args.world)
     res = umbmark.run_umbmark(sc, world=args.world, runs_per_direction=args.runs,
                               side_m=args.side, progress=None if args.quiet else
                               (lambda text: print(text, file=sys.stderr)))
@@ -283,8 +374,7 @@ def cmd_umbmark(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    out = Path(args.out)
-    check_out_dir(out)
+    out = out_dir(args, "reproduce")
     from tracker.studies.reproduce import reproduce
 
     reproduce(out)
@@ -298,22 +388,29 @@ def cmd_sweep(args) -> int:
 
     from tracker.campaigns import sweep
 
-    if args.trials < 1:
-        raise BadInput(f"--trials {args.trials}: must be >= 1")
-    if args.workers is not None and args.workers < 1:
-        raise BadInput(f"--workers {args.workers}: must be >= 1")
+    if not 1 <= args.trials <= sweep.MAX_TRIALS:
+        raise BadInput(f"--trials {args.trials}: must be an integer from 1 to {sweep.MAX_TRIALS}")
+    if args.workers is not None and not 1 <= args.workers <= sweep.MAX_WORKERS:
+        raise BadInput(f"--workers {args.workers}: must be an integer from 1 to "
+                       f"{sweep.MAX_WORKERS}")
     if args.scheduler is not None and args.workers is not None:
         raise BadInput("--workers and --scheduler: give one (the cluster has its own workers)")
     base = load_scenario(args.scenario)
     try:
+        if args.scheduler is not None:
+            sweep.check_scheduler(args.scheduler)
         axes = sweep.parse_vary(args.vary or [], base)
         campaign = sweep.Campaign(base=base, axes=axes, trials=args.trials,
                                   backends=sweep.backends_of(args.backend))
+        campaign.check_size()
+        out = out_dir(args, f"sweep-{safe_folder_name(base.name)}")
+        if args.backend != "ideal":
+            for values in sweep.grid(axes):  # the physics world's own rules, per cell
+                cell = scenario_mod.with_overrides(base, values, source="--vary")
+                check_world(cell, f"{args.scenario} ({sweep.cell_text(values) or 'base'})",
+                            "physics")
         campaign.plan()  # validates every cell before anything is written
-        out = Path(args.out) if args.out else Path("runs") / f"sweep-{base.name}"
         sweep.check_out_dir(out, campaign)
-        if args.scheduler is not None and not args.scheduler.startswith(("tcp://", "tls://")):
-            raise sweep.SweepInputError(f"--scheduler {args.scheduler!r}: expected tcp://HOST:PORT")
         outcome = sweep.run_campaign(campaign, out, workers=args.workers or os.cpu_count(),
                                      scheduler=args.scheduler, progress=not args.quiet)
     except sweep.SweepInputError as exc:
@@ -335,11 +432,18 @@ def cmd_sweep(args) -> int:
     return EXIT_OK
 
 
+def _camera_name(text: str) -> str:
+    if not text.strip() or not text.isprintable() or len(text) > 100:
+        raise argparse.ArgumentTypeError(f"{text!r}: a camera name (tracking, oblique, or a "
+                                         "camera of the model)")
+    return text
+
+
 def _add_video_args(s: argparse.ArgumentParser, video_help: str) -> None:
     s.add_argument("--video", action="store_true", help=video_help)
     s.add_argument("--video-size", metavar="WxH", help="video size (default 640x480)")
     s.add_argument("--fps", type=float, help="video frames per second (default 30)")
-    s.add_argument("--camera", help="tracking (default: top-down, follows both), oblique, "
+    s.add_argument("--camera", type=_camera_name, help="tracking (default: top-down, follows both), oblique, "
                    "or a camera of the model (top_down, robot_follow, target_follow)")
     s.add_argument("--shadows", action="store_true",
                    help="shadows and reflections in the video (about 5x slower)")
@@ -407,9 +511,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sweep)
 
-    s = sub.add_parser("validate", help="check scenario files")
-    s.add_argument("scenarios", nargs="+")
+    s = sub.add_parser("validate", help="check scenario files (every rule, both worlds)")
+    s.add_argument("scenarios", nargs="+", help="scenario files or bundled names")
+    s.add_argument("--backend", choices=("ideal", "physics", "both"), default="both",
+                   help="the worlds whose rules apply (default both)")
     s.set_defaults(func=cmd_validate)
+
+    s = sub.add_parser("keys", help="every scenario key: unit, default, allowed values, "
+                       "meaning (docs/scenarios.md)")
+    s.add_argument("--markdown", action="store_true",
+                   help="as docs/scenarios.md (a table per scenario table)")
+    s.set_defaults(func=cmd_keys)
 
     s = sub.add_parser("list", help="the bundled scenarios, a line each")
     s.set_defaults(func=cmd_list)
@@ -430,6 +542,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # a full disk, a folder made read-only under us
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: cannot write: {where}{exc.strerror or exc}", file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

@@ -21,6 +21,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter  # noqa: E402
 
+from tracker.core import safe_io  # noqa: E402
+
 MAX_FACETS = 8
 MAX_NEES_PANELS = 12
 PAGE_CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
@@ -49,7 +51,8 @@ def _cell_label(values: dict) -> str:
 
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    with safe_io.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
     return path
 
@@ -361,7 +364,5 @@ def write_sweep_report(summary: dict, out_dir: str | Path) -> Path:
         "<p>Numbers: <code>summary.json</code>; one row per trial: <code>results.parquet</code>; "
         "base scenario: <code>scenario.toml</code>.</p></body></html>")
     path = out_dir / "report.html"
-    tmp = path.with_suffix(".html.tmp")
-    tmp.write_text(doc, encoding="utf-8")
-    tmp.replace(path)
+    safe_io.write_text(path, doc)
     return path

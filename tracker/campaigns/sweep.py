@@ -50,6 +50,7 @@ import json
 import math
 import multiprocessing
 import os
+import re
 import signal
 import sys
 import threading
@@ -78,6 +79,14 @@ CAMPAIGN_FILE = "sweep.json"
 FLUSH_EVERY_S = 10.0
 #: Trials per Dask task (at most).
 DASK_CHUNK = 4
+#: A campaign's budget: trials per cell, values a range may expand to, cells, trials in
+#: all (a planned trial holds its scenario, ~2 kB, so 200,000 is ~0.4 GB; at the
+#: measured 15-30 trials/s on two cores that is 2-4 hours), local worker processes.
+MAX_TRIALS = 100_000
+MAX_RANGE_COUNT = 10_000
+MAX_CELLS = 10_000
+MAX_PLANNED_TRIALS = 200_000
+MAX_WORKERS = 256
 INSTALL_CLUSTER = "pip install 'tracker[cluster]'  (or: pip install 'dask[distributed]')"
 
 
@@ -119,8 +128,11 @@ def _parse_range(key: str, item: str) -> list:
     except ValueError:
         raise SweepInputError(f"--vary {key}: {item!r}: a range is start:stop:count "
                               "(two numbers and a whole count)") from None
-    if count < 1:
-        raise SweepInputError(f"--vary {key}: {item!r}: count must be >= 1")
+    if not (math.isfinite(start) and math.isfinite(stop)):
+        raise SweepInputError(f"--vary {key}: {item!r}: start and stop must be finite")
+    if not 1 <= count <= MAX_RANGE_COUNT:
+        raise SweepInputError(f"--vary {key}: {item!r}: count must be from 1 to "
+                              f"{MAX_RANGE_COUNT}")
     values = np.linspace(start, stop, count) if count > 1 else np.array([start])
     ints = all(p.strip().lstrip("+-").isdigit() for p in parts[:2])
     if ints and np.all(values == np.round(values)):
@@ -166,6 +178,8 @@ def parse_vary(texts: Sequence[str], base: Scenario) -> tuple[Axis, ...]:
             if not item:
                 raise SweepInputError(f"--vary {text!r}: empty value")
             raw.extend(_parse_range(key, item) if item.count(":") == 2 else [parse_value(item)])
+            if len(raw) > MAX_RANGE_COUNT:
+                raise SweepInputError(f"--vary {key}: more than {MAX_RANGE_COUNT} values")
         values = []
         for v in raw:
             sc = scenario_mod.with_overrides(base, {key: v}, source=f"--vary {key}")
@@ -233,8 +247,22 @@ class Campaign:
     trials: int
     backends: tuple[str, ...]
 
+    def check_size(self) -> None:
+        """Refuse a campaign beyond MAX_CELLS cells or MAX_PLANNED_TRIALS trials."""
+        cells = math.prod(len(a.values) for a in self.axes)
+        if cells > MAX_CELLS:
+            raise SweepInputError(f"--vary: {cells} cells (" + " x ".join(
+                f"{len(a.values)} {a.key}" for a in self.axes) + f") exceed {MAX_CELLS}")
+        total = cells * len(self.backends) * self.trials
+        if total > MAX_PLANNED_TRIALS:
+            raise SweepInputError(
+                f"--trials {self.trials}: {cells} cells x {len(self.backends)} backend(s) x "
+                f"{self.trials} trials = {total} trials exceed the campaign budget of "
+                f"{MAX_PLANNED_TRIALS}")
+
     def plan(self) -> list[Trial]:
         """Every trial of the campaign, validated (raises ScenarioError on a bad cell)."""
+        self.check_size()
         out = []
         for values in grid(self.axes):
             cell = cell_text(values)
@@ -362,9 +390,10 @@ def read_results(path: str | Path) -> list[dict]:
 def _write_parquet_atomic(table, path: Path) -> None:
     import pyarrow.parquet as pq
 
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    from tracker.core import safe_io
+
+    with safe_io.atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
 
 
 class ResultStore:
@@ -406,7 +435,10 @@ class ResultStore:
     def add(self, row: dict) -> None:
         if self._fh is None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            self._fh = open(self.journal, "a", encoding="utf-8")  # noqa: SIM115 - kept open
+            # O_NOFOLLOW: a symlink planted under the journal's name is refused, not followed
+            fd = os.open(self.journal, os.O_WRONLY | os.O_APPEND | os.O_CREAT
+                         | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0), 0o666)
+            self._fh = open(fd, "a", encoding="utf-8")  # noqa: SIM115 - kept open
         self._fh.write(_encode_row(row) + "\n")
         self._fh.flush()
         self.rows[row["trial_id"]] = row
@@ -512,6 +544,14 @@ def _run_pool(todo: Sequence[Trial], workers: int, on_row: Callable[[dict], None
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def check_scheduler(address: str) -> None:
+    """Refuse a --scheduler that is not ``tcp://HOST:PORT`` (or tls://) before connecting."""
+    m = re.fullmatch(r"(tcp|tls)://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):([0-9]{1,5})", address)
+    if m is None or not 1 <= int(m.group(3)) <= 65535:
+        raise SweepInputError(f"--scheduler {address!r}: expected tcp://HOST:PORT (or "
+                              "tls://HOST:PORT), e.g. tcp://127.0.0.1:8786")
 
 
 def connect(scheduler: str):

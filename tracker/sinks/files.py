@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
+from tracker.core import safe_io
 from tracker.core import scenario as scenario_mod
 from tracker.core.run_data import RunResult
 
@@ -27,23 +27,19 @@ def _json_safe(value):
 
 
 def write_json(path: Path, data: dict) -> None:
-    """JSON with non-finite numbers as null, written atomically (temp file, rename)."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(_json_safe(data), indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    """JSON with non-finite numbers as null, written atomically (tracker.core.safe_io)."""
+    safe_io.write_text(path, json.dumps(_json_safe(data), indent=2) + "\n")
 
 
 def write_csv(path: Path, table: dict[str, np.ndarray]) -> None:
     """One row per control step, header first; empty cells for NaN."""
     names = list(table)
     data = np.column_stack([table[n] for n in names])
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
+    with safe_io.atomic_open(path, "w") as fh:
         fh.write(",".join(names) + "\n")
         for row in data:
             fh.write(",".join("" if not math.isfinite(v) else f"{v:.12g}" for v in row))
             fh.write("\n")
-    os.replace(tmp, path)
 
 
 def read_csv(path: Path) -> dict[str, np.ndarray]:

@@ -172,20 +172,38 @@ class VideoStats:
         return self.n_frames / self.wall_time_s if self.wall_time_s > 0 else math.inf
 
 
+def offscreen_limit() -> tuple[int, int]:
+    """The largest frame (width, height) the scene's offscreen buffer holds.
+
+    Read from ``<visual><global offwidth offheight>`` of models/scene.xml (MuJoCo's
+    default, 640x480, where the scene does not say).
+    """
+    import xml.etree.ElementTree as ET
+
+    from tracker.worlds import physics as world
+
+    node = ET.parse(world.SCENE_XML).getroot().find("visual/global")
+    get = (lambda k, d: int(node.get(k, d))) if node is not None else (lambda k, d: d)
+    return get("offwidth", 640), get("offheight", 480)
+
+
 def parse_size(text: str) -> tuple[int, int]:
-    """"WxH" -> (width, height).
+    """"WxH" -> (width, height) of one video panel.
 
     Raises:
-      ValueError: not two positive even integers joined by 'x'.
+      ValueError: not two even integers joined by 'x', between 16 and the scene's
+        offscreen buffer (:func:`offscreen_limit`).
     """
-    parts = text.lower().split("x")
+    parts = text.strip().lower().split("x")
     try:
         w, h = (int(p) for p in parts)
     except ValueError:
         raise ValueError(f"--video-size {text!r}: expected WIDTHxHEIGHT such as 640x480") from None
-    if w < 16 or h < 16 or w % 2 or h % 2 or w > 3840 or h > 2160:
-        raise ValueError(f"--video-size {text!r}: width and height must be even, "
-                         "between 16 and 3840x2160")
+    max_w, max_h = offscreen_limit()
+    if w < 16 or h < 16 or w % 2 or h % 2 or w > max_w or h > max_h:
+        raise ValueError(f"--video-size {text!r}: width and height must be even, from 16x16 "
+                         f"to {max_w}x{max_h} (the offscreen buffer of models/scene.xml, "
+                         "<visual><global offwidth offheight>)")
     return w, h
 
 
@@ -928,7 +946,8 @@ class H264Writer:
         cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-loglevel", "error", "-y",
                "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}",
                "-r", str(fps), "-i", "pipe:0", "-an", "-c:v", "libx264", "-pix_fmt", "yuv420p",
-               *config.ffmpeg_output_params(), "-movflags", "+faststart", str(path)]
+               *config.ffmpeg_output_params(), "-movflags", "+faststart", "-f", "mp4",
+               str(path)]
         self._log = tempfile.TemporaryFile()
         try:
             self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE,
@@ -1053,8 +1072,10 @@ def write_video(results: list[RunResult] | RunResult, path: str | os.PathLike,
 
     config = config or VideoConfig()
     results = [results] if isinstance(results, RunResult) else list(results)
+    from tracker.core import safe_io
+
     path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    tmp = safe_io.temp_name(path)  # exclusive, unpredictable: ffmpeg overwrites only it
     t0 = time.perf_counter()
     vr = VideoRenderer(results, config, labels)
     total = vr.n_frames if n_frames is None else min(n_frames, vr.n_frames)
@@ -1065,6 +1086,7 @@ def write_video(results: list[RunResult] | RunResult, path: str | os.PathLike,
             finish=vr.finish_frame)
     except BaseException:
         vr.close()
+        tmp.unlink(missing_ok=True)
         raise
     try:
         bar = tqdm(total=total, unit="frame", desc=f"video {path.name}",
@@ -1096,6 +1118,7 @@ def write_video(results: list[RunResult] | RunResult, path: str | os.PathLike,
         raise
     finally:
         vr.close()
+    os.chmod(tmp, safe_io.FILE_MODE)
     os.replace(tmp, path)
     wall = time.perf_counter() - t0
     return VideoStats(path=path, n_frames=total, width=config.width * len(results),

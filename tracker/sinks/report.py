@@ -36,6 +36,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Ellipse, Patch
 from scipy.stats import chi2
 
+from tracker.core import safe_io
 from tracker.core import scenario as scenario_mod
 from tracker.core.run_data import PHYSICS_COLUMNS, RunResult
 from tracker.core.state import wrap_angle_array
@@ -879,7 +880,10 @@ def write_plots(result: RunResult, out_dir: Path) -> dict[str, Path]:
         path = plots / f"{spec.name}.png"
         try:
             fig = spec.build(result)
-            fig.savefig(path, dpi=DPI, facecolor="white")
+            with safe_io.atomic_path(path) as tmp:
+                fig.savefig(tmp, format="png", dpi=DPI, facecolor="white")
+        except OSError:  # a full disk or a lost folder fails the writing, not one plot
+            raise
         except Exception as exc:  # a report of a broken run must still be written
             out[spec.name] = f"{type(exc).__name__}: {exc}"
             continue
@@ -1243,7 +1247,5 @@ def write_run_report(result: RunResult, out_dir: Path) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     plots = write_plots(result, out_dir)
     path = out_dir / "report.html"
-    tmp = path.with_suffix(".html.tmp")
-    tmp.write_text(run_report_html(result, plots), encoding="utf-8")
-    tmp.replace(path)
+    safe_io.write_text(path, run_report_html(result, plots))
     return path

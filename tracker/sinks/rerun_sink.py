@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
+from tracker.core import safe_io
 from tracker.core import scenario as scenario_mod
 from tracker.core.run_data import RunResult
 from tracker.sinks import overlay
@@ -54,6 +55,8 @@ except ImportError as exc:  # pragma: no cover - rerun-sdk is a declared depende
     raise ImportError("--rrd needs rerun-sdk: pip install rerun-sdk") from exc
 
 APPLICATION_ID = "tracker"
+#: Longest wait (s) for rerun to encode a recording in memory before giving up.
+RECORDING_FLUSH_TIMEOUT_S = 120.0
 TIMELINES = ("step", "sim_time")
 
 #: Most times a growing path is re-logged, and most points it keeps (bounded file size).
@@ -365,8 +368,10 @@ def write_recording(results: Mapping[str, RunResult], path: str | os.PathLike, *
     Args:
       results: root name -> run, e.g. ``{"ideal": a, "physics": b}`` for a comparison
         (roots must be distinct, simple entity names).
-      path: the ``.rrd`` file to write (its directory must exist); written to a
-        temporary file first and renamed, so a failure leaves no half file.
+      path: the ``.rrd`` file to write (its directory must exist). The recording is
+        encoded in memory and written by :mod:`tracker.core.safe_io` (temporary file,
+        rename), so a full disk is an OSError here and leaves no half file; rerun's
+        own file writer (a thread that can fail on its own) is not used.
       recording_name: shown by the viewer; defaults to the scenario names.
 
     Returns:
@@ -381,12 +386,12 @@ def write_recording(results: Mapping[str, RunResult], path: str | os.PathLike, *
         if not root or "/" in root or root.strip() != root:
             raise ValueError(f"root {root!r} must be a simple entity name such as 'ideal'")
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     roots = list(results)
     physics_roots = [r for r, res in results.items() if "slip_left" in res.table]
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4(), send_properties=True)
     try:
-        rec.save(tmp, default_blueprint=blueprint(roots, physics_roots))
+        stream = rec.binary_stream()
+        rec.send_blueprint(blueprint(roots, physics_roots), make_active=False, make_default=True)
         names = sorted({res.scenario.name for res in results.values()})
         rec.send_recording_name(recording_name or f"{', '.join(names)} [{', '.join(roots)}]")
         for root, result in results.items():
@@ -394,10 +399,11 @@ def write_recording(results: Mapping[str, RunResult], path: str | os.PathLike, *
             log.log_static()
             log.log_world()
             log.log_signals()
-        rec.flush()
+        data = stream.read(flush=True, flush_timeout_sec=RECORDING_FLUSH_TIMEOUT_S) or b""
     finally:
         rec.disconnect()
-    os.replace(tmp, path)
+    data += stream.read(flush=False) or b""
+    safe_io.write_bytes(path, data)
     return path
 
 

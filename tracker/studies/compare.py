@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker.core import runner, slip
+from tracker.core import runner, safe_io, slip
 from tracker.core import scenario as scenario_mod
 from tracker.core.run_data import RunResult
 from tracker.core.scenario import Scenario
@@ -731,7 +731,10 @@ def write_figures(comp: Comparison, out_dir: Path) -> dict[str, Path | str]:
         path = plots / f"{name}.png"
         try:
             fig = build(comp)
-            fig.savefig(path, dpi=report.DPI, facecolor="white")
+            with safe_io.atomic_path(path) as tmp:
+                fig.savefig(tmp, format="png", dpi=report.DPI, facecolor="white")
+        except OSError:  # a full disk fails the writing, not one plot
+            raise
         except Exception as exc:  # noqa: BLE001 - the rest of the report must still be written
             out[name] = f"{type(exc).__name__}: {exc}"
             continue
@@ -957,9 +960,7 @@ def write_comparison(comp: Comparison, out_dir: Path, *, video=False,
     outputs.write_json(out_dir / "comparison.json", _json_ready(comp.data))
     plots = write_figures(comp, out_dir)
     path = out_dir / "report.html"
-    tmp = path.with_suffix(".html.tmp")
-    tmp.write_text(report_html(comp, plots), encoding="utf-8")
-    tmp.replace(path)
+    safe_io.write_text(path, report_html(comp, plots))
     main = {"ideal": comp.runs["ideal"], "physics": comp.runs["physics"]}
     if video:
         from tracker.sinks import render

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from tracker.core import safe_io
 from tracker.core.state import wrap_angle, wrap_angle_array
 from tracker.models import kinematics
 from tracker.studies import _seed_code
@@ -529,7 +530,8 @@ def _plt():
 
 
 def _save(fig, path: Path) -> None:
-    fig.savefig(path, dpi=110)
+    with safe_io.atomic_path(path) as tmp:
+        fig.savefig(tmp, format=Path(path).suffix.lstrip(".") or "png", dpi=110)
     _plt().close(fig)
 
 
@@ -1016,7 +1018,7 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
         f"{kp['robot']['ekf_consistency']['n_runs']} EKF runs per body for the NEES.</small></p>")
     add("</body></html>")
     out = out_dir / "report.html"
-    out.write_text("\n".join(s), encoding="utf-8")
+    safe_io.write_text(out, "\n".join(s))
     return out
 
 
@@ -1125,7 +1127,6 @@ def reproduce(out_dir: Path, *, progress: bool = True, n_samples: int = 1_000_00
     numbers = _jsonable(numbers)
     _log(progress, "report.html")
     write_report(out_dir, plots, numbers)
-    (out_dir / "reproduce.json").write_text(json.dumps(numbers, indent=2) + "\n",
-                                            encoding="utf-8")
+    safe_io.write_text(out_dir / "reproduce.json", json.dumps(numbers, indent=2) + "\n")
     _log(progress, f"done: {out_dir}")
     return numbers

@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tracker.core import safe_io
 from tracker.core.scenario import Scenario
 from tracker.core.state import BackendStep, Pose2D, Twist2D, WheelCommand, WheelSpeeds, wrap_angle
 from tracker.models import kinematics, odometry
@@ -164,6 +165,19 @@ def _to_start_frame(pose: Pose2D, start: Pose2D) -> np.ndarray:
                      wrap_angle(pose.theta_rad - start.theta_rad)])
 
 
+def square_max_steps(scenario: Scenario, side_m: float) -> int:
+    """Control steps after which :func:`drive_square` gives a square up (its budget).
+
+    The plan is four legs at ``robot.speed_mps``, four quarter turns at
+    ``min(robot.max_turn_rate_radps, 1)`` and eight settling pauses;
+    ``MAX_TIME_FACTOR`` times that, plus 200 steps.
+    """
+    v_max = scenario.robot.speed_mps
+    w_max = min(scenario.robot.max_turn_rate_radps, 1.0)
+    plan_s = 4 * side_m / v_max + 4 * (math.pi / 2) / w_max + 8 * SETTLE_S
+    return int(MAX_TIME_FACTOR * plan_s / scenario.sim.control_dt_s) + 200
+
+
 def drive_square(backend, scenario: Scenario, direction: str, calib: OdometryCalibration, *,
                  side_m: float, seed: int = 0) -> SquareRun:
     """Drive one square on odometry through the Backend protocol.
@@ -195,8 +209,7 @@ def drive_square(backend, scenario: Scenario, direction: str, calib: OdometryCal
     still = WheelCommand(robot=WheelSpeeds(0.0, 0.0), target=WheelSpeeds(0.0, 0.0))
     true_path, odo_path = [_to_start_frame(start, start)[:2]], [pose[:2].copy()]
     n = 0
-    plan_s = 4 * side_m / v_max + 4 * (math.pi / 2) / w_max + 8 * SETTLE_S
-    max_steps = int(MAX_TIME_FACTOR * plan_s / dt) + 200
+    max_steps = square_max_steps(scenario, side_m)
     step = s0
     failure = None
 
@@ -590,11 +603,12 @@ def write_result(res: UmbmarkResult, out_dir: Path) -> dict:
     scenario_mod.dump(res.scenario, out_dir / "scenario.toml")
     path: Path | str = out_dir / "plots" / "umbmark.png"
     try:
-        figure_returns(res).savefig(path, dpi=report.DPI, facecolor="white")
+        with safe_io.atomic_path(path) as tmp:
+            figure_returns(res).savefig(tmp, format="png", dpi=report.DPI, facecolor="white")
+    except OSError:  # a full disk fails the writing, not one plot
+        raise
     except Exception as exc:  # noqa: BLE001 - the report says the plot is missing
         path = f"{type(exc).__name__}: {exc}"
     html_path = out_dir / "report.html"
-    tmp = html_path.with_suffix(".html.tmp")
-    tmp.write_text(report_html(res, data, path), encoding="utf-8")
-    tmp.replace(html_path)
+    safe_io.write_text(html_path, report_html(res, data, path))
     return data

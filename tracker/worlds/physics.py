@@ -28,6 +28,7 @@ asked for (``tracker.core.runner.make_backend``).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from pathlib import Path
 
@@ -43,6 +44,7 @@ from tracker.worlds.backend import EncoderModel, SimulationError
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 SCENE_XML = MODELS_DIR / "scene.xml"
 ROBOT_XML = MODELS_DIR / "robot.xml"
+_LOG = logging.getLogger("tracker.mujoco")
 
 # ---- names in models/robot.xml (unprefixed) -------------------------------------
 CHASSIS_BODY = "chassis"
@@ -184,12 +186,30 @@ def _check_geometry(scenario: Scenario) -> None:
             f"model needs a wheelbase of at least {narrowest:.3f} m")
 
 
+def _mujoco_warning(message: str) -> None:
+    _LOG.debug("MuJoCo: %s", message)
+
+
+def keep_mujoco_log_out_of_cwd() -> None:
+    """Send MuJoCo's warnings to the ``tracker.mujoco`` logger (debug level).
+
+    MuJoCo's default warning handler prints and appends to ./MUJOCO_LOG.TXT in
+    whatever directory the process runs in; a diverged run's warning is already in
+    its SimulationError (the warning's name and count), so the text goes nowhere
+    unless that logger is configured. Process-wide (MuJoCo has one handler); called
+    by :func:`build_spec`, which every model this package makes goes through.
+    """
+    if mujoco.get_mju_user_warning() is not _mujoco_warning:
+        mujoco.set_mju_user_warning(_mujoco_warning)
+
+
 def build_spec(scenario: Scenario) -> mujoco.MjSpec:
     """The scene of a scenario as an (uncompiled) MjSpec; see :func:`compile_model`.
 
     Raises:
       tracker.core.scenario.ScenarioError: wheel geometry models/robot.xml cannot carry.
     """
+    keep_mujoco_log_out_of_cwd()
     _check_geometry(scenario)
     phys, robot, target = scenario.physics, scenario.robot, scenario.target
     spec = mujoco.MjSpec.from_file(str(SCENE_XML))
