@@ -167,7 +167,7 @@ def cell_summary(rows: Sequence[dict], values: dict, backend: str) -> dict:
 
 def summarize(rows: Sequence[dict], campaign, *, complete: bool) -> dict:
     """summary.json: the campaign, then one entry per cell and backend (grid order)."""
-    from tracker.campaigns.sweep import cell_text, grid
+    from tracker.campaigns.plan import cell_text, grid
 
     by_cell: dict[tuple[str, str], list[dict]] = {}
     for r in rows:

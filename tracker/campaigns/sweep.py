@@ -62,6 +62,7 @@ from typing import Any
 
 import numpy as np
 
+from tracker.campaigns.plan import cell_text, grid  # noqa: F401  (sweep.grid, sweep.cell_text)
 from tracker.core import scenario as scenario_mod
 from tracker.core.scenario import Scenario, ScenarioError
 
@@ -191,18 +192,6 @@ def parse_vary(texts: Sequence[str], base: Scenario) -> tuple[Axis, ...]:
             values.append(got)
         axes.append(Axis(key=key, values=tuple(values)))
     return tuple(axes)
-
-
-def grid(axes: Sequence[Axis]) -> list[dict]:
-    """The cells: every combination of axis values, first axis slowest."""
-    keys = [a.key for a in axes]
-    return [dict(zip(keys, combo, strict=True))
-            for combo in itertools.product(*(a.values for a in axes))]
-
-
-def cell_text(values: dict) -> str:
-    """Canonical text of a cell: ``key=value`` sorted by key, values JSON-spelt."""
-    return ";".join(f"{k}={json.dumps(values[k])}" for k in sorted(values))
 
 
 def trial_seed(base_seed: int, values: dict, trial: int) -> int:

@@ -25,7 +25,8 @@ from tracker.models.maneuvers import Maneuver
 from tracker.models.odometry import DeadReckoning, EncoderOdometry
 from tracker.models.sensing import RangeBearingSensor
 from tracker.models.wheel_control import twist_to_wheel_speeds
-from tracker.worlds.backend import Backend, SimulationError, make_backend, step_world
+from tracker.worlds import make_backend
+from tracker.worlds.backend import Backend, SimulationError, step_world
 
 __all__ = ["BACKENDS", "COLUMNS", "PHYSICS_COLUMNS", "RunResult", "make_backend", "rng_streams",
            "run", "step_world"]

@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from tracker.core.state import Twist2D, WheelSpeeds
 
 
@@ -121,6 +123,24 @@ def _require_control():
         raise ImportError("the wheel-speed PI design needs python-control: "
                           "pip install 'control>=0.10.1'") from exc
     return control
+
+
+def step_response(plant: WheelPlant, gains: PIGains, timepts: np.ndarray, *,
+                  free_wheel: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Unit step response of the sampled closed loop (python-control).
+
+    Args:
+      plant, gains: as :func:`pi_loop`.
+      timepts: (n,) sample times (s), multiples of the controller period.
+      free_wheel: the wheel's own inertia alone (a tyre that slips).
+
+    Returns:
+      (t_s, wheel speed / target), both (n,).
+    """
+    ct = _require_control()
+    _loop, closed = pi_loop(plant, gains, free_wheel=free_wheel)
+    resp = ct.step_response(closed, timepts=timepts)
+    return np.asarray(resp.time), np.squeeze(resp.outputs)
 
 
 def pi_loop(plant: WheelPlant, gains: PIGains, *, free_wheel: bool = False):

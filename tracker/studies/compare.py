@@ -111,13 +111,9 @@ def no_slip_friction(scenario: Scenario) -> float:
     half of it here); ``NO_SLIP_MARGIN`` covers load transfer in hard launches and
     turns and the casters' share.
     """
-    import mujoco
+    from tracker.worlds.physics import robot_weight_N
 
-    from tracker.worlds.physics import ROBOT_PREFIX, compile_model
-
-    model = compile_model(scenario)
-    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, ROBOT_PREFIX + "chassis")
-    weight_per_wheel = 0.5 * float(model.body_subtreemass[body]) * abs(float(model.opt.gravity[2]))
+    weight_per_wheel = 0.5 * robot_weight_N(scenario)
     radius = scenario.robot.wheel_radius_m
     return NO_SLIP_MARGIN * scenario.physics.motor_torque_limit_Nm / (weight_per_wheel * radius)
 
@@ -662,10 +658,9 @@ def figure_nees(comp: Comparison):
 
 
 def figure_controller(comp: Comparison):
-    from tracker.models.wheel_control import _require_control, pi_loop
+    from tracker.models.wheel_control import step_response
     from tracker.sinks import report
 
-    ct = _require_control()
     d = comp.design
     fig, axes = report.new_figure(9.5, 3.8, 1, top_in=0.35)
     ax = axes[0]
@@ -675,10 +670,8 @@ def figure_controller(comp: Comparison):
     tp = np.arange(int(round(horizon / dt)) + 1) * dt
     for free, color, label in ((False, "#1f6fb4", "rolling (design plant)"),
                                (True, "#e08a00", "tyre slipping (wheel inertia alone)")):
-        _loop, closed = pi_loop(d.plant, d.gains, free_wheel=free)
-        resp = ct.step_response(closed, timepts=tp)
-        ax.step(resp.time * 1e3, np.squeeze(resp.outputs), where="post", color=color, lw=1.3,
-                label=label)
+        t_s, y = step_response(d.plant, d.gains, tp, free_wheel=free)
+        ax.step(t_s * 1e3, y, where="post", color=color, lw=1.3, label=label)
     ax.axhline(1.0, color="#333333", lw=0.6)
     ax.axhspan(0.98, 1.02, color="#cccccc", alpha=0.4, lw=0, label="±2 % band")
     ax.axvline(d.settling_time_s * 1e3, color="#1f6fb4", ls=":", lw=1.0,

@@ -54,6 +54,7 @@ from tracker.models import kinematics, odometry
 from tracker.models.odometry import EncoderOdometry
 from tracker.models.wheel_control import twist_to_wheel_speeds
 from tracker.worlds import backend as worlds
+from tracker.worlds import make_backend as make_world
 from tracker.worlds.backend import IdealBackend
 
 DIRECTIONS = ("cw", "ccw")
@@ -107,7 +108,7 @@ class KinematicErrorBackend(IdealBackend):
 def make_backend(scenario: Scenario, world: str, encoder_rng: np.random.Generator):
     """The UMBmark world: "physics" (MuJoCo, errors in the model) or "ideal"."""
     if world == "physics":
-        return worlds.make_backend(scenario, "physics", encoder_rng)
+        return make_world(scenario, "physics", encoder_rng)
     if world == "ideal":
         return KinematicErrorBackend(scenario, encoder_rng)
     raise ValueError(f"world must be 'ideal' or 'physics', got {world!r}")

@@ -130,17 +130,6 @@ class IdealBackend:
             wheel_speed_left_radps=w.left_radps, wheel_speed_right_radps=w.right_radps)
 
 
-def make_backend(scenario: Scenario, name: str, encoder_rng: np.random.Generator) -> Backend:
-    """The world called ``name`` ("ideal" or "physics"; physics imports mujoco)."""
-    if name == "ideal":
-        return IdealBackend(scenario, encoder_rng)
-    if name == "physics":
-        from tracker.worlds.physics import MujocoBackend  # imports mujoco: only when asked for
-
-        return MujocoBackend(scenario, encoder_rng)
-    raise ValueError(f"backend must be one of ('ideal', 'physics'), got {name!r}")
-
-
 def step_world(world: Backend, command: WheelCommand, encoders: EncoderOdometry
                ) -> tuple[BackendStep, float, float]:
     """One control step of a world and what its encoders say: (report, d_left_m, d_right_m).

@@ -255,6 +255,13 @@ def compile_model(scenario: Scenario) -> mujoco.MjModel:
     return build_spec(scenario).compile()
 
 
+def robot_weight_N(scenario: Scenario) -> float:
+    """The robot's weight in the compiled model (N): its whole body tree's mass times g."""
+    model = compile_model(scenario)
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, ROBOT_PREFIX + CHASSIS_BODY)
+    return float(model.body_subtreemass[body]) * abs(float(model.opt.gravity[2]))
+
+
 def no_slip_variant(scenario: Scenario, friction: float = 5.0) -> Scenario:
     """The same scenario on a floor (and patches) too grippy for the motors to slip."""
     phys = scenario.physics
