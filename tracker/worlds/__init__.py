@@ -8,6 +8,7 @@ import numpy as np
 from tracker.core.scenario import Scenario
 from tracker.worlds.backend import Backend, IdealBackend
 
+
 def make_backend(scenario: Scenario, name: str, encoder_rng: np.random.Generator) -> Backend:
     """The world called ``name`` ("ideal" or "physics"; physics imports mujoco)."""
     if name == "ideal":
