@@ -72,8 +72,11 @@ def _check_slip_aware_and_slip(out):
     sa = data["slip_aware_odometry"]
     for world in ("ideal", "physics"):
         assert sa[world]["off"]["slip_aware"] is False and sa[world]["on"]["slip_aware"] is True
-        lo, hi = sa[world]["off"]["nees_mean_bounds"]
-        assert lo < 3.0 < hi
+        for which in ("off", "on"):
+            assert sa[world][which]["consistency_robot"] in ("honest", "optimistic", "pessimistic")
+            assert 0.0 <= sa[world][which]["consistency_robot_p"] <= 1.0
+    # The ideal world's filter is not cried wolf on (it was red in every NEES cell before).
+    assert sa["ideal"]["off"]["consistency_robot"] == "honest"
     # On the ice the slip-aware filter is no more overconfident than the nominal one.
     assert sa["physics"]["on"]["nees_robot_mean"] < sa["physics"]["off"]["nees_robot_mean"]
     # Slip is there on the ice band and gone on the floor that does not slip.

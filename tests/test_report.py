@@ -104,17 +104,20 @@ def test_embedded_images_are_valid_pngs_and_the_written_files(written):
 
 def test_consistency_flags_in_the_table(captured_run):
     checks = report.consistency_checks(captured_run)
-    n = int(np.sum(np.isfinite(captured_run.table["nees_robot"])))
-    lo, hi = report.nees_bounds(3, n)
-    assert checks["nees_robot_mean"].lo == pytest.approx(lo)
-    assert checks["nees_robot_mean"].hi == pytest.approx(hi)
-    # a made-up mean outside the bound is flagged, one inside is not
-    inside = dict(captured_run.metrics, nees_robot_mean=3.0, nis_mean=2.0, nees_target_mean=4.0)
-    outside = dict(inside, nees_robot_mean=30.0)
-    html_in = report.metrics_table({"run": inside}, checks={"run": checks})
-    html_out = report.metrics_table({"run": outside}, checks={"run": checks})
-    assert "OUTSIDE" not in html_in and html_in.count("within bounds") == 3
-    assert html_out.count("OUTSIDE 95 % BOUNDS") == 1
+    m = captured_run.metrics
+    for key, vkey in (("nees_robot_mean", "consistency_robot"),
+                      ("nees_target_mean", "consistency_target"), ("nis_mean", "consistency_nis")):
+        assert checks[key].verdict == m[vkey] and checks[key].p_value == m[f"{vkey}_p"]
+        assert checks[key].passes(m[key]) == (m[vkey] == "honest")
+    # The badge says the verdict; an optimistic one is flagged.
+    html = report.metrics_table({"run": m}, checks={"run": checks})
+    assert f'badge {"ok" if m["consistency_robot"] == "honest" else "bad"}">' \
+           f'{m["consistency_robot"]}' in html
+    bad = dict(checks, nees_robot_mean=dataclasses.replace(checks["nees_robot_mean"],
+                                                           verdict="optimistic", p_value=1e-4))
+    html = report.metrics_table({"run": m}, checks={"run": bad})
+    assert '<span class="badge bad">optimistic</span>' in html
+    assert "OUTSIDE" not in html and "effective samples" in html
 
 
 def test_metrics_table_columns_units_and_unknown_keys():
@@ -141,39 +144,6 @@ def test_html_page_is_self_contained_with_anchored_sections(tmp_path):
     assert "<title>A &amp; B</title>" in doc and "cap &lt;1&gt;" in doc
     assert 'href="#first-part"' in doc and 'id="first-part"' in doc
     assert report.embed_png(png).startswith('<img src="data:image/png;base64,iVBOR')
-
-
-# ---- chi-square bounds -------------------------------------------------------------
-
-
-def test_nees_bounds_match_closed_form_and_scipy_values():
-    # 2 dof: the chi-square CDF is 1 - exp(-x/2), so the quantile is -2 ln(1 - p).
-    lo, hi = report.nees_bounds(2, 1, 0.95)
-    assert lo == pytest.approx(-2 * math.log(0.975), rel=1e-12)
-    assert hi == pytest.approx(-2 * math.log(0.025), rel=1e-12)
-    # scipy.stats.chi2.ppf values, and Bar-Shalom et al. (2001) sec. 5.4.2's 3 dof x 50 runs
-    assert report.nees_bounds(3, 1) == pytest.approx((0.215795, 9.348404), rel=1e-5)
-    assert report.nees_bounds(4, 1) == pytest.approx((0.484419, 11.143287), rel=1e-5)
-    assert report.nees_bounds(3, 50) == pytest.approx((2.359690, 3.716009), rel=1e-5)
-    assert report.nees_bounds(2, 25) == pytest.approx((1.294295, 2.856808), rel=1e-5)
-    # many runs: mean -> dof +- 1.96 sqrt(2 dof / n) (central limit)
-    lo, hi = report.nees_bounds(3, 10_000)
-    half = 1.959964 * math.sqrt(6 / 10_000)
-    assert lo == pytest.approx(3 - half, rel=2e-4) and hi == pytest.approx(3 + half, rel=2e-4)
-    # 99 % is wider than 95 %
-    lo99, hi99 = report.nees_bounds(3, 1, 0.99)
-    assert lo99 < 0.215795 and hi99 > 9.348404
-
-
-@pytest.mark.parametrize(("args", "match"), [
-    ((3, 1, 1.0), r"probability must be in \(0, 1\)"),
-    ((3, 1, 0.0), r"probability must be in \(0, 1\)"),
-    ((3, 0, 0.95), r"n_runs must be >= 1"),
-    ((0, 1, 0.95), r"dof must be > 0"),
-])
-def test_nees_bounds_reject_bad_arguments(args, match):
-    with pytest.raises(ValueError, match=match):
-        report.nees_bounds(*args)
 
 
 def test_moving_mean_skips_nan_and_needs_full_windows():
@@ -220,11 +190,8 @@ def test_consistency_plot_has_chi_square_bound_lines(captured_run):
     levels = [ln.get_ydata()[0] for ln in robot_ax.get_lines() if len(ln.get_ydata()) == 2]
     assert any(v == pytest.approx(lo) for v in levels)
     assert any(v == pytest.approx(hi) for v in levels)
-    w_nees, w_nis = report.windows(captured_run)
-    wlo, whi = report.nees_bounds(4, w_nees)  # cv target: 4 dof
-    tlevels = [ln.get_ydata()[0] for ln in target_ax.get_lines() if len(ln.get_ydata()) == 2]
-    assert any(v == pytest.approx(wlo) for v in tlevels)
-    assert any(v == pytest.approx(whi) for v in tlevels)
+    verdict = captured_run.metrics["consistency_target"]
+    assert f"(expect 4): {verdict}, p = " in target_ax.get_title(loc="right")
     assert robot_ax.get_yscale() == "log"
     assert any("moving mean" in lab for lab in nis_ax.get_legend_handles_labels()[1])
 

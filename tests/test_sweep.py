@@ -265,11 +265,12 @@ def test_wilson_interval_is_ordered_and_clamped(n, data, probability):
 
 
 def test_nees_bounds_are_the_chi2_band():
-    lo, hi = sweep_stats.nees_bounds(50, 3)
+    # the bounds the sweep statistics use are consistency.nees_bounds(dof, n)
+    lo, hi = sweep_stats.nees_bounds(3, 50)
     assert lo == pytest.approx(chi2.ppf(0.025, 150) / 50)
     assert hi == pytest.approx(chi2.ppf(0.975, 150) / 50)
     assert lo < 3 < hi
-    lo1, hi1 = sweep_stats.nees_bounds(1, 4)
+    lo1, hi1 = sweep_stats.nees_bounds(4, 1)
     assert (lo1, hi1) == pytest.approx((0.4844, 11.1433), abs=1e-4)
 
 

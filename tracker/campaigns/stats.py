@@ -23,7 +23,9 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.stats import chi2, norm
+from scipy.stats import norm
+
+from tracker.estimation.consistency import nees_bounds
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
 #: Share of time steps inside the band at or above which the filter is called honest.
@@ -50,15 +52,6 @@ def wilson_interval(k: int, n: int, probability: float = 0.95) -> tuple[float, f
     lo = 0.0 if k == 0 else min(max(0.0, centre - half), p)
     hi = 1.0 if k == n else max(min(1.0, centre + half), p)
     return (lo, hi)
-
-
-def nees_bounds(n_trials, dof: int, probability: float = 0.95):
-    """Two-sided band of the NEES averaged over ``n_trials`` (scalar or array)."""
-    n = np.asarray(n_trials, dtype=float)
-    a = (1.0 - probability) / 2.0
-    lo = chi2.ppf(a, n * dof) / n
-    hi = chi2.ppf(1.0 - a, n * dof) / n
-    return lo, hi
 
 
 def distribution(values: Sequence[float]) -> dict | None:
@@ -107,7 +100,7 @@ def averaged_nees(series: Sequence[np.ndarray], dof: int, dt_s: float,
         return None
     total = np.where(finite, m, 0.0).sum(axis=0)
     mean = total[keep] / n[keep]
-    lo, hi = nees_bounds(n[keep], dof, probability)
+    lo, hi = nees_bounds(dof, n[keep], probability)
     inside = (mean >= lo) & (mean <= hi)
     above, below = mean > hi, mean < lo
     share_inside = float(inside.mean())

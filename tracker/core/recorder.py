@@ -39,6 +39,9 @@ class Recorder:
         self._extra_values = operator.attrgetter(*self._extra) if self._extra else None
         self._est = estimator
         if estimator is not None:
+            from tracker.estimation.consistency import relative_cov_elements
+
+            self._rel_cov = relative_cov_elements
             d = estimator.dim_x
             self._err = np.empty((n_rows, d))
             self._p_robot = np.empty((n_rows, 3, 3))
@@ -108,6 +111,8 @@ class Recorder:
             c["est_robot_cov_yy_m2"][i], c["est_robot_cov_thth_rad2"][i] = p[1, 1], p[2, 2]
             c["est_target_cov_xx_m2"][i], c["est_target_cov_xy_m2"][i] = p[3, 3], p[3, 4]
             c["est_target_cov_yy_m2"][i] = p[4, 4]
+            c["est_rel_cov_xx_m2"][i], c["est_rel_cov_xy_m2"][i], c["est_rel_cov_yy_m2"][i] = (
+                self._rel_cov(p))
             truth = est.target_truth_vector(g, target_twist.v_mps, target_twist.omega_radps)
             self._err[i] = est.errors(r, truth)
             self._p_robot[i] = p[:3, :3]

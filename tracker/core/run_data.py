@@ -45,6 +45,9 @@ COLUMNS = (
     # the rest of the dead-reckoning covariance, in the coordinates odometry.uncertainty
     # names (Cartesian for chong_kleeman, body exponential coordinates for se2)
     "odo_cov_xt_mrad", "odo_cov_yt_mrad", "odo_cov_tt_rad2",
+    # covariance of p_T - p_R from the joint covariance, cross terms included
+    # (tracker.estimation.consistency.relative_covariance)
+    "est_rel_cov_xx_m2", "est_rel_cov_xy_m2", "est_rel_cov_yy_m2",
 )
 #: The columns the physics world adds (it declares them: ``MujocoBackend.extra_columns``).
 PHYSICS_COLUMNS = ("slip_left", "slip_right", "torque_left_Nm", "torque_right_Nm",
@@ -188,6 +191,11 @@ def compute_metrics(scenario: Scenario, table: dict[str, np.ndarray], *,
         m["nis_mean"] = _nanmean_or_none(table["nis"])
         m["ellipse95_coverage_target"] = _ellipse_coverage(table, "target", tx, ty, chi2_95)
         m["n_observations"] = int(np.sum(np.isfinite(table["meas_range_m"])))
+        # verdicts, per-component NEES, the relative ellipse (imported here: the estimation
+        # package brings filterpy, which an ideal run without a filter never needs)
+        from tracker.estimation.consistency import run_consistency
+
+        m.update(run_consistency(table, target_dof=scenario.estimation.target_state_dim))
     m.update(slip.slip_metrics(table))  # physics only: {} without slip columns
     m.update(extras)
     return m

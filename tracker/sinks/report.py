@@ -13,8 +13,8 @@
 
 Building blocks for the comparison report (``tracker compare``): the axes-level
 ``plot_*`` functions draw one run onto a given matplotlib ``Axes`` (with a label
-prefix and a palette, so two runs can share one set of axes); ``nees_bounds`` and
-``chi2_interval`` give chi-square bounds; ``html_page``, ``embed_png``,
+prefix and a palette, so two runs can share one set of axes); chi-square bounds and the
+single-run verdict come from :mod:`tracker.estimation.consistency`; ``html_page``, ``embed_png``,
 ``figure_html``, ``metrics_table`` and ``scenario_html`` build the page.
 
 Figures are built with :class:`matplotlib.figure.Figure` directly (no pyplot, no
@@ -34,12 +34,13 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Ellipse, Patch
-from scipy.stats import chi2
 
 from tracker.core import safe_io
 from tracker.core import scenario as scenario_mod
 from tracker.core.run_data import PHYSICS_COLUMNS, RunResult
 from tracker.core.state import wrap_angle_array
+from tracker.estimation import consistency
+from tracker.estimation.consistency import chi2_interval, nees_bounds  # noqa: F401  (re-exported)
 from tracker.estimation.ekf import error_ellipse
 from tracker.sinks import plotting
 
@@ -55,47 +56,7 @@ ROBOT_DOF = 3
 NIS_DOF = 2
 
 
-# ---- chi-square bounds ------------------------------------------------------------
-
-
-def _check_probability(probability: float) -> None:
-    if not 0.0 < probability < 1.0:
-        raise ValueError(f"probability must be in (0, 1), got {probability}")
-
-
-def chi2_interval(dof: float, probability: float = PROBABILITY) -> tuple[float, float]:
-    """Two-sided interval that holds ``probability`` of a chi-square(dof) variable.
-
-    Returns (lo, hi) with P(X < lo) = P(X > hi) = (1 - probability) / 2.
-    """
-    _check_probability(probability)
-    if not dof > 0:
-        raise ValueError(f"dof must be > 0, got {dof}")
-    tail = 0.5 * (1.0 - probability)
-    return float(chi2.ppf(tail, dof)), float(chi2.ppf(1.0 - tail, dof))
-
-
-def nees_bounds(dof: int, n_runs: int = 1, probability: float = PROBABILITY) -> tuple[float, float]:
-    """Bounds on the average of ``n_runs`` independent NEES (or NIS) values of ``dof``.
-
-    For an honest filter each value is chi-square(dof), so n * mean is
-    chi-square(n * dof) (Bar-Shalom, Li & Kirubarajan 2001, sec. 5.4.2); the bounds
-    are that interval divided by n. ``n_runs = 1`` gives the single-value (pointwise)
-    bounds; the same formula bounds a time average over n samples if they are
-    independent (true of NIS, only roughly of NEES at consecutive steps).
-
-    Args:
-      dof: state (NEES) or measurement (NIS) dimension, > 0.
-      n_runs: number of values averaged, >= 1.
-      probability: in (0, 1).
-
-    Returns:
-      (lo, hi).
-    """
-    if n_runs < 1:
-        raise ValueError(f"n_runs must be >= 1, got {n_runs}")
-    lo, hi = chi2_interval(n_runs * dof, probability)
-    return lo / n_runs, hi / n_runs
+# ---- chi-square bounds and the single-run verdict: tracker.estimation.consistency ----
 
 
 def moving_mean(t: np.ndarray, values: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -118,17 +79,23 @@ def target_dof(scenario) -> int:
 
 @dataclass(frozen=True, slots=True)
 class Check:
-    """What a metric should be: a chi-square interval (lo, hi) or an expected value."""
+    """What a metric should be: the single-run verdict of its series, or an expected value.
+
+    ``verdict`` is one of consistency.VERDICTS (None: no test), with its p-value and
+    effective sample size; ``lo``, ``hi`` the interval of the mean the test accepts.
+    """
 
     lo: float | None = None
     hi: float | None = None
     expected: float | None = None
     note: str = ""
+    verdict: str | None = None
+    p_value: float | None = None
 
     def passes(self, value) -> bool | None:
-        if self.lo is None or value is None or not isinstance(value, int | float):
+        if self.verdict is None:
             return None
-        return bool(self.lo <= value <= self.hi)
+        return self.verdict == "honest"
 
 
 def windows(result: RunResult) -> tuple[int, int]:
@@ -138,25 +105,34 @@ def windows(result: RunResult) -> tuple[int, int]:
             max(5, round(WINDOW_S * sc.sensor.rate_hz)))
 
 
-def consistency_checks(result: RunResult, probability: float = PROBABILITY) -> dict[str, Check]:
-    """Chi-square bounds for the run's mean NEES and NIS, and the coverage targets.
+#: metric key -> (series column, the verdict's key in metrics.json)
+VERDICT_OF = {"nees_robot_mean": ("nees_robot", "consistency_robot"),
+              "nees_target_mean": ("nees_target", "consistency_target"),
+              "nis_mean": ("nis", "consistency_nis")}
 
-    A run's mean over n samples is bounded by ``nees_bounds(dof, n)``: the samples
-    are treated as independent, which is strict for NEES (consecutive steps are
-    correlated), so a small excursion is a hint and a large one a verdict.
+
+def consistency_checks(result: RunResult, probability: float = PROBABILITY) -> dict[str, Check]:
+    """The single-run verdict of the run's mean NEES and NIS, and the coverage targets.
+
+    Reads ``consistency_robot``, ``consistency_target``, ``consistency_nis`` and their
+    ``_p``, ``_n_eff`` from the metrics (computed by
+    :func:`tracker.estimation.consistency.run_consistency`, which accounts for the
+    autocorrelation of the series; see ``consistency.ASSUMPTION``).
     """
-    t = result.table
+    m = result.metrics
     out: dict[str, Check] = {}
-    for key, col, dof in (("nees_robot_mean", "nees_robot", ROBOT_DOF),
-                          ("nees_target_mean", "nees_target", target_dof(result.scenario)),
-                          ("nis_mean", "nis", NIS_DOF)):
-        n = int(np.sum(np.isfinite(t[col]))) if col in t else 0
-        if n:
-            lo, hi = nees_bounds(dof, n, probability)
-            out[key] = Check(lo=lo, hi=hi, expected=float(dof),
-                             note=f"{dof} dof, mean of {n} samples")
+    dofs = {"nees_robot_mean": ROBOT_DOF, "nees_target_mean": target_dof(result.scenario),
+            "nis_mean": NIS_DOF}
+    for key, (_col_name, vkey) in VERDICT_OF.items():
+        verdict = m.get(vkey)
+        if verdict is None:
+            continue
+        p, n_eff = m.get(f"{vkey}_p"), m.get(f"{vkey}_n_eff")
+        out[key] = Check(expected=float(dofs[key]), verdict=verdict, p_value=p,
+                         note=f"{dofs[key]} dof; p = {p:.2g}, {n_eff:.1f} effective samples")
     pct = f"{100 * probability:.0f} %"
-    for key in ("ellipse95_coverage_robot", "ellipse95_coverage_target"):
+    for key in ("ellipse95_coverage_robot", "ellipse95_coverage_target",
+                "ellipse95_coverage_relative"):
         out[key] = Check(expected=probability, note=f"expected about {pct}")
     return out
 
@@ -448,24 +424,27 @@ def _robust_limit(err: np.ndarray, sigma: np.ndarray | None) -> float | None:
 def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window: int,
                      title: str, probability: float = PROBABILITY, color: str = "#1f6fb4",
                      accepted: np.ndarray | None = None, label_prefix: str = "",
-                     window_label: str | None = None) -> dict | None:
-    """One NEES or NIS series on a log axis with its chi-square bounds.
+                     window_label: str | None = None,
+                     verdict: tuple[str, float, float] | None = None) -> dict | None:
+    """One NEES or NIS series on a log axis with its chi-square bounds and the verdict.
 
-    Draws the per-sample values, the single-sample (pointwise) ``probability`` bounds
-    of chi-square(dof), the trailing mean over ``window`` samples and its bound
-    (``nees_bounds(dof, window)``), and the expected value ``dof``.
+    Draws the per-sample values, the single-value ``probability`` bounds of
+    chi-square(dof) (a reference: an honest filter with Gaussian errors keeps about that
+    share inside), the trailing mean over ``window`` samples, and the expected value
+    ``dof``. The right-hand title gives the run's mean and the single-run verdict
+    (:func:`tracker.estimation.consistency.mean_test`), which accounts for the
+    autocorrelation of the series.
 
     Args:
       t, values: times (s) and NEES/NIS values (NaN where there is none), (n,).
       accepted: optional, 1/0 per sample (NIS: gate accepted/rejected); rejected
         samples are drawn as red crosses.
       window_label: how the window is named in the legend (default "N samples").
-
-    The run's mean, whether it is inside ``nees_bounds(dof, n)`` and the share of
-    samples inside the one-value bounds are written as the right-hand title.
+      verdict: (verdict, p-value, n_eff) from the run's metrics; None: computed here
+        from the series alone.
 
     Returns:
-      {"mean", "n", "inside_share", "bounds", "window_bounds"} or None if no samples.
+      {"mean", "n", "inside_share", "bounds", "verdict", "p_value"} or None if no samples.
     """
     _style_axes(ax)
     ax.set_title(title, fontsize=10, loc="left", color=plotting.TEXT)
@@ -475,7 +454,6 @@ def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window:
         return None
     tv, v = t[ok], values[ok]
     lo, hi = nees_bounds(dof, 1, probability)
-    wlo, whi = nees_bounds(dof, window, probability)
     pct = f"{100 * probability:.0f} %"
     ax.axhspan(lo, hi, color="#2a9d5c", alpha=0.07, lw=0)
     ax.axhline(lo, color="#2a9d5c", lw=0.9, ls="--")
@@ -495,9 +473,6 @@ def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window:
                 label=f"{label_prefix}value")
     tw, mw = moving_mean(t, values, window)
     if mw.size:
-        ax.axhline(wlo, color="#8e44ad", lw=0.9, ls=":")
-        ax.axhline(whi, color="#8e44ad", lw=0.9, ls=":",
-                   label=f"{pct} bounds of the moving mean")
         ax.plot(tw, mw, color="#222222", lw=1.6,
                 label=f"{label_prefix}moving mean ({window_label or f'{window} samples'})")
     _log_y(ax)
@@ -506,13 +481,19 @@ def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window:
     ax.set_ylim(bottom, top)
     inside = float(np.mean((v >= lo) & (v <= hi)))
     mean = float(np.mean(v))
-    mlo, mhi = nees_bounds(dof, v.size, probability)
-    flag = mlo <= mean <= mhi
-    ax.set_title(f"mean {mean:.2f}, {'inside' if flag else 'OUTSIDE'} [{mlo:.2f}, {mhi:.2f}] · "
-                 f"{100 * inside:.1f} % of values inside one-value bounds",
-                 loc="right", fontsize=8.5, color="#1b7a3a" if flag else "#b00020")
+    if verdict is None:
+        res = consistency.mean_test(values, dof, probability=probability)
+        verdict = (res.verdict, res.p_value, res.n_eff) if res else None
+    if verdict is not None:
+        word, p, n_eff = verdict
+        head = f"mean {mean:.2f} (expect {dof}): {word}, p = {p:.2g}, n_eff {n_eff:.1f}"
+    else:
+        word, p, head = None, None, f"mean {mean:.2f} (expect {dof}): too few values to test"
+    ax.set_title(f"{head} · {100 * inside:.1f} % of values inside one-value bounds",
+                 loc="right", fontsize=8.5,
+                 color={"honest": "#1b7a3a", None: plotting.TEXT}.get(word, "#b00020"))
     return {"mean": mean, "n": int(v.size), "inside_share": inside, "bounds": (lo, hi),
-            "window_bounds": (wlo, whi)}
+            "verdict": word, "p_value": p}
 
 
 def plot_drift_panels(axes: Sequence, result: RunResult, *, palette: Palette = DEFAULT_PALETTE
@@ -775,16 +756,24 @@ def figure_consistency(result: RunResult) -> Figure:
     fig, axes = new_figure(9.5, 9.2, 3, top_in=0.75, gap_in=0.45)
     w_nees, w_nis = windows(result)
     tdof = target_dof(result.scenario)
+    m = result.metrics
+
+    def verdict(key):
+        v = m.get(key)
+        return None if v is None else (v, m[f"{key}_p"], m[f"{key}_n_eff"])
+
     plot_consistency(axes[0], t["t_s"], t["nees_robot"], ROBOT_DOF, window=w_nees,
                      title=f"Robot NEES ({ROBOT_DOF} dof: x, y, heading)",
-                     color=DEFAULT_PALETTE.robot, window_label=f"{w_nees} steps")
+                     color=DEFAULT_PALETTE.robot, window_label=f"{w_nees} steps",
+                     verdict=verdict("consistency_robot"))
     plot_consistency(axes[1], t["t_s"], t["nees_target"], tdof, window=w_nees,
                      title=f"Target NEES ({tdof} dof, {result.scenario.estimation.target_model} model)",
-                     color=DEFAULT_PALETTE.target, window_label=f"{w_nees} steps")
+                     color=DEFAULT_PALETTE.target, window_label=f"{w_nees} steps",
+                     verdict=verdict("consistency_target"))
     plot_consistency(axes[2], t["t_s"], t["nis"], NIS_DOF, window=w_nis,
                      title=f"NIS of target observations ({NIS_DOF} dof: range, bearing)",
                      color=DEFAULT_PALETTE.measured, accepted=t.get("gate_accepted"),
-                     window_label=f"{w_nis} observations")
+                     window_label=f"{w_nis} observations", verdict=verdict("consistency_nis"))
     for ax in axes:
         ax.set_ylabel("value (log scale)", fontsize=8.5)
     axes[-1].set_xlabel("t (s)")
@@ -793,10 +782,9 @@ def figure_consistency(result: RunResult) -> Figure:
         Line2D([], [], color="#2a9d5c", lw=0.9, ls="--", label=f"{pct} bounds of one value"),
         Line2D([], [], color="#555555", lw=0.7, label="expected value (= dof)"),
         Line2D([], [], color="#222222", lw=1.6, label=f"moving mean ({WINDOW_S:g} s)"),
-        Line2D([], [], color="#8e44ad", lw=0.9, ls=":", label=f"{pct} bounds of the moving mean"),
         Line2D([], [], color="#b00020", marker="x", ls="none", label="rejected by the gate"),
     ]
-    fig.legend(handles=handles, loc="upper center", ncol=5, fontsize=8, frameon=False,
+    fig.legend(handles=handles, loc="upper center", ncol=4, fontsize=8, frameon=False,
                bbox_to_anchor=(0.5, 1 - 0.08 / 9.2))
     return fig
 
@@ -844,10 +832,10 @@ PLOTS = (
              figure_errors),
     PlotSpec("consistency", "Consistency (NEES, NIS)",
              "Normalised estimation error squared (NEES, needs the truth) and normalised "
-             "innovation squared (NIS, from the measurements alone), log scale. Green dashed: "
-             "the 95 % chi-square bounds of a single value; purple dotted: the bounds of the "
-             "moving mean drawn in black (2 s window; the bound treats the samples as "
-             "independent, which is exact for NIS and strict for NEES).",
+             "innovation squared (NIS, from the measurements alone), log scale, with a 2 s "
+             "moving mean in black. Green dashed: the 95 % chi-square bounds of a single value "
+             "(a reference for Gaussian errors). Right-hand title: the run's mean and its "
+             "single-run verdict. " + consistency.ASSUMPTION,
              figure_consistency),
     PlotSpec("drift", "Dead-reckoning drift",
              "What odometry alone would believe: its error against truth and the ±2σ its "
@@ -1034,10 +1022,38 @@ METRICS = (
                "the same over the target state; averages its dimension (4 cv, 5 ctrv)"),
     MetricInfo("nis_mean", "Consistency", "NIS, mean", "",
                "mean of yᵀS⁻¹y of the target innovations; averages 2"),
+    MetricInfo("consistency_robot", "Consistency", "Robot verdict", "",
+               "single-run test of the robot NEES mean (honest, optimistic: covariance too "
+               "small, pessimistic: too large)", "text"),
+    MetricInfo("consistency_robot_p", "Consistency", "Robot verdict, p-value", "",
+               "below 0.05: not honest"),
+    MetricInfo("consistency_robot_n_eff", "Consistency", "Robot NEES, effective samples", "",
+               "n / autocorrelation time: how many independent values the run is worth"),
+    MetricInfo("consistency_target", "Consistency", "Target verdict", "",
+               "the same test of the target NEES mean", "text"),
+    MetricInfo("consistency_target_p", "Consistency", "Target verdict, p-value", "", ""),
+    MetricInfo("consistency_target_n_eff", "Consistency", "Target NEES, effective samples", "",
+               ""),
+    MetricInfo("consistency_nis", "Consistency", "NIS verdict", "",
+               "the same test of the NIS mean (needs no truth)", "text"),
+    MetricInfo("consistency_nis_p", "Consistency", "NIS verdict, p-value", "", ""),
+    MetricInfo("consistency_nis_n_eff", "Consistency", "NIS, effective samples", "", ""),
+    MetricInfo("nees_robot_position_mean", "Consistency", "Robot NEES, position", "",
+               "eᵀP⁻¹e over x, y alone (marginal 2×2 block); averages 2"),
+    MetricInfo("nees_robot_heading_mean", "Consistency", "Robot NEES, heading", "",
+               "e_θ²/P_θθ; averages 1"),
+    MetricInfo("nees_target_position_mean", "Consistency", "Target NEES, position", "",
+               "over the target's x, y alone; averages 2"),
+    MetricInfo("nees_relative_mean", "Consistency", "Relative NEES", "",
+               "over p_T − p_R with the joint covariance's cross terms; averages 2"),
     MetricInfo("ellipse95_coverage_robot", "Consistency", "Robot inside its 95 % ellipse", "",
                "share of steps whose true robot position lies inside the 95 % ellipse", "share"),
     MetricInfo("ellipse95_coverage_target", "Consistency", "Target inside its 95 % ellipse", "",
                "the same for the target", "share"),
+    MetricInfo("ellipse95_coverage_relative", "Consistency",
+               "Relative position inside its 95 % ellipse", "",
+               "share of steps whose true p_T − p_R lies in the ellipse of Σ_rel = P_TT + P_RR "
+               "− P_TR − P_RT (what interception depends on)", "share"),
     MetricInfo("n_target_accepted", "Gate counts", "Target observations accepted", "",
                "inside the χ² gate, used to update", "int"),
     MetricInfo("n_target_rejected", "Gate counts", "Target observations rejected", "",
@@ -1105,11 +1121,9 @@ def _cell(value, info: MetricInfo | None, check: Check | None) -> str:
     text = esc(format_value(value, info))
     if check is None:
         return text
-    verdict = check.passes(value)
-    if verdict is True:
-        text += '<span class="badge ok">within bounds</span>'
-    elif verdict is False:
-        text += '<span class="badge bad">OUTSIDE 95 % BOUNDS</span>'
+    if check.verdict is not None:
+        cls = "ok" if check.verdict == "honest" else "bad"
+        text += f'<span class="badge {cls}">{esc(check.verdict)}</span>'
     if check.lo is not None:
         text += f'<span class="bound">95 % bounds [{check.lo:.3g}, {check.hi:.3g}] ({esc(check.note)})</span>'
     elif check.note:
@@ -1181,6 +1195,8 @@ def summary_cards(result: RunResult, checks: Mapping[str, Check]) -> str:
         v = m.get(key)
         c = checks.get(key)
         verdict = c.passes(v) if c else None
+        if c is not None and c.verdict is not None:
+            label = f"{label}: {c.verdict} (p = {c.p_value:.2g})"
         out.append(card(label, format_value(v, METRIC_INFO[key]),
                         {True: "ok", False: "bad"}.get(verdict, "")))
     out.append(card("real-time factor", format_value(m.get("realtime_factor"),
@@ -1233,9 +1249,8 @@ def run_report_html(result: RunResult, plots: Mapping[str, Path | str]) -> str:
         metrics_table({f"{result.backend} run": result.metrics},
                       checks={f"{result.backend} run": checks}, hide=hide)
         + f"<p class='sub'>Observations are gated at χ²(2) p = {sc.estimation.gate_probability:g}. "
-        "The bounds of a mean are the two-sided 95 % χ² interval of the mean of n independent "
-        "samples: exact for NIS, strict for NEES (errors at consecutive steps are correlated, so "
-        "a mean just outside is a hint, one far outside a verdict).</p>"))
+        + esc(consistency.ASSUMPTION) + " The interval beside a mean holds the values of its "
+        "expectation the test accepts.</p>"))
     sections.append(("Resolved scenario", scenario_html(sc)))
     return html_page(f"{sc.name} — {result.backend} world", sections,
                      subtitle=sc.description or "", banner=status_banner(result))

@@ -41,11 +41,11 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import chi2
 
 from tracker.core import safe_io
 from tracker.core import scenario as scenario_mod
 from tracker.core.run_data import RunResult
+from tracker.estimation.consistency import nees_bounds
 from tracker.sinks import overlay
 
 try:
@@ -118,12 +118,6 @@ ICE_RGB = (140, 204, 255)
 CARPET_RGB = (140, 77, 51)
 #: How far the floor box reaches beyond everything the run touched, m.
 FLOOR_MARGIN_M = 3.0
-
-
-def nees_bounds(dim: int, probability: float = 0.95) -> tuple[float, float]:
-    """Two-sided per-step χ² bounds of a ``dim``-dimensional NEES (or NIS) value."""
-    a = 0.5 * (1.0 - probability)
-    return float(chi2.ppf(a, dim)), float(chi2.ppf(1.0 - a, dim))
 
 
 def _target_state_dim(result: RunResult) -> int:

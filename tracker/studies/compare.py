@@ -241,8 +241,9 @@ def slip_summary(result: RunResult) -> dict | None:
 
 
 def consistency_summary(result: RunResult) -> dict:
-    """Robot NEES of one run against its chi-square bounds."""
-    from tracker.sinks.report import chi2_interval, nees_bounds
+    """Robot NEES of one run: its single-run verdict, and the share of steps inside the
+    chi-square bounds of one value."""
+    from tracker.estimation.consistency import chi2_interval
 
     m, t = result.metrics, result.table
     v = t["nees_robot"][np.isfinite(t["nees_robot"])]
@@ -250,18 +251,19 @@ def consistency_summary(result: RunResult) -> dict:
            "ellipse95_coverage_robot": m.get("ellipse95_coverage_robot"),
            "robot_pos_rmse_m": m.get("robot_pos_rmse_m"),
            "nis_mean": m.get("nis_mean"),
+           "consistency_robot": m.get("consistency_robot"),
+           "consistency_robot_p": m.get("consistency_robot_p"),
+           "consistency_robot_n_eff": m.get("consistency_robot_n_eff"),
+           "ellipse95_coverage_relative": m.get("ellipse95_coverage_relative"),
            "n_target_rejected": m.get("n_target_rejected"),
            "slip_aware": result.scenario.odometry.slip_aware,
            "slip_aware_gyro_steps": m.get("slip_aware_gyro_steps"),
            "slip_aware_innovation_steps": m.get("slip_aware_innovation_steps")}
     if v.size:
         lo, hi = chi2_interval(ROBOT_DOF, PROBABILITY)
-        mlo, mhi = nees_bounds(ROBOT_DOF, v.size, PROBABILITY)
         out.update(nees_pointwise_bounds=[lo, hi],
                    share_steps_nees_inside_pointwise=float(np.mean((v >= lo) & (v <= hi))),
-                   share_steps_nees_above_pointwise=float(np.mean(v > hi)),
-                   nees_mean_bounds=[mlo, mhi],
-                   nees_mean_inside=bool(mlo <= float(np.mean(v)) <= mhi))
+                   share_steps_nees_above_pointwise=float(np.mean(v > hi)))
     return out
 
 
@@ -430,10 +432,13 @@ def attribution_prose(data: dict) -> list[str]:
 
     def nees_line(world: str) -> str:
         off, on = sa[world]["off"], sa[world]["on"]
-        b = off.get("nees_mean_bounds")
-        bounds = f" (95 % bounds of the mean [{b[0]:.2f}, {b[1]:.2f}])" if b else ""
-        return (f"{world}: {_fmt(off['nees_robot_mean'])} without and "
-                f"{_fmt(on['nees_robot_mean'])} with slip-aware odometry{bounds}; "
+
+        def said(s):
+            v = s.get("consistency_robot")
+            return f" ({v}, p = {s['consistency_robot_p']:.2g})" if v else ""
+
+        return (f"{world}: {_fmt(off['nees_robot_mean'])}{said(off)} without and "
+                f"{_fmt(on['nees_robot_mean'])}{said(on)} with slip-aware odometry; "
                 f"95 % ellipse coverage {_fmt(off['ellipse95_coverage_robot'])} -> "
                 f"{_fmt(on['ellipse95_coverage_robot'])}")
 
@@ -628,7 +633,6 @@ def figure_nees(comp: Comparison):
     suffix = flipped_slip_name(comp.scenario)
     window = max(5, round(report.WINDOW_S / comp.scenario.sim.control_dt_s))
     lo, hi = report.chi2_interval(ROBOT_DOF, PROBABILITY)
-    wlo, whi = report.nees_bounds(ROBOT_DOF, window, PROBABILITY)
     for ax, world in zip(axes, ("ideal", "physics"), strict=True):
         pair = [(world, comp.runs[world]), (f"{world}_{suffix}", comp.runs[f"{world}_{suffix}"])]
         for _name, r in pair:
@@ -640,12 +644,12 @@ def figure_nees(comp: Comparison):
             tm, vm = report.moving_mean(t, v, window)
             finite = v[np.isfinite(v)]
             mean = f"run mean {finite.mean():.2f}" if finite.size else "no estimate"
+            if r.metrics.get("consistency_robot"):
+                mean += f", {r.metrics['consistency_robot']}"
             ax.semilogy(tm, np.clip(vm, 1e-3, None), color=color, lw=1.6,
                         label=f"{label}: {report.WINDOW_S:g} s mean ({mean})")
         ax.axhline(lo, color="#1b7a3a", ls="--", lw=0.8, label="95 % bounds, one sample")
         ax.axhline(hi, color="#1b7a3a", ls="--", lw=0.8)
-        ax.axhline(wlo, color="#7b3294", ls=":", lw=1.0, label="95 % bounds, window mean")
-        ax.axhline(whi, color="#7b3294", ls=":", lw=1.0)
         ax.axhline(ROBOT_DOF, color="#333333", lw=0.6)
         if world == "physics":
             _shade(ax, _patch_spans(comp.runs["physics"]))
@@ -702,8 +706,8 @@ FIGURES = (
      "its limit; and the factor by which slip-aware odometry inflated the wheel noise."),
     ("nees", "NEES over time", figure_nees,
      "Robot NEES per step (faint) and its moving mean (bold), with the 95 % χ² bounds of one "
-     "sample (green) and of the window mean (purple; it treats consecutive steps as "
-     "independent, which makes it strict). Nominal against slip-aware odometry."),
+     "sample (green, a reference for Gaussian errors); the legend gives each run's mean and "
+     "single-run verdict. Nominal against slip-aware odometry."),
     ("controller", "Wheel-speed controller", figure_controller,
      "Unit step of the wheel-speed target through the sampled PI loop that runs in the "
      "physics world, on the rolling plant it was designed for and on a slipping tyre."),
@@ -774,18 +778,20 @@ def _pct(share) -> str:
 
 
 def slip_aware_table(data: dict) -> str:
-    rows = ["<tr><th>world</th><th>odometry</th><th>robot NEES mean</th><th>95 % bounds of the "
-            "mean</th><th>steps inside one-sample bounds</th><th>95 % ellipse coverage</th>"
+    rows = ["<tr><th>world</th><th>odometry</th><th>robot NEES mean</th><th>single-run verdict"
+            "</th><th>steps inside one-sample bounds</th><th>95 % ellipse coverage</th>"
+            "<th>relative 95 % ellipse coverage</th>"
             "<th>robot RMSE</th><th>steps inflated (gyro / innovation)</th></tr>"]
     for world, pair in data["slip_aware_odometry"].items():
         for which in ("off", "on"):
             s = pair[which]
-            b = s.get("nees_mean_bounds")
-            bounds = f"[{b[0]:.2f}, {b[1]:.2f}]" if b else "—"
-            verdict = s.get("nees_mean_inside")
+            verdict = s.get("consistency_robot")
             badge = ("" if verdict is None else
-                     ('<span class="badge ok">inside</span>' if verdict
-                      else '<span class="badge bad">outside</span>'))
+                     f'<span class="badge {"ok" if verdict == "honest" else "bad"}">{verdict}'
+                     "</span>")
+            bounds = ("—" if verdict is None else
+                      f"p = {s['consistency_robot_p']:.2g}, "
+                      f"{s['consistency_robot_n_eff']:.1f} effective samples")
             share = s.get("share_steps_nees_inside_pointwise")
             infl = (f"{s.get('slip_aware_gyro_steps')} / {s.get('slip_aware_innovation_steps')}"
                     if which == "on" else "—")
@@ -794,6 +800,7 @@ def slip_aware_table(data: dict) -> str:
                 f"<td class='val'>{_cell(s['nees_robot_mean'])}{badge}</td><td>{bounds}</td>"
                 f"<td class='val'>{_pct(share)}</td>"
                 f"<td class='val'>{_pct(s['ellipse95_coverage_robot'])}</td>"
+                f"<td class='val'>{_pct(s['ellipse95_coverage_relative'])}</td>"
                 f"<td class='val'>{_cell(s['robot_pos_rmse_m'], 'm')}</td><td>{infl}</td></tr>")
     return "<table class='metrics'>" + "".join(rows) + "</table>"
 
@@ -856,6 +863,7 @@ def _slip_html(data: dict) -> str:
 
 
 def report_html(comp: Comparison, plots: dict[str, Path | str]) -> str:
+    from tracker.estimation import consistency
     from tracker.sinks import report
 
     esc = report.esc
@@ -901,7 +909,8 @@ def report_html(comp: Comparison, plots: dict[str, Path | str]) -> str:
         "error a slip episode accumulated, times the wheelbase, is the wheel-travel error "
         "whose square is added), and for a hold after a target innovation fails its χ² test "
         "(the gyro cannot see both wheels spinning alike on a straight line). It never reads "
-        "the truth.</p>" + slip_aware_table(data) + fig("nees")))
+        "the truth.</p>" + slip_aware_table(data)
+        + f"<p class='sub'>{esc(consistency.ASSUMPTION)}</p>" + fig("nees")))
     if comp.design is not None:
         sections.append(("Wheel-speed controller",
                          "<p>The discrete PI per wheel that the physics world runs every "

@@ -1,0 +1,145 @@
+"""The figures behind the single-run consistency verdict (tracker.estimation.consistency).
+
+Usage:
+  /work/venv/bin/python bench/verdicts.py [--trials N]
+
+For N seeded runs (default 200) of each of
+  kf_dead_reckoning  an honest linear Kalman filter without measurements (3 dof, 1000
+                     steps): the errors are a random walk, the long-memory case;
+  kf_observed        the same filter with a measurement every step (short memory);
+  ekf_landmarks      the joint EKF on scenarios/landmarks.toml, 40 s, guidance on truth
+                     (near honest);
+  ekf_inconsistent   issue 14's inconsistent case: the plain EKF with robot-frame
+                     bearings, no landmarks, a randomly turning target, PN on the estimate,
+                     k = 2e-4 / 3e-4 m^2/m, 40 s (not stopped at capture);
+it prints the share of runs each test calls honest / optimistic / pessimistic (robot
+NEES; for the EKF cases also target NEES and NIS with the verdict):
+  verdict        consistency.mean_test (spread at the honest level, n_eff from the
+                 signed errors, Student's t): what the tool reports;
+  own_spread_t   the same n_eff, but the run's own spread (the plain t-test);
+  batch_means_B  Student's t on B batch means of the NEES (B = 4, 10);
+  chi2_band      the mean against the chi-square band of n independent samples (what
+                 the reports showed before).
+Runs in about two minutes on one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import t as student_t
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+
+from test_consistency import inconsistent_case, kalman_random_walk  # noqa: E402
+
+from tracker.cli import SCENARIO_DIR  # noqa: E402
+from tracker.core import scenario  # noqa: E402
+from tracker.core.runner import run  # noqa: E402
+from tracker.estimation import consistency as cons  # noqa: E402
+
+
+def call(p: float, above: bool) -> str:
+    return "honest" if p >= 0.05 else ("optimistic" if above else "pessimistic")
+
+
+def own_spread_t(x, dof, signed):
+    r = cons.mean_test(x, dof, signed=signed)
+    z = (r.mean - dof) / (r.cv * r.mean / math.sqrt(r.n_eff))
+    return call(2 * student_t.sf(abs(z), max(r.n_eff - 1, 1)), r.mean > dof)
+
+
+def batch_means(x, dof, n_batches):
+    x = x[np.isfinite(x)]
+    n = x.size // n_batches * n_batches
+    bm = x[x.size - n:].reshape(n_batches, -1).mean(axis=1)
+    z = (bm.mean() - dof) / (bm.std(ddof=1) / math.sqrt(n_batches))
+    return call(2 * student_t.sf(abs(z), n_batches - 1), bm.mean() > dof)
+
+
+def chi2_band(x, dof):
+    x = x[np.isfinite(x)]
+    lo, hi = cons.nees_bounds(dof, x.size)
+    m = x.mean()
+    return "honest" if lo <= m <= hi else ("optimistic" if m > hi else "pessimistic")
+
+
+TESTS = {
+    "verdict": lambda x, d, w: cons.mean_test(x, d, signed=w).verdict,
+    "own_spread_t": own_spread_t,
+    "batch_means_4": lambda x, d, w: batch_means(x, d, 4),
+    "batch_means_10": lambda x, d, w: batch_means(x, d, 10),
+    "chi2_band": lambda x, d, w: chi2_band(x, d),
+}
+
+
+def shares(series, dof):
+    out = {}
+    for name, test in TESTS.items():
+        calls = [test(x, dof, w) for x, w in series]
+        out[name] = tuple(calls.count(v) / len(calls) for v in cons.VERDICTS)
+    return out
+
+
+def robot_signed(t):
+    eth = np.angle(np.exp(1j * (t["robot_theta_rad"] - t["est_robot_theta_rad"])))
+    return np.vstack([(t["robot_x_m"] - t["est_robot_x_m"]) / np.sqrt(t["est_robot_cov_xx_m2"]),
+                      (t["robot_y_m"] - t["est_robot_y_m"]) / np.sqrt(t["est_robot_cov_yy_m2"]),
+                      eth / np.sqrt(t["est_robot_cov_thth_rad2"])])
+
+
+def landmarks_case(seed: int) -> scenario.Scenario:
+    sc = scenario.load(SCENARIO_DIR / "landmarks.toml")
+    return scenario.with_overrides(sc, {"duration_s": 40.0, "seed": seed,
+                                        "estimation.guidance_uses_estimate": False},
+                                   source="bench")
+
+
+def ekf_case(make, n):
+    series, metrics = [], []
+    for seed in range(n):
+        res = run(make(seed))
+        series.append((res.table["nees_robot"], robot_signed(res.table)))
+        metrics.append(res.metrics)
+    return series, metrics
+
+
+def report(name, series, dof, metrics=None):
+    print(f"\n{name} ({len(series)} runs, robot NEES, {dof} dof): share honest / optimistic / "
+          "pessimistic")
+    for test, (h, o, p) in shares(series, dof).items():
+        print(f"  {test:15s} {h:6.3f} {o:6.3f} {p:6.3f}")
+    if metrics:
+        for key in ("consistency_robot", "consistency_target", "consistency_nis"):
+            calls = [m[key] for m in metrics]
+            print(f"  metrics {key:20s}" + "".join(
+                f" {v} {calls.count(v) / len(calls):.3f}" for v in cons.VERDICTS))
+        means = np.array([m["nees_robot_mean"] for m in metrics])
+        n_eff = np.array([m["consistency_robot_n_eff"] for m in metrics])
+        print(f"  robot NEES run means: median {np.median(means):.2f}, 10-90 % "
+              f"[{np.percentile(means, 10):.2f}, {np.percentile(means, 90):.2f}]; n_eff median "
+              f"{np.median(n_eff):.1f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=200)
+    n = ap.parse_args().trials
+    t0 = time.perf_counter()
+    for name, measured, seed in (("kf_dead_reckoning", False, 1), ("kf_observed", True, 2)):
+        nees, signed = kalman_random_walk(n, 1000, 3, measured=measured, seed=seed)
+        report(name, list(zip(nees, signed, strict=True)), 3)
+    for name, make in (("ekf_landmarks", landmarks_case), ("ekf_inconsistent", inconsistent_case)):
+        series, metrics = ekf_case(make, n)
+        report(name, series, 3, metrics)
+    print(f"\n{time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

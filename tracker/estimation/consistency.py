@@ -1,0 +1,383 @@
+"""Consistency statistics: chi-square bounds, the single-run NEES/NIS test, ellipses.
+
+One module for every consistency number the tool prints (the run report, ``compare``,
+the sweep report and the rerun recording use it); numpy and scipy only, no filterpy.
+
+**Chi-square bounds** (:func:`chi2_interval`, :func:`nees_bounds`): an honest filter
+with Gaussian errors has NEES ~ chi2(d); the mean of N *independent* values is
+chi2(N d) / N (Bar-Shalom, Li & Kirubarajan 2001, sec. 5.4.2). Exact across
+independent Monte Carlo trials; far too narrow for the samples of one run.
+
+**The single-run test** (:func:`mean_test`). Along one run the NEES samples are
+strongly autocorrelated (the robot's error in directions nothing observes is a random
+walk: its normalised value at t and s > t correlates as sqrt(t/s)), and their spread is
+not that of chi2(d) (non-Gaussian errors give 2.5-4x its variance). The test therefore
+
+1. estimates the spread of the samples from the series itself (its coefficient of
+   variation CV = s / m), and the effective sample size n_eff = n / tau with the
+   integrated autocorrelation time tau = 1 + 2 sum_k rho_k of the NEES;
+2. takes rho_k from the *signed* normalised errors w_i(t) = e_i(t) / sigma_i(t) when
+   they are given: for a zero-mean Gaussian process corr(w_t^2, w_{t+k}^2) = rho_w(k)^2,
+   and because an honest filter's errors have mean zero, rho_w is estimated about that
+   known mean. (The autocorrelation of the NEES series itself must be taken about its
+   sample mean, which on a series only a few correlation times long removes most of the
+   slow fluctuation and makes tau far too small.) The sum is truncated by Geyer's
+   initial positive sequence on the mean signed autocorrelation. Without signed errors
+   (NIS, nearly white for an honest filter) the NEES-like series' own autocorrelation is
+   used with the same truncation;
+3. tests H0: E[NEES] = d with the spread the samples would have *at the honest level*:
+   z = (m - d) / (CV d / sqrt(n_eff)), against Student's t with n_eff - 1 degrees of
+   freedom (the spread is estimated). NEES is a scale family (a filter whose
+   covariance is c times too small multiplies every sample by c, and its spread with
+   it), so the series' CV carries over to the hypothesised level d; a score-type test
+   evaluates the variance under H0. With the run's own spread s instead
+   ((m - d) / (s / sqrt(n_eff)), the plain t-test) a run that happens to sit low
+   gets a small spread and a confident "pessimistic", an optimistic run a large one and
+   no verdict: on pure dead reckoning it called 20 % of honest runs pessimistic, and
+   it found 0.5 % of the plain EKF's inconsistent runs optimistic.
+
+Verdict: "honest" when p >= 1 - probability, else "optimistic" (NEES above d: the
+covariance is too small) or "pessimistic". The assumption, in one sentence, is
+:data:`ASSUMPTION`.
+
+Why not batch means (the alternative the issue names), measured by ``bench/verdicts.py``
+on 200 seeded runs each (share of runs *not* called honest):
+
+=====================  =======  ==============  ==============  =========
+honest runs            verdict  own-spread t    batch means 4   ... 10
+=====================  =======  ==============  ==============  =========
+Kalman, dead reckoning  0.05     0.17            0.35            0.56
+Kalman, observed        0.05     0.07            0.07            0.08
+EKF, landmarks          0.03     0.14            0.28            0.47
+=====================  =======  ==============  ==============  =========
+
+and on the plain EKF in issue 14's inconsistent case the share called optimistic is
+0.845 (verdict), 0.005 (own-spread t), 0.03 and 0.725 (batch means). Adjacent batch
+means of a random walk's NEES stay correlated whatever the batch length, and few
+batches leave the spread itself too uncertain to reject anything.
+
+**Limits.** A run whose errors are a random walk has only 2-4 effective samples,
+whatever its length (the plain EKF's inconsistent runs: median n_eff 3.3); then even a
+large excess of NEES is not always significant in one run (the 15 % of those runs called
+honest have run means of NEES from 2.2 to 17.5, median 5.7), and Monte Carlo over trials
+(:func:`nees_bounds`, the sweep) is the test that can tell.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+from scipy.stats import t as student_t
+
+VERDICTS = ("honest", "optimistic", "pessimistic")
+#: Confidence of the single-run test (two-sided); a verdict other than "honest" has p < 0.05.
+PROBABILITY = 0.95
+#: Fewer finite samples than this give no verdict.
+MIN_SAMPLES = 20
+#: What the single-run test assumes, in one sentence (printed by every report).
+ASSUMPTION = ("Single-run verdict: the run's mean NEES (or NIS) is tested against its "
+              "dimension with a spread estimated from the run itself (its coefficient of "
+              "variation) and an effective sample size from the autocorrelation of the "
+              "normalised errors (Student's t; p < 0.05 gives optimistic or pessimistic); it "
+              "assumes zero-mean errors whose dependence over time is roughly Gaussian, not "
+              "that the values are chi-square distributed.")
+
+
+def _check_probability(probability: float) -> None:
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f"probability must be in (0, 1), got {probability}")
+
+
+# ---- chi-square bounds ------------------------------------------------------------
+
+
+def chi2_interval(dof: float, probability: float = PROBABILITY) -> tuple[float, float]:
+    """Two-sided interval holding ``probability`` of a chi-square(``dof``) variable.
+
+    Returns:
+      (lo, hi) with P(X < lo) = P(X > hi) = (1 - probability) / 2.
+
+    Raises:
+      ValueError: probability outside (0, 1) or dof <= 0.
+    """
+    _check_probability(probability)
+    if not dof > 0:
+        raise ValueError(f"dof must be > 0, got {dof}")
+    tail = 0.5 * (1.0 - probability)
+    return float(chi2.ppf(tail, dof)), float(chi2.ppf(1.0 - tail, dof))
+
+
+def nees_bounds(dof: int, n: int | np.ndarray = 1, probability: float = PROBABILITY):
+    """Bounds of the mean of ``n`` independent NEES (or NIS) values of dimension ``dof``.
+
+    n * mean is chi2(n dof) for an honest filter with Gaussian errors, so the bounds are
+    that interval over n. ``n = 1`` gives the bounds of one value. Exact over
+    independent trials (Bar-Shalom's averaged-NEES test); not a single-run test (see
+    :func:`mean_test`).
+
+    Args:
+      dof: state (NEES) or measurement (NIS) dimension, > 0.
+      n: number of values averaged, >= 1; an int or an array (then arrays come back).
+      probability: in (0, 1).
+
+    Returns:
+      (lo, hi), floats for a scalar n, arrays of n's shape otherwise.
+    """
+    _check_probability(probability)
+    if not dof > 0:
+        raise ValueError(f"dof must be > 0, got {dof}")
+    arr = np.asarray(n, dtype=float)
+    if np.any(arr < 1):
+        raise ValueError(f"n must be >= 1, got {n}")
+    tail = 0.5 * (1.0 - probability)
+    lo, hi = chi2.ppf(tail, arr * dof) / arr, chi2.ppf(1.0 - tail, arr * dof) / arr
+    if arr.ndim == 0:
+        return float(lo), float(hi)
+    return lo, hi
+
+
+# ---- the single-run test --------------------------------------------------------
+
+
+def _autocorrelation(x: np.ndarray, *, demean: bool) -> np.ndarray:
+    """Autocorrelation at lags 0..n-1 (biased normalisation), by FFT."""
+    n = x.size
+    y = x - x.mean() if demean else x
+    f = np.fft.rfft(y, 2 * n)
+    ac = np.fft.irfft(f * np.conj(f), 2 * n)[:n]
+    return ac / ac[0] if ac[0] > 0 else np.zeros(n)
+
+
+def _initial_positive_lag(rho: np.ndarray) -> int:
+    """Geyer's initial positive sequence: the number of leading lags to keep (even)."""
+    n = rho.size
+    pairs = rho[: n - n % 2].reshape(-1, 2).sum(axis=1)
+    bad = np.flatnonzero(pairs <= 0)
+    return 2 * (int(bad[0]) if bad.size else pairs.size)
+
+
+def autocorrelation_time(values: np.ndarray, signed: np.ndarray | None = None) -> float:
+    """Integrated autocorrelation time tau >= 1 of a NEES-like series (n / tau = n_eff).
+
+    Args:
+      values: (n,) the series (finite).
+      signed: optional (k, n) signed normalised error components (e_i / sigma_i), the same
+        rows; then rho_k = mean_i rho_i(k)^2 with rho_i taken about zero (see the module
+        docstring); else the series' own autocorrelation about its mean.
+
+    Returns:
+      tau = 1 + 2 sum_{k=1}^{K-1} rho_k, K from Geyer's initial positive sequence.
+    """
+    if signed is None:
+        rho = _autocorrelation(np.asarray(values, float), demean=True)
+        k = _initial_positive_lag(rho)
+        return max(1.0, 1.0 + 2.0 * float(rho[1:k].sum()))
+    w = np.atleast_2d(np.asarray(signed, float))
+    rhos = np.array([_autocorrelation(c, demean=False) for c in w if np.any(c != 0)])
+    if rhos.size == 0:
+        return 1.0
+    k = _initial_positive_lag(rhos.mean(axis=0))
+    return max(1.0, 1.0 + 2.0 * float((rhos[:, 1:k] ** 2).mean(axis=0).sum()))
+
+
+@dataclass(frozen=True, slots=True)
+class MeanTest:
+    """Result of :func:`mean_test`.
+
+    Attributes:
+      verdict: "honest", "optimistic" (mean above ``expected``) or "pessimistic".
+      p_value: two-sided p-value of H0: E[value] = expected.
+      mean: the run's mean; expected: the dimension it is tested against.
+      n: finite samples; n_eff: effective sample size n / tau.
+      cv: coefficient of variation of the samples (s / mean).
+      interval: the ``probability`` confidence interval of E[value] (lo, hi).
+    """
+
+    verdict: str
+    p_value: float
+    mean: float
+    expected: float
+    n: int
+    n_eff: float
+    cv: float
+    interval: tuple[float, float]
+
+    def to_json(self) -> dict:
+        return {"verdict": self.verdict, "p_value": self.p_value, "mean": self.mean,
+                "expected": self.expected, "n": self.n, "n_eff": self.n_eff, "cv": self.cv,
+                "interval": list(self.interval)}
+
+
+def mean_test(values, expected: float, *, signed=None,
+              probability: float = PROBABILITY) -> MeanTest | None:
+    """Single-run test of a NEES or NIS series against its dimension (module docstring).
+
+    Args:
+      values: (n,) NEES or NIS values; NaN rows are dropped (also from ``signed``).
+      expected: the dimension d (E[value] of an honest filter), > 0.
+      signed: optional (k, n) signed normalised errors of the same rows, whose
+        autocorrelation gives the effective sample size.
+      probability: confidence; p < 1 - probability gives a verdict other than honest.
+
+    Returns:
+      A :class:`MeanTest`, or None with fewer than :data:`MIN_SAMPLES` finite values or
+      a series that is identically zero.
+    """
+    _check_probability(probability)
+    if not expected > 0:
+        raise ValueError(f"expected must be > 0, got {expected}")
+    x = np.asarray(values, dtype=float)
+    keep = np.isfinite(x)
+    w = None
+    if signed is not None:
+        w = np.atleast_2d(np.asarray(signed, dtype=float))
+        if w.shape[1] != x.size:
+            raise ValueError(f"signed must have {x.size} columns, got shape {w.shape}")
+        keep &= np.all(np.isfinite(w), axis=0)
+        w = w[:, keep]
+    x = x[keep]
+    if x.size < MIN_SAMPLES:
+        return None
+    m = float(x.mean())
+    if not m > 0:
+        return None
+    cv = float(x.std(ddof=1)) / m
+    tau = autocorrelation_time(x, w)
+    n_eff = x.size / tau
+    dof = max(n_eff - 1.0, 1.0)
+    rel_se = max(cv, 1e-12) / math.sqrt(n_eff)  # sd of the mean over the level (scale family)
+    z = (m - expected) / (expected * rel_se)
+    p = float(min(1.0, 2.0 * student_t.sf(abs(z), dof)))
+    c = float(student_t.ppf(0.5 + 0.5 * probability, dof)) * rel_se
+    # {mu : |m - mu| <= c mu}: the values of E[value] the test would not reject
+    interval = (m / (1.0 + c), m / (1.0 - c) if c < 1.0 else math.inf)
+    if p >= 1.0 - probability:
+        verdict = "honest"
+    else:
+        verdict = "optimistic" if m > expected else "pessimistic"
+    return MeanTest(verdict=verdict, p_value=p, mean=m, expected=float(expected), n=int(x.size),
+                    n_eff=float(n_eff), cv=cv, interval=interval)
+
+
+# ---- quadratic forms, relative covariance, coverage ------------------------------
+
+
+def mahalanobis2_2d(ex, ey, sxx, sxy, syy) -> np.ndarray:
+    """e^T S^-1 e for 2-D errors and covariances given by elements (arrays, (n,)).
+
+    Rows whose covariance is not positive definite give NaN.
+    """
+    ex, ey = np.asarray(ex, float), np.asarray(ey, float)
+    sxx, sxy, syy = np.asarray(sxx, float), np.asarray(sxy, float), np.asarray(syy, float)
+    det = sxx * syy - sxy**2
+    ok = (det > 0) & (sxx > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d2 = (syy * ex**2 - 2.0 * sxy * ex * ey + sxx * ey**2) / det
+    return np.where(ok, d2, np.nan)
+
+
+def coverage(d2: np.ndarray, dof: int, probability: float = PROBABILITY) -> float | None:
+    """Share of finite squared Mahalanobis distances inside the ``probability`` region."""
+    d2 = np.asarray(d2, float)
+    d2 = d2[np.isfinite(d2)]
+    if d2.size == 0:
+        return None
+    _check_probability(probability)
+    return float(np.mean(d2 <= chi2.ppf(probability, dof)))
+
+
+def relative_covariance(p: np.ndarray, robot=slice(0, 2), target=slice(3, 5)) -> np.ndarray:
+    """Covariance of p_T - p_R from a joint covariance (seed ch. 8: 2-point ellipses).
+
+    Sigma_rel = P_TT + P_RR - P_TR - P_RT over the position blocks; the cross terms
+    are what make it smaller than the sum when robot and target errors are correlated.
+
+    Args:
+      p: (n, n) joint covariance, or (m, n, n) a stack of them.
+      robot, target: the position blocks (2 rows each).
+
+    Returns:
+      (2, 2) or (m, 2, 2).
+    """
+    p = np.asarray(p, dtype=float)
+    prr = p[..., robot, robot]
+    ptt = p[..., target, target]
+    ptr = p[..., target, robot]
+    return ptt + prr - ptr - np.swapaxes(ptr, -1, -2)
+
+
+def relative_cov_elements(p: np.ndarray) -> tuple[float, float, float]:
+    """(xx, xy, yy) of :func:`relative_covariance` for robot x, y at 0, 1 and target x, y
+    at 3, 4, in scalar arithmetic (the loop records it every step)."""
+    return (p[3, 3] + p[0, 0] - 2.0 * p[3, 0],
+            p[3, 4] + p[0, 1] - p[3, 1] - p[0, 4],
+            p[4, 4] + p[1, 1] - 2.0 * p[4, 1])
+
+
+def run_consistency(table, *, target_dof: int, probability: float = PROBABILITY) -> dict:
+    """The consistency metrics of one run, from its trajectory table.
+
+    Reads the truth, estimate and covariance columns (``est_*``, ``nees_*``, ``nis``,
+    ``est_rel_cov_*`` when present) and returns ``consistency_robot``,
+    ``consistency_target``, ``consistency_nis`` (verdicts, None without enough samples)
+    with ``*_p`` (p-values) and ``*_n_eff``; the per-component NEES means
+    ``nees_robot_position_mean`` (2 dof), ``nees_robot_heading_mean`` (1 dof),
+    ``nees_target_position_mean`` (2 dof), ``nees_relative_mean`` (2 dof); and
+    ``ellipse95_coverage_relative``.
+    """
+    t = table
+    out: dict = {}
+    ex = t["robot_x_m"] - t["est_robot_x_m"]
+    ey = t["robot_y_m"] - t["est_robot_y_m"]
+    eth = np.angle(np.exp(1j * (t["robot_theta_rad"] - t["est_robot_theta_rad"])))
+    sxx, sxy, syy = t["est_robot_cov_xx_m2"], t["est_robot_cov_xy_m2"], t["est_robot_cov_yy_m2"]
+    sth = t["est_robot_cov_thth_rad2"]
+    tx = t["target_x_m"] - t["est_target_x_m"]
+    ty = t["target_y_m"] - t["est_target_y_m"]
+    txx, txy, tyy = (t["est_target_cov_xx_m2"], t["est_target_cov_xy_m2"],
+                     t["est_target_cov_yy_m2"])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w_robot = np.vstack([ex / np.sqrt(sxx), ey / np.sqrt(syy), eth / np.sqrt(sth)])
+        w_target = np.vstack([tx / np.sqrt(txx), ty / np.sqrt(tyy)])
+        heading = eth**2 / sth
+    position = mahalanobis2_2d(ex, ey, sxx, sxy, syy)
+    target_position = mahalanobis2_2d(tx, ty, txx, txy, tyy)
+    for key, col, dof, w in (("robot", "nees_robot", 3, w_robot),
+                             ("target", "nees_target", target_dof, w_target),
+                             ("nis", "nis", 2, None)):
+        res = mean_test(t[col], dof, signed=w, probability=probability) if col in t else None
+        out[f"consistency_{key}"] = res.verdict if res else None
+        out[f"consistency_{key}_p"] = res.p_value if res else None
+        out[f"consistency_{key}_n_eff"] = res.n_eff if res else None
+    out["nees_robot_position_mean"] = _finite_mean(position)
+    out["nees_robot_heading_mean"] = _finite_mean(np.where(sth > 0, heading, np.nan))
+    out["nees_target_position_mean"] = _finite_mean(target_position)
+    rel = relative_d2(t)
+    out["nees_relative_mean"] = _finite_mean(rel) if rel is not None else None
+    out["ellipse95_coverage_relative"] = (coverage(rel, 2, probability) if rel is not None
+                                          else None)
+    return out
+
+
+def relative_d2(table) -> np.ndarray | None:
+    """Per-row squared Mahalanobis distance of the relative position error (2 dof).
+
+    The error is (p_T - p_R) - (p^_T - p^_R), the covariance the ``est_rel_cov_*``
+    columns; None when the table has no such columns.
+    """
+    t = table
+    if "est_rel_cov_xx_m2" not in t:
+        return None
+    rx = (t["target_x_m"] - t["robot_x_m"]) - (t["est_target_x_m"] - t["est_robot_x_m"])
+    ry = (t["target_y_m"] - t["robot_y_m"]) - (t["est_target_y_m"] - t["est_robot_y_m"])
+    return mahalanobis2_2d(rx, ry, t["est_rel_cov_xx_m2"], t["est_rel_cov_xy_m2"],
+                           t["est_rel_cov_yy_m2"])
+
+
+def _finite_mean(v: np.ndarray) -> float | None:
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else None
