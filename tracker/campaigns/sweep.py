@@ -142,10 +142,13 @@ def _parse_range(key: str, item: str) -> list:
 
 
 def get_key(scenario: Scenario, dotted: str) -> Any:
-    """The value at a dotted key path (``guidance.N``) of a scenario."""
+    """The value at a dotted key path (``guidance.N``, ``obstacles[0].enabled``)."""
     node: Any = scenario
     for part in dotted.split("."):
-        node = getattr(node, part)
+        name, bracket, index = part.partition("[")
+        node = getattr(node, name)
+        if bracket:  # an element of an array of tables: obstacles[0].radius_m
+            node = node[int(index.rstrip("]"))]
     return node
 
 

@@ -12,6 +12,7 @@ import dataclasses
 import difflib
 import math
 import os
+import re
 import stat
 import tomllib
 import typing
@@ -21,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 INF = math.inf
+_INDEXED = re.compile(r"([a-z_]+)\[(\d+)\]")
 
 #: The run's budget, checked by :func:`from_dict` (``tracker validate`` included):
 #: the loop keeps about 1 kB a control step in memory (the trajectory table, the
@@ -111,6 +113,7 @@ class SimConfig:
     capture_radius_m: float = _f(0.5, "range at which the target counts as caught",
                                  gt=0.0, le=1e3)
     stop_on_capture: bool = _f(True, "end the run at capture")
+    stop_on_collision: bool = _f(True, "end the run when the robot touches an obstacle")
     integrator: str = _f(
         "exact",
         "'exact' integrates unicycles along the arc; 'seed' reproduces the seed's "
@@ -151,6 +154,13 @@ class TargetConfig:
     weave_amplitude_rad: float = _f(0.6, "weave: heading amplitude", ge=0.0, le=ANGLE_RAD)
     weave_period_s: float = _f(8.0, "weave: heading period", ge=1e-3, le=1e6)
     random_tau_s: float = _f(3.0, "random: OU turn-rate correlation time", ge=1e-3, le=1e6)
+    placement: str = _f(
+        "absolute",
+        "'absolute': the target starts at (x_m, y_m); 'relative': at range_m and bearing_rad "
+        "from the robot (bearing in the robot frame, CCW from its heading), which then set "
+        "x_m and y_m", choices=("absolute", "relative"))
+    range_m: float = _f(10.0, "relative placement: initial range", gt=0.0, le=WORLD_M)
+    bearing_rad: float = _angle("relative placement: initial bearing in the robot frame")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -161,6 +171,18 @@ class GuidanceConfig:
                   choices=("linear", "rate", "pursuit"))
     N: float = _f(3.0, "navigation constant", gt=0.0, le=1e3)
     c_rad: float = _angle("heading offset of the linear law")
+    reference: str = _f(
+        "world",
+        "linear law: 'world' is the seed's theta = N psi + c (absolute angles, so for N != 1 "
+        "the run depends on the choice of world frame); 'initial' is theta = theta0 + "
+        "N (psi - psi0) + c, measured from the initial geometry (frame-invariant)",
+        choices=("world", "initial"))
+    avoid_obstacles: bool = _f(
+        False, "retune c so the heading passes the edge of an obstacle's collision cone "
+        "while the course leads into it; back to tracking once clear")
+    safety_margin_m: float = _f(
+        0.3, "collision cones grow each obstacle by the footprint's bounding radius and this",
+        ge=0.0, le=100.0)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -301,6 +323,21 @@ class PhysicsConfig:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class ObstacleConfig:
+    """A static obstacle (``[[obstacles]]``): a circular pillar or an oriented box."""
+
+    enabled: bool = _f(True, "false leaves the obstacle out (for sweeps with and without it)")
+    shape: str = _f("circle", "a circular pillar or an oriented box",
+                    choices=("circle", "box"))
+    x_m: float = _pos("centre", 5.0)
+    y_m: float = _pos("centre")
+    radius_m: float = _f(0.5, "circle: radius", gt=0.0, le=1e3)
+    half_length_m: float = _f(0.5, "box: half-size along its own x axis", gt=0.0, le=1e3)
+    half_width_m: float = _f(0.5, "box: half-size along its own y axis", gt=0.0, le=1e3)
+    theta_rad: float = _angle("box: yaw of its x axis, CCW from world +x")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class Scenario:
     """A whole scenario; every key has a default, so an empty file is a scenario."""
 
@@ -320,6 +357,9 @@ class Scenario:
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     estimation: EstimationConfig = field(default_factory=EstimationConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    obstacles: tuple[ObstacleConfig, ...] = _f(
+        (), "static obstacles: in both worlds the robot and the target collide with them "
+        "and they hide the target from the sensor")
 
     @property
     def n_control_steps(self) -> int:
@@ -624,6 +664,37 @@ def _check_cross(s: Scenario, source: str) -> None:
     if s.estimation.guidance_uses_estimate and not s.estimation.enabled:
         _fail(source, ("estimation", "guidance_uses_estimate"), True,
               "needs estimation.enabled = true")
+    if s.obstacles:
+        _check_obstacles(s, source)
+
+
+def _check_obstacles(s: Scenario, source: str) -> None:
+    """Robot and target must start clear of every obstacle (their footprint, from the model)."""
+    from tracker.models import obstacles as geometry  # pure; only when there are obstacles
+
+    fp = geometry.footprint(s.robot.wheel_radius_m, s.robot.wheelbase_m)
+    for i, ob in enumerate(s.obstacles):
+        (shape,) = geometry.shapes_from_config([ob]) or (None,)
+        if shape is None:
+            continue
+        for who, pose in (("robot", s.robot), ("target", s.target)):
+            d = float(geometry.footprint_distance(fp, pose.x_m, pose.y_m, pose.theta_rad, shape))
+            if d <= 0.0:
+                _fail(source, (f"obstacles[{i}]",), (ob.x_m, ob.y_m),
+                      f"overlaps the {who}'s footprint at its start ({pose.x_m}, {pose.y_m}); "
+                      f"move it or the {who}")
+
+
+def _resolve(s: Scenario) -> Scenario:
+    """Fill in what one key derives from others: a target placed relative to the robot."""
+    t = s.target
+    if t.placement == "relative":
+        heading = s.robot.theta_rad + t.bearing_rad
+        x = s.robot.x_m + t.range_m * math.cos(heading)
+        y = s.robot.y_m + t.range_m * math.sin(heading)
+        if (x, y) != (t.x_m, t.y_m):
+            s = dataclasses.replace(s, target=dataclasses.replace(t, x_m=x, y_m=y))
+    return s
 
 
 def from_dict(data: dict, source: str = "<scenario>") -> Scenario:
@@ -635,7 +706,7 @@ def from_dict(data: dict, source: str = "<scenario>") -> Scenario:
     """
     if not isinstance(data, dict):
         raise ScenarioError(f"{source}: a scenario is a table of keys, got {_shown(data)}")
-    scenario = _build(Scenario, data, source)
+    scenario = _resolve(_build(Scenario, data, source))
     _check_cross(scenario, source)
     return scenario
 
@@ -740,6 +811,18 @@ def with_overrides(scenario: Scenario, overrides: dict[str, Any],
         keys = dotted.split(".")
         node = data
         for depth, key in enumerate(keys[:-1]):
+            indexed = _INDEXED.fullmatch(key)
+            if indexed is not None:
+                # An element of an array of tables: obstacles[0].radius_m
+                name, index = indexed.group(1), int(indexed.group(2))
+                items = node.get(name)
+                if not isinstance(items, list) or not index < len(items):
+                    n = len(items) if isinstance(items, list) else 0
+                    raise ScenarioError(
+                        f"{source}: {'.'.join(keys[:depth + 1])}: no such element "
+                        f"({name} has {n})")
+                node = items[index]
+                continue
             if key not in node or not isinstance(node[key], dict):
                 valid = [k for k, v in node.items() if isinstance(v, dict)]
                 hint = _closest(key, valid)
@@ -758,7 +841,8 @@ def with_overrides(scenario: Scenario, overrides: dict[str, Any],
 
 
 def key_paths(scenario: Scenario | None = None) -> list[str]:
-    """Every scalar key of a scenario as a dotted path (for help texts and --vary)."""
+    """Every scalar key of a scenario as a dotted path (for help texts and --vary);
+    elements of top-level arrays of tables as ``name[i].key``."""
     data = to_dict(scenario or Scenario())
     out: list[str] = []
 
@@ -766,7 +850,11 @@ def key_paths(scenario: Scenario | None = None) -> list[str]:
         for k, v in node.items():
             if isinstance(v, dict):
                 walk(v, f"{prefix}{k}.")
-            elif not isinstance(v, list):
+            elif isinstance(v, list):
+                if not prefix:
+                    for i, item in enumerate(v):
+                        walk(item, f"{k}[{i}].")
+            else:
                 out.append(prefix + k)
 
     walk(data, "")
@@ -795,10 +883,12 @@ def dumps(scenario: Scenario) -> str:
     """The resolved scenario as TOML, every default written out; loads back equal."""
     data = to_dict(scenario)
     lines = ["# Resolved scenario: every key, defaults filled in. Re-run it with `tracker run`."]
-    tables = []
+    tables, top_arrays = [], []
     for key, value in data.items():
         if isinstance(value, dict):
             tables.append((key, value))
+        elif isinstance(value, list):
+            top_arrays.append((key, value))
         else:
             lines.append(f"{key} = {_toml_value(value)}")
 
@@ -820,6 +910,12 @@ def dumps(scenario: Scenario) -> str:
 
     for name, table in tables:
         write_table(name, table)
+    for name, items in top_arrays:
+        for item in items:
+            lines.append("")
+            lines.append(f"[[{name}]]")
+            for ik, iv in item.items():
+                lines.append(f"{ik} = {_toml_value(iv)}")
     return "\n".join(lines) + "\n"
 
 
