@@ -2,7 +2,8 @@
 
      tracker.world.compile_model loads this file, sets the physics options and the
      floor friction from the scenario, adds [[physics.patches]] as thin boxes of
-     other friction ("ice" below the floor's friction, "carpet" above), attaches
+     other friction ("ice" below the floor's friction, "carpet" above), [[obstacles]] as
+     static cylinders and boxes (material obstacle_stone), attaches
      models/robot.xml twice (robot_, target_) and moves the camera over the scene.
      The offscreen buffer is sized for 1280x960 video (and up to 1920x1440). -->
 <mujoco model="tracker_scene">
@@ -25,6 +26,7 @@
               reflectance="0.05"/>
     <material name="ice_sheet" rgba="0.55 0.8 1.0 1" reflectance="0.3"/>
     <material name="carpet_pile" rgba="0.55 0.3 0.2 1"/>
+    <material name="obstacle_stone" rgba="0.5 0.47 0.42 1" reflectance="0.02"/>
   </asset>
 
   <worldbody>

@@ -162,3 +162,60 @@ def test_rate_law_is_N_times_los_rate():
     tw = g.command(robot_theta_rad=0.0, range_m=10.0, psi_rad=math.pi / 2,
                    target_vel_mps=(0.5, 0.0))
     assert tw.omega_radps == pytest.approx(0.1)
+
+
+# ---- the frame-invariant reference and avoidance by the deviation constant ----------------
+
+
+def test_initial_reference_measures_from_the_initial_geometry():
+    g = Guidance(GuidanceConfig(N=3.0, c_rad=0.2, reference="initial"), speed_mps=1.0,
+                 max_turn_rate_radps=math.inf, control_dt_s=0.1)
+    # theta0 = 0.5 at psi0 = 1.0: the first command is theta0 + c.
+    assert g.heading_command(1.0, 0.5) == pytest.approx(0.7)
+    # Later calls: theta0 + N (psi - psi0) + c, whatever heading the robot has then.
+    assert g.heading_command(1.1, 2.0) == pytest.approx(0.5 + 3.0 * 0.1 + 0.2)
+    world = make(N=3.0, c=0.2)
+    assert world.heading_command(1.0, 0.5) == pytest.approx(3.2)
+
+
+def _avoider(law="linear", N=1.0, c=0.0, margin=0.3):
+    from tracker.models.obstacles import Disc
+
+    cfg = GuidanceConfig(law=law, N=N, c_rad=c, avoid_obstacles=True, safety_margin_m=margin)
+    return Guidance(cfg, speed_mps=1.0, max_turn_rate_radps=math.inf, control_dt_s=0.1,
+                    obstacles=(Disc(5.0, 0.0, 1.0),), footprint_radius_m=0.2)
+
+
+def test_avoidance_steers_along_the_cone_edge_with_a_retuned_c():
+    g = _avoider()
+    # Target dead behind the pillar (psi = 0): pursuit's course is inside the cone of the
+    # pillar grown by 0.2 + 0.3, half-angle asin(1.5 / 5); the nearer edges tie, left wins.
+    half = math.asin(1.5 / 5.0)
+    g.command(robot_theta_rad=0.0, range_m=10.0, psi_rad=0.0, target_vel_mps=(0, 0))
+    assert g.mode == 1 and g.n_switches == 1
+    assert g.heading_cmd_rad == pytest.approx(half)
+    assert g.c_rad == pytest.approx(half)  # theta = N psi + c with N = 1, psi = 0
+    # The side holds for the episode even when the course moves to the right half.
+    g.command(robot_theta_rad=half, range_m=10.0, psi_rad=-0.05, target_vel_mps=(0, 0))
+    assert g.heading_cmd_rad == pytest.approx(half)
+    # A course outside the cone: tracking again, with the scenario's c.
+    g.command(robot_theta_rad=half, range_m=10.0, psi_rad=half + 0.01, target_vel_mps=(0, 0))
+    assert g.mode == 0 and g.n_switches == 2 and g.c_rad == 0.0
+    assert g.heading_cmd_rad == pytest.approx(half + 0.01)
+    # Leaving where the course crosses the edge: the command moves by the course's 0.01.
+    assert g.max_switch_jump_rad == pytest.approx(0.01)
+
+
+def test_avoidance_ignores_an_obstacle_beyond_the_target_and_clear_courses():
+    g = _avoider()
+    g.command(robot_theta_rad=0.0, range_m=3.0, psi_rad=0.0, target_vel_mps=(0, 0))
+    assert g.mode == 0 and g.heading_cmd_rad == 0.0
+    g.command(robot_theta_rad=0.0, range_m=10.0, psi_rad=0.5, target_vel_mps=(0, 0))
+    assert g.mode == 0 and g.n_switches == 0
+
+
+def test_avoidance_with_the_rate_law_uses_the_course_one_step_ahead():
+    g = _avoider(law="rate", N=3.0)
+    half = math.asin(1.5 / 5.0)
+    tw = g.command(robot_theta_rad=0.0, range_m=10.0, psi_rad=0.0, target_vel_mps=(0, 0))
+    assert g.mode == 1 and tw.omega_radps == pytest.approx(half / 0.1)

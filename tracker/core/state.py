@@ -88,6 +88,9 @@ class BackendStep:
       sideslip_rad: chassis side-slip angle, the angle from the body's longitudinal
         axis to the velocity of the axle centre, atan2(v_lat, |v_long|) in
         [-pi/2, pi/2], + when sliding left (0 below 5 cm/s, and in the ideal world).
+      collided, target_collided: the robot (target) touches an obstacle at the end of
+        the step: its footprint overlaps one (ideal world) or MuJoCo has a contact
+        between one of its geoms and an obstacle geom (physics).
     """
 
     robot: Pose2D
@@ -107,3 +110,5 @@ class BackendStep:
     skid_left_mps: float = 0.0
     skid_right_mps: float = 0.0
     sideslip_rad: float = 0.0
+    collided: bool = False
+    target_collided: bool = False

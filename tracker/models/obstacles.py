@@ -30,6 +30,7 @@ grown shape the cone is the half-plane towards the obstacle.
 
 from __future__ import annotations
 
+import functools
 import math
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Sequence
@@ -120,6 +121,7 @@ def _floats(text: str | None, n: int) -> list[float]:
     return (values + [0.0] * n)[:n]
 
 
+@functools.lru_cache(maxsize=64)
 def footprint(wheel_radius_m: float, wheelbase_m: float,
               robot_xml: str | Path = ROBOT_XML) -> Footprint:
     """The colliding parts of models/robot.xml, sized as the physics world sizes them.

@@ -16,6 +16,7 @@ import numpy as np
 from tracker.core.scenario import Scenario
 from tracker.core.state import BackendStep, Pose2D, WheelCommand, WheelSpeeds
 from tracker.models import kinematics
+from tracker.models import obstacles as geometry
 from tracker.models.odometry import EncoderOdometry
 from tracker.models.wheel_control import wheel_speeds_to_twist
 
@@ -83,7 +84,9 @@ class IdealBackend:
 
     The wheels turn at exactly the commanded speeds (no motor limits, no lag); the
     pose is integrated along the arc (``sim.integrator = "exact"``) or by the seed's
-    turn-then-move Euler step (``"seed"``).
+    turn-then-move Euler step (``"seed"``). Obstacles do not stop anything here: a
+    footprint (the physics world's, :func:`tracker.models.obstacles.footprint`) that
+    overlaps one is reported as a collision, and the runner ends the run.
     """
 
     name = "ideal"
@@ -105,6 +108,14 @@ class IdealBackend:
             k_left_m=scenario.odometry.k_left_m, k_right_m=scenario.odometry.k_right_m,
             rng=encoder_rng)
         self._robot = self._target = None
+        self._obstacles = geometry.shapes_from_config(scenario.obstacles)
+        self._footprint = geometry.footprint(self.wheel_radius_m, self.wheelbase_m)
+
+    def _touches(self, pose: Pose2D) -> bool:
+        fp, shapes = self._footprint, self._obstacles
+        if not geometry.may_touch(fp, pose.x_m, pose.y_m, shapes):
+            return False
+        return bool(geometry.clearance(fp, pose.x_m, pose.y_m, pose.theta_rad, shapes) <= 0.0)
 
     def reset(self) -> BackendStep:
         r, t = self._scenario.robot, self._scenario.target
@@ -124,10 +135,14 @@ class IdealBackend:
         w: WheelSpeeds = command.robot
         travel = self.wheel_radius_m * self._dt
         left, right = self._encoders.advance(w.left_radps * travel, w.right_radps * travel)
+        collided = target_collided = False
+        if self._obstacles:
+            collided, target_collided = self._touches(self._robot), self._touches(self._target)
         return BackendStep(
             robot=self._robot, target=self._target, encoder_left_ticks=left,
             encoder_right_ticks=right, gyro_z_radps=twist.omega_radps,
-            wheel_speed_left_radps=w.left_radps, wheel_speed_right_radps=w.right_radps)
+            wheel_speed_left_radps=w.left_radps, wheel_speed_right_radps=w.right_radps,
+            collided=collided, target_collided=target_collided)
 
 
 def step_world(world: Backend, command: WheelCommand, encoders: EncoderOdometry

@@ -36,8 +36,9 @@ import mujoco
 import numpy as np
 
 from tracker.core.run_data import PHYSICS_COLUMNS
-from tracker.core.scenario import PatchConfig, Scenario, ScenarioError
+from tracker.core.scenario import ObstacleConfig, PatchConfig, Scenario, ScenarioError
 from tracker.core.state import BackendStep, Pose2D, WheelCommand
+from tracker.models.obstacles import TYRE_HALF_WIDTH_M, chassis_half_width_m
 from tracker.models.wheel_control import WheelPI, WheelPIDesign, WheelPlant, design_wheel_pi
 from tracker.worlds.backend import EncoderModel, SimulationError
 
@@ -90,6 +91,10 @@ FLOOR_MATERIAL = "floor_tiles"
 ICE_MATERIAL = "ice_sheet"
 CARPET_MATERIAL = "carpet_pile"
 PATCH_GEOM_PREFIX = "patch_"  # patch_0, patch_1, ... in [[physics.patches]] order
+OBSTACLE_GEOM_PREFIX = "obstacle_"  # obstacle_<i>, i the index in [[obstacles]]
+OBSTACLE_MATERIAL = "obstacle_stone"
+OBSTACLE_HEIGHT_M = 0.4     # obstacles are prisms standing on the floor, this tall
+OBSTACLE_FRICTION = 0.5
 
 ROBOT_PREFIX = "robot_"
 TARGET_PREFIX = "target_"
@@ -101,7 +106,6 @@ CASTER_RADIUS_M = 0.02
 SLIP_SPEED_FLOOR_MPS = 0.01  # below this rim and hub speed, slip is reported as 0
 SIDESLIP_SPEED_FLOOR_MPS = 0.05  # below this axle-centre speed, side slip is reported as 0
 WHEEL_RADIUS_RANGE_M = (0.025, 0.3)
-TYRE_HALF_WIDTH_M = 0.0125  # the visual tyre's; the contact is a point under the hub
 MIN_CHASSIS_HALF_WIDTH_M = 0.03
 
 def _yaw_quat(theta_rad: float) -> list[float]:
@@ -126,7 +130,7 @@ def _robot_spec(radius_left_m: float, radius_right_m: float, wheelbase_m: float,
     chassis = spec.body(CHASSIS_BODY)
     half_y = 0.5 * wheelbase_m
     box = spec.geom(CHASSIS_GEOM)
-    box.size = [box.size[0], min(box.size[1], half_y - TYRE_HALF_WIDTH_M - 0.01), box.size[2]]
+    box.size = [box.size[0], chassis_half_width_m(box.size[1], wheelbase_m), box.size[2]]
     axle_z = 0.5 * (radius_left_m + radius_right_m)
     chassis.pos = [0.0, 0.0, axle_z]
     for name in (FRONT_CASTER_GEOM, BACK_CASTER_GEOM):
@@ -163,6 +167,26 @@ def _add_patch(spec: mujoco.MjSpec, index: int, patch: PatchConfig, floor_fricti
         pos=[0.5 * (x0 + x1), 0.5 * (y0 + y1), PATCH_THICKNESS_M - half_z],
         friction=[patch.friction, 0.005, 0.0001], contype=1, conaffinity=2,
         material=ICE_MATERIAL if patch.friction < floor_friction else CARPET_MATERIAL)
+
+
+def _add_obstacle(spec: mujoco.MjSpec, index: int, obstacle: ObstacleConfig) -> None:
+    """A static prism on the floor: a cylinder (circle) or a box, colliding with both robots.
+
+    contype 1 / conaffinity 2, as the floor: robot geoms (contype 2 / conaffinity 1)
+    touch it; world geoms never touch each other.
+    """
+    half_z = 0.5 * OBSTACLE_HEIGHT_M
+    if obstacle.shape == "circle":
+        kind, size, quat = mujoco.mjtGeom.mjGEOM_CYLINDER, [obstacle.radius_m, half_z, 0.0], \
+            [1.0, 0.0, 0.0, 0.0]
+    else:
+        kind, size = mujoco.mjtGeom.mjGEOM_BOX, [obstacle.half_length_m, obstacle.half_width_m,
+                                                  half_z]
+        quat = _yaw_quat(obstacle.theta_rad)
+    spec.worldbody.add_geom(
+        name=f"{OBSTACLE_GEOM_PREFIX}{index}", type=kind, size=size,
+        pos=[obstacle.x_m, obstacle.y_m, half_z], quat=quat, contype=1, conaffinity=2,
+        friction=[OBSTACLE_FRICTION, 0.005, 0.0001], material=OBSTACLE_MATERIAL)
 
 
 def _check_geometry(scenario: Scenario) -> None:
@@ -219,6 +243,9 @@ def build_spec(scenario: Scenario) -> mujoco.MjSpec:
     floor.friction = [phys.floor_friction, floor.friction[1], floor.friction[2]]
     for i, patch in enumerate(phys.patches):
         _add_patch(spec, i, patch, phys.floor_friction)
+    for i, obstacle in enumerate(scenario.obstacles):
+        if obstacle.enabled:
+            _add_obstacle(spec, i, obstacle)
     r, b = robot.wheel_radius_m, robot.wheelbase_m
     bodies = (
         (ROBOT_PREFIX, robot.x_m, robot.y_m, robot.theta_rad,
@@ -424,6 +451,21 @@ class MujocoBackend:
             k_left_m=scenario.odometry.k_left_m, k_right_m=scenario.odometry.k_right_m,
             rng=encoder_rng)
         self._wheel_angle = [0.0, 0.0]
+        self._obstacle_geoms = np.array(
+            [i for i in range(m.ngeom) if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i)
+                                           or "").startswith(OBSTACLE_GEOM_PREFIX)], dtype=int)
+        self._geom_root = m.body_rootid[m.geom_bodyid]
+
+    def _obstacle_contacts(self) -> tuple[bool, bool]:
+        """(robot, target) has a MuJoCo contact with an obstacle geom now."""
+        d = self.data
+        if self._obstacle_geoms.size == 0 or d.ncon == 0:
+            return False, False
+        pairs = d.contact.geom[: d.ncon]
+        hit = np.isin(pairs, self._obstacle_geoms)
+        other = np.where(hit[:, 0], pairs[:, 1], pairs[:, 0])[hit.any(axis=1)]
+        roots = set(self._geom_root[other].tolist())
+        return self._robot.chassis in roots, self._target.chassis in roots
 
     # -- protocol -------------------------------------------------------------------
 
@@ -455,7 +497,12 @@ class MujocoBackend:
         left, right = self._encoders.advance((angle[0] - self._wheel_angle[0]) * r,
                                              (angle[1] - self._wheel_angle[1]) * r)
         self._wheel_angle = list(angle)
-        return self._report(left, right, self._n_sub)
+        report = self._report(left, right, self._n_sub)
+        if self._obstacle_geoms.size:
+            hits = self._obstacle_contacts()
+            if any(hits):
+                report = dataclasses.replace(report, collided=hits[0], target_collided=hits[1])
+        return report
 
     # -- internals ------------------------------------------------------------------
 
