@@ -112,6 +112,20 @@ def test_footprint_distance_vectorised_and_crossed_boxes():
 ])
 def test_segment_occlusion_hand_worked(shape, seg, want):
     assert bool(ob.segment_blocked(shape, *seg)) is want
+    assert ob.segment_hits(shape, *map(float, seg)) is want  # the sensor's scalar form
+
+
+def test_scalar_and_vectorised_forms_agree():
+    rng = np.random.default_rng(5)
+    shapes = (Disc(0.3, -0.2, 0.7), Rect(-0.4, 0.5, 0.9, 0.3, 0.7))
+    pts = rng.uniform(-2, 2, (200, 4))
+    for shape in shapes:
+        hits = ob.segment_blocked(shape, *pts.T)
+        assert [ob.segment_hits(shape, *p) for p in pts.tolist()] == hits.tolist()
+        assert 20 < hits.sum() < 190  # both outcomes occur
+        d = ob.signed_distance(shape, pts[:, 0], pts[:, 1])
+        np.testing.assert_allclose([ob.point_distance(shape, x, y) for x, y in pts[:, :2]], d,
+                                   rtol=0, atol=1e-12)
 
 
 def test_occlusion_vectorised():

@@ -64,7 +64,8 @@ def test_every_element_named_snake_case_and_unique():
 
 
 def test_names_in_world_match_the_model():
-    m = world.compile_model(scenario.from_dict({"physics": {"patches": [ICE]}}))
+    m = world.compile_model(scenario.from_dict({"physics": {"patches": [ICE]},
+                                                "obstacles": [{"x_m": 3.0, "y_m": -2.0}]}))
     by_suffix = {
         "_BODY": mujoco.mjtObj.mjOBJ_BODY, "_JOINT": mujoco.mjtObj.mjOBJ_JOINT,
         "_GEOM": mujoco.mjtObj.mjOBJ_GEOM, "_SITE": mujoco.mjtObj.mjOBJ_SITE,
@@ -74,11 +75,12 @@ def test_names_in_world_match_the_model():
     }
     scene_names = {world.FLOOR_GEOM, world.TOP_CAMERA, world.SUN_LIGHT, world.FILL_LIGHT,
                    world.SKY_TEXTURE, world.FLOOR_TEXTURE, world.FLOOR_MATERIAL,
-                   world.ICE_MATERIAL, world.CARPET_MATERIAL}
+                   world.ICE_MATERIAL, world.CARPET_MATERIAL, world.OBSTACLE_MATERIAL}
     checked = 0
     for const, value in vars(world).items():
         kind = next((k for s, k in by_suffix.items() if const.endswith(s)), None)
-        if kind is None or not isinstance(value, str) or const == "PATCH_GEOM_PREFIX":
+        if kind is None or not isinstance(value, str) or const in ("PATCH_GEOM_PREFIX",
+                                                                    "OBSTACLE_GEOM_PREFIX"):
             continue
         prefixes = [""] if value in scene_names else [world.ROBOT_PREFIX, world.TARGET_PREFIX]
         for p in prefixes:
@@ -87,6 +89,7 @@ def test_names_in_world_match_the_model():
     for motor in (world.LEFT_MOTOR, world.RIGHT_MOTOR):
         assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, world.ROBOT_PREFIX + motor) >= 0
     assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, world.PATCH_GEOM_PREFIX + "0") >= 0
+    assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, world.OBSTACLE_GEOM_PREFIX + "0") >= 0
     assert checked > 30
 
 

@@ -27,9 +27,10 @@ from tracker.models import obstacles as geometry
 
 OUTCOMES = ("captured", "collided", "timeout", "failed")
 
-#: Per-row columns this module fills (clearances are nan without obstacles).
-COLUMNS = ("clearance_m", "target_clearance_m", "target_occluded", "collided",
-           "guidance_mode", "guidance_c_rad")
+#: Per-row columns (in :data:`tracker.core.run_data.COLUMNS`): the loop records the first
+#: four, :func:`obstacle_columns` computes the rest after it.
+COLUMNS = ("collided", "target_collided", "guidance_mode", "guidance_c_rad",
+           "clearance_m", "target_clearance_m", "target_occluded")
 
 
 def obstacle_columns(scenario: Scenario, table: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -95,7 +96,7 @@ def outcome_metrics(scenario: Scenario, table: dict[str, np.ndarray], *,
     if scenario.sensor.enabled:
         due[:: scenario.sensor_every_n_steps] = True
     hidden = table["target_occluded"] > 0.5
-    target_hit = _first_time(table.get("target_collided", np.zeros(t.size)), t)
+    target_hit = _first_time(table["target_collided"], t)
     return {
         "outcome": outcome_of(captured_at=captured_at, collision_at=collision_at, failed=failed),
         "collision_time_s": collision_at,

@@ -58,6 +58,10 @@ class Recorder:
         c["cmd_wheel_left_radps"][i] = wheels.left_radps
         c["cmd_wheel_right_radps"][i] = wheels.right_radps
 
+    def guidance(self, i: int, mode: int, c_rad: float) -> None:
+        """The guidance's mode (0 tracking, 1 avoiding) and deviation constant at row i."""
+        self.cols["guidance_mode"][i], self.cols["guidance_c_rad"][i] = mode, c_rad
+
     def k_scale(self, i: int, scale: float) -> None:
         self.cols["odo_k_scale"][i] = scale
 
@@ -93,6 +97,7 @@ class Recorder:
         c["gyro_z_radps"][i] = s.gyro_z_radps
         c["encoder_left_ticks"][i] = s.encoder_left_ticks
         c["encoder_right_ticks"][i] = s.encoder_right_ticks
+        c["collided"][i], c["target_collided"][i] = s.collided, s.target_collided
         if self._extra_values is not None:
             values = self._extra_values(s)
             if len(self._extra) == 1:

@@ -48,6 +48,11 @@ COLUMNS = (
     # covariance of p_T - p_R from the joint covariance, cross terms included
     # (tracker.estimation.consistency.relative_covariance)
     "est_rel_cov_xx_m2", "est_rel_cov_xy_m2", "est_rel_cov_yy_m2",
+    # obstacles (tracker.core.outcome): contacts the world reported at the row, the
+    # guidance's mode (0 tracking, 1 avoiding) and c at the row's command, and, filled in
+    # after the loop from the truth columns, footprint clearances and the occlusion flag
+    "collided", "target_collided", "guidance_mode", "guidance_c_rad",
+    "clearance_m", "target_clearance_m", "target_occluded",
 )
 #: The columns the physics world adds (it declares them: ``MujocoBackend.extra_columns``).
 PHYSICS_COLUMNS = ("slip_left", "slip_right", "torque_left_Nm", "torque_right_Nm",

@@ -15,13 +15,15 @@ import time
 import numpy as np
 from scipy.stats import chi2
 
+from tracker.core import outcome
 from tracker.core.recorder import Recorder
 from tracker.core.run_data import BACKENDS, COLUMNS, PHYSICS_COLUMNS, RunResult, compute_metrics
 from tracker.core.scenario import Scenario
 from tracker.core.state import BackendStep, Pose2D, WheelCommand
 from tracker.models import kinematics
+from tracker.models import obstacles as geometry
 from tracker.models.guidance import Guidance
-from tracker.models.maneuvers import Maneuver
+from tracker.models.maneuvers import TARGET_MARGIN_M, Maneuver, steer_clear
 from tracker.models.odometry import DeadReckoning, EncoderOdometry
 from tracker.models.sensing import RangeBearingSensor
 from tracker.models.wheel_control import twist_to_wheel_speeds
@@ -59,9 +61,14 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
     dt, n_steps = scenario.sim.control_dt_s, scenario.n_control_steps
     r_w, base = world.wheel_radius_m, world.wheelbase_m
     maneuver = Maneuver(scenario.target, dt, streams["maneuver"])
+    shapes = geometry.shapes_from_config(scenario.obstacles)
+    footprint = geometry.footprint(scenario.robot.wheel_radius_m, scenario.robot.wheelbase_m)
+    target_grow_m = footprint.bounding_radius_m + TARGET_MARGIN_M
     guidance = Guidance(scenario.guidance, speed_mps=scenario.robot.speed_mps,
-                        max_turn_rate_radps=scenario.robot.max_turn_rate_radps, control_dt_s=dt)
-    sensor = RangeBearingSensor(scenario.sensor, scenario.sensor_every_n_steps, streams["sensor"])
+                        max_turn_rate_radps=scenario.robot.max_turn_rate_radps, control_dt_s=dt,
+                        obstacles=shapes, footprint_radius_m=footprint.bounding_radius_m)
+    sensor = RangeBearingSensor(scenario.sensor, scenario.sensor_every_n_steps, streams["sensor"],
+                                shapes)
     encoders = EncoderOdometry(wheel_radius_m=r_w, ticks_per_rev=scenario.odometry.ticks_per_rev)
     hook = odometry_hook if odometry_hook is not None else _default_hook(scenario, r_w, base)
 
@@ -81,8 +88,10 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
     rec.state(0, s0, odo, target_twist)
 
     for k in range(n_steps):
-        target_twist = maneuver.twist(k * dt)
+        target_twist = steer_clear(step.target, maneuver.twist(k * dt), shapes,
+                                   grow_m=target_grow_m, control_dt_s=dt)
         twist = _guide(scenario, guidance, estimator, step, target_twist, rec, k)
+        rec.guidance(k, guidance.mode, guidance.c_rad)
         wheels = twist_to_wheel_speeds(twist, wheel_radius_m=r_w, wheelbase_m=base,
                                        max_wheel_speed_radps=world.max_wheel_speed_radps)
         target_wheels = twist_to_wheel_speeds(target_twist, wheel_radius_m=r_w, wheelbase_m=base,
@@ -106,7 +115,7 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
         rec.state(i, step, odo, target_twist)
         if qpos is not None:
             qpos.append(step.qpos)
-        if failure is not None:
+        if failure is not None or (step.collided and scenario.sim.stop_on_collision):
             break
         if captured_at is None:
             captured_at = _capture_time(rec.cols, k, scenario.sim.capture_radius_m, dt)
@@ -115,10 +124,13 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
 
     wall = time.perf_counter() - t_wall0
     table = rec.table()
+    table.update(outcome.obstacle_columns(scenario, table))
     extras = _counters(estimator, hook)
     metrics = compute_metrics(scenario, table, captured_at=captured_at, wall_time_s=wall,
                               n_physics_steps=n_physics, chi2_95=float(chi2.ppf(0.95, 2)),
                               extras=extras, has_estimate=estimator is not None)
+    metrics.update(outcome.outcome_metrics(scenario, table, captured_at=captured_at,
+                                           failed=failure is not None, guidance=guidance))
     metrics.update(backend=world.name, failed=failure is not None, failure=failure)
     return RunResult(scenario=scenario, backend=world.name, table=table, metrics=metrics,
                      failure=failure, qpos=np.array(qpos) if qpos else None, extras=extras)
@@ -151,8 +163,10 @@ def _guide(scenario: Scenario, guidance: Guidance, estimator, step: BackendStep,
         robot = Pose2D(float(x[0]), float(x[1]), float(x[2]))
         rng_m, psi = kinematics.line_of_sight(robot, Pose2D(float(x[3]), float(x[4]), 0.0))
         target_vel = estimator.target_velocity()
+        p = estimator.P
+        pos_cov = (float(p[0, 0]), float(p[0, 1]), float(p[1, 1]))  # avoidance grows by it
     else:
-        robot, target = step.robot, step.target
+        robot, target, pos_cov = step.robot, step.target, None
         th_t = target.theta_rad
         if scenario.sim.integrator == "seed":
             # The seed moves the goal first and aims at where it now is.
@@ -163,7 +177,8 @@ def _guide(scenario: Scenario, guidance: Guidance, estimator, step: BackendStep,
             rng_m, psi = rec.line_of_sight(k)  # row k already holds the true line of sight
         target_vel = (target_twist.v_mps * math.cos(th_t), target_twist.v_mps * math.sin(th_t))
     return guidance.command(robot_theta_rad=robot.theta_rad, range_m=rng_m, psi_rad=psi,
-                            target_vel_mps=target_vel)
+                            target_vel_mps=target_vel, robot_x_m=robot.x_m,
+                            robot_y_m=robot.y_m, robot_pos_cov_m2=pos_cov)
 
 
 def _observe(i: int, s: BackendStep, sensor: RangeBearingSensor, landmarks, estimator,

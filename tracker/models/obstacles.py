@@ -326,6 +326,42 @@ def segment_blocked(shape: Shape, ax, ay, bx, by) -> np.ndarray:
     return ok & (lo <= hi)
 
 
+def segment_hits(shape: Shape, ax: float, ay: float, bx: float, by: float) -> bool:
+    """:func:`segment_blocked` for one segment, in plain floats (the sensor's per-call test)."""
+    if isinstance(shape, Disc):
+        dx, dy = bx - ax, by - ay
+        a = dx * dx + dy * dy
+        s = ((shape.x_m - ax) * dx + (shape.y_m - ay) * dy) / a if a > 0 else 0.0
+        s = min(1.0, max(0.0, s))
+        return math.hypot(ax + s * dx - shape.x_m, ay + s * dy - shape.y_m) <= shape.radius_m
+    c, sn = math.cos(shape.theta_rad), math.sin(shape.theta_rad)
+    lo, hi = 0.0, 1.0
+    for p0, p1, h in (
+            (c * (ax - shape.x_m) + sn * (ay - shape.y_m),
+             c * (bx - shape.x_m) + sn * (by - shape.y_m), shape.half_length_m),
+            (-sn * (ax - shape.x_m) + c * (ay - shape.y_m),
+             -sn * (bx - shape.x_m) + c * (by - shape.y_m), shape.half_width_m)):
+        d = p1 - p0
+        if abs(d) < 1e-15:
+            if abs(p0) > h:
+                return False
+            continue
+        t0, t1 = (-h - p0) / d, (h - p0) / d
+        lo, hi = max(lo, min(t0, t1)), min(hi, max(t0, t1))
+    return lo <= hi
+
+
+def point_distance(shape: Shape, px: float, py: float) -> float:
+    """:func:`signed_distance` for one point, in plain floats."""
+    if isinstance(shape, Disc):
+        return math.hypot(px - shape.x_m, py - shape.y_m) - shape.radius_m
+    c, s = math.cos(shape.theta_rad), math.sin(shape.theta_rad)
+    dx, dy = px - shape.x_m, py - shape.y_m
+    qx = abs(c * dx + s * dy) - shape.half_length_m
+    qy = abs(-s * dx + c * dy) - shape.half_width_m
+    return math.hypot(max(qx, 0.0), max(qy, 0.0)) + min(max(qx, qy), 0.0)
+
+
 def line_of_sight_blocked(shapes: Sequence[Shape], ax, ay, bx, by) -> np.ndarray:
     """Is the segment A -> B blocked by any shape? (boolean array; False with no shapes)."""
     ax, ay, bx, by = (np.asarray(v, float) for v in (ax, ay, bx, by))
@@ -365,7 +401,7 @@ def collision_cone(shape: Shape, grow_m: float, px: float, py: float) -> Cone:
       grow_m: footprint bounding radius plus safety margin (m, >= 0).
       px, py: the robot's position (m).
     """
-    dist = float(signed_distance(shape, px, py)) - grow_m
+    dist = point_distance(shape, px, py) - grow_m
     toward = math.atan2(shape.y_m - py, shape.x_m - px)
     if dist <= 0.0:
         # Inside the grown shape: every course with a component towards it is blocked.

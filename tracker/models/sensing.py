@@ -4,8 +4,8 @@ The bearing is measured in the robot frame (beta = psi - theta_R, a real sensor)
 as in the seed, in the world frame (psi itself). Observations come at ``rate_hz``,
 only within ``max_range_m``, and each due one is lost with ``dropout_probability``.
 The same sensor ranges to known landmarks (beacons) when the scenario has them.
-Obstacles block the line of sight (:func:`tracker.models.obstacles.line_of_sight_blocked`,
-the one test both worlds use): a point hidden behind one yields no observation.
+Obstacles block the line of sight (:func:`tracker.models.obstacles.segment_hits`, the
+one test both worlds use): a point hidden behind one yields no observation.
 """
 
 from __future__ import annotations
@@ -61,8 +61,8 @@ class RangeBearingSensor:
         n_r, n_b, u = self._rng.standard_normal(), self._rng.standard_normal(), self._rng.random()
         if r > cfg.max_range_m or u < cfg.dropout_probability:
             return None
-        if self._obstacles and geometry.line_of_sight_blocked(
-                self._obstacles, robot.x_m, robot.y_m, x_m, y_m):
+        if self._obstacles and any(geometry.segment_hits(s, robot.x_m, robot.y_m, x_m, y_m)
+                                   for s in self._obstacles):
             return None
         psi = math.atan2(dy, dx)
         bearing = psi - robot.theta_rad if cfg.bearing_frame == "robot" else psi

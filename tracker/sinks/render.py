@@ -76,6 +76,7 @@ _RGBA = {k: np.array(v, np.float32) for k, v in {
     "target_estimate": (1.0, 0.62, 0.35, 1.0),
     "odometry": (0.35, 0.35, 0.35, 1.0),
     "line_of_sight": (0.12, 0.63, 0.24, 1.0),
+    "line_of_sight_hidden": (0.45, 0.45, 0.45, 1.0),  # an obstacle hides the target
     "accepted": (0.12, 0.63, 0.24, 1.0),
     "rejected": (0.78, 0.16, 0.78, 1.0),
 }.items()}
@@ -213,7 +214,7 @@ def parse_size(text: str) -> tuple[int, int]:
 #: their width in pixels as the camera zooms). RIBBON_QUADS is each skin's capacity:
 #: a path's vertices, its tail, an ellipse outline.
 RIBBONS = ("robot", "target", "odometry", "robot_estimate", "target_estimate",
-           "line_of_sight")
+           "line_of_sight", "line_of_sight_hidden")
 RIBBON_QUADS = PATH_MAX_POINTS + ELLIPSE_SEGMENTS + 4
 _RIBBON_GROUP = 5  # a skin group update_scene does not draw (mjvOption hides 3-5)
 
@@ -675,8 +676,10 @@ class _Panel:
             if last != i:
                 add(body, pts[last][None], pts[i][None], _LINE_PX[body])
         z = _Z_PATH_M + 0.002
-        add("line_of_sight", np.array([[t["robot_x_m"][i], t["robot_y_m"][i], z]]),
-            np.array([[t["target_x_m"][i], t["target_y_m"][i], z]]), 2.0)
+        hidden = "target_occluded" in t and t["target_occluded"][i] > 0.5
+        add("line_of_sight_hidden" if hidden else "line_of_sight",
+            np.array([[t["robot_x_m"][i], t["robot_y_m"][i], z]]),
+            np.array([[t["target_x_m"][i], t["target_y_m"][i], z]]), 1.0 if hidden else 2.0)
         discs, diamonds = [], []  # (pos, 3x3 linear map, rgba) of each mesh drawn
         for body in ("robot", "target"):
             cx, cy, sa, sb, ang = self.ellipses[body][i]
@@ -722,6 +725,9 @@ class _Panel:
             status = f"v {t['cmd_v_mps'][i]:+.2f} m/s  w {t['cmd_omega_radps'][i]:+.2f} rad/s"
         if "slip_left" in t and math.isfinite(t["slip_left"][i]):
             status += f"   slip L {t['slip_left'][i]:+.2f} R {t['slip_right'][i]:+.2f}"
+        status += "".join(text for col, text in (
+            ("guidance_mode", "   AVOIDING"), ("target_occluded", "   TARGET HIDDEN"),
+            ("collided", "   COLLISION")) if col in t and t[col][i] > 0.5)
         return top, status
 
 

@@ -42,7 +42,7 @@ from tracker.core.state import wrap_angle_array
 from tracker.estimation import consistency
 from tracker.estimation.consistency import chi2_interval, nees_bounds  # noqa: F401  (re-exported)
 from tracker.estimation.ekf import error_ellipse
-from tracker.sinks import plotting
+from tracker.sinks import obstacle_art, plotting
 
 #: Probability of every bound, band and ellipse in the report.
 PROBABILITY = 0.95
@@ -289,6 +289,8 @@ def plot_trajectories(ax, result: RunResult, *, label_prefix: str = "",
                 mew=1.8, zorder=6, label="start")
         ax.plot(t["target_x_m"][0], t["target_y_m"][0], "o", color=p.target, ms=7, mfc="white",
                 mew=1.8, zorder=6)
+    obstacle_art.hidden_track(ax, t, label_prefix=pre)
+    obstacle_art.mark_collision(ax, t, label_prefix=pre)
     _draw_end(ax, result, palette, pre)
     ax.set_xlabel("x (m, east)")
     ax.set_ylabel("y (m, north)")
@@ -302,8 +304,9 @@ def _track_bounds(t: Mapping[str, np.ndarray]) -> tuple[float, float, float, flo
 
 
 def _draw_patches(ax, result: RunResult, bounds: tuple[float, float, float, float]) -> None:
-    """The run's world under its tracks (friction patches of the physics world)."""
-    plotting.draw_world(ax, result.scenario, result.backend, bounds)
+    """The run's world under its tracks (friction patches of the physics world, obstacles)."""
+    plotting.draw_world(ax, result.scenario, result.backend, bounds,
+                        obstacles=lambda a: obstacle_art.draw_obstacles(a, result.scenario))
 
 
 def _draw_end(ax, result: RunResult, palette: Palette, pre: str) -> None:
@@ -348,6 +351,7 @@ def plot_range(ax, result: RunResult, *, label_prefix: str = "",
     if i is not None:
         ax.axvline(t["t_s"][i], color="#f2b705", lw=1.2,
                    label=f"{pre}capture at {t['t_s'][i]:.2f} s")
+    obstacle_art.shade_spans(ax, t, label_prefix=pre)
     ax.set_xlabel("t (s)")
     ax.set_ylabel("range (m)")
     ax.set_ylim(bottom=0)
@@ -654,9 +658,10 @@ def _corner_order(ax, t: Mapping[str, np.ndarray], landmarks=()) -> list[str]:
     return sorted(counts, key=lambda k: counts[k])
 
 
-def _view_bounds(ax, t: Mapping[str, np.ndarray], landmarks=()) -> tuple[float, float, float, float]:
-    """Track bounds widened to the ellipses, by at most a quarter of the tracks' span,
-    and to every landmark."""
+def _view_bounds(ax, t: Mapping[str, np.ndarray], landmarks=(), obstacles=None
+                 ) -> tuple[float, float, float, float]:
+    """Track bounds widened to the ellipses and the obstacles' extent (x0, x1, y0, y1),
+    by at most a quarter of the tracks' span, and to every landmark."""
     x0, x1, y0, y1 = _track_bounds(t)
     span = max(x1 - x0, y1 - y0, 1e-3)
     ex0, ex1, ey0, ey1 = x0, x1, y0, y1
@@ -669,6 +674,10 @@ def _view_bounds(ax, t: Mapping[str, np.ndarray], landmarks=()) -> tuple[float, 
     b = [max(ex0, x0 - m), min(ex1, x1 + m), max(ey0, y0 - m), min(ey1, y1 + m)]
     for lm in landmarks:
         b = [min(b[0], lm.x_m), max(b[1], lm.x_m), min(b[2], lm.y_m), max(b[3], lm.y_m)]
+    if obstacles is not None:  # widened to the obstacles, by at most the same margin
+        ox0, ox1, oy0, oy1 = obstacles
+        b = [max(min(b[0], ox0), x0 - m), min(max(b[1], ox1), x1 + m),
+             max(min(b[2], oy0), y0 - m), min(max(b[3], oy1), y1 + m)]
     return tuple(b)
 
 
@@ -724,7 +733,8 @@ def figure_trajectory(result: RunResult) -> Figure:
     fig, (ax,) = new_figure(9.5, 7.2, top_in=0.35)
     plot_trajectories(ax, result)
     ax.set_title(_title(result), fontsize=11, loc="left")
-    _fit_equal_limits(ax, _view_bounds(ax, result.table, result.scenario.estimation.landmarks))
+    _fit_equal_limits(ax, _view_bounds(ax, result.table, result.scenario.estimation.landmarks,
+                                       obstacle_art.obstacle_extent(result.scenario)))
     corners = _corner_order(ax, result.table, result.scenario.estimation.landmarks)
     handles, labels = ax.get_legend_handles_labels()
     ax.legend(handles, labels, fontsize=8, loc=corners[0], framealpha=0.9, ncol=2)

@@ -17,7 +17,10 @@ into one recording)::
     ROOT/world/odometry                dead reckoning alone (point)
     ROOT/world/paths/<body>            paths so far (line strips), body as above
     ROOT/world/ellipses/robot|target   95 % error ellipses of the estimates (line strips)
-    ROOT/world/line_of_sight           robot -> target (line strip)
+    ROOT/world/line_of_sight           robot -> target (line strip; grey while an
+                                       obstacle hides the target)
+    ROOT/world/obstacles               [[obstacles]]: cylinders and boxes, static
+    ROOT/world/collisions              where the robot (target) first touched one
     ROOT/world/measurements            where each range/bearing reading puts the target
     ROOT/world/floor                   the floor (a flat box around everything the run
                                        touched), and in the physics world
@@ -25,8 +28,10 @@ into one recording)::
                                        as in the video)
     ROOT/signals/...                   scalars: range, NEES and NIS with their 95 %
                                        bounds, position errors, commands, wheel speeds,
-                                       gyro, and for physics runs slip, skid (sideways
-                                       contact speeds, side-slip angle) and torques
+                                       gyro, for physics runs slip, skid (sideways
+                                       contact speeds, side-slip angle) and torques,
+                                       and obstacles/ (clearances, target hidden,
+                                       avoiding, collided)
 
 Timelines: ``step`` (control step, the table's row) and ``sim_time`` (seconds).
 Quaternions are converted here from yaw to rerun's ``xyzw``.
@@ -75,6 +80,9 @@ COLORS = {
     "target_estimate": (255, 165, 120),
     "odometry": (120, 120, 120),
     "line_of_sight": (30, 160, 60),
+    "line_of_sight_hidden": (115, 115, 115),
+    "obstacle": (140, 133, 122),
+    "collision": (214, 39, 40),
     "accepted": (30, 160, 60),
     "rejected": (200, 40, 200),
     "bound": (150, 150, 150),
@@ -86,6 +94,8 @@ WORLD_ENTITIES = (
     "paths/robot", "paths/target", "paths/robot_estimate", "paths/target_estimate",
     "paths/odometry", "ellipses/robot", "ellipses/target", "line_of_sight", "measurements",
 )
+#: Logged only when the scenario has obstacles.
+OBSTACLE_ENTITIES = ("obstacles", "collisions")
 
 # Signal groups: group -> [(leaf, column or None for computed)]; one time-series view each.
 _SIGNALS = {
@@ -106,6 +116,10 @@ _SIGNALS = {
     "skid": [("left_mps", "skid_left_mps"), ("right_mps", "skid_right_mps"),
              ("sideslip_rad", "sideslip_rad")],
     "torque": [("left_Nm", "torque_left_Nm"), ("right_Nm", "torque_right_Nm")],
+    "obstacles": [("robot_clearance_m", "clearance_m"),
+                  ("target_clearance_m", "target_clearance_m"),
+                  ("target_hidden", "target_occluded"), ("avoiding", "guidance_mode"),
+                  ("collided", "collided")],
 }
 
 
@@ -177,6 +191,7 @@ class _Logger:
                     rr.Arrows3D(origins=[[0, 0, half[2]]], vectors=[[1.5 * half[0], 0, 0]],
                                 colors=[(240, 240, 240)]), static=True)
         self.log_geometry()
+        self.log_obstacles()
         rec.log(self.path("world/robot_estimate/body"),
                 rr.Boxes3D(half_sizes=[half], colors=[COLORS["robot_estimate"]],
                            fill_mode=rr.components.FillMode.MajorWireframe), static=True)
@@ -213,6 +228,41 @@ class _Logger:
                 fill_mode=rr.components.FillMode.Solid, labels=[f"mu = {p.friction:g}"]),
                 static=True)
 
+    def log_obstacles(self) -> None:
+        """The scenario's obstacles as the prisms they are (static)."""
+        from tracker.models import obstacles as geometry
+        from tracker.worlds.backend import OBSTACLE_HEIGHT_M
+
+        shapes = geometry.shapes_from_config(self.result.scenario.obstacles)
+        half_z = 0.5 * OBSTACLE_HEIGHT_M
+        discs = [s for s in shapes if isinstance(s, geometry.Disc)]
+        boxes = [s for s in shapes if isinstance(s, geometry.Rect)]
+        if discs:
+            self.rec.log(self.path("world/obstacles/circles"), rr.Cylinders3D(
+                lengths=[OBSTACLE_HEIGHT_M] * len(discs), radii=[d.radius_m for d in discs],
+                centers=[[d.x_m, d.y_m, half_z] for d in discs],
+                colors=[COLORS["obstacle"]] * len(discs),
+                fill_mode=rr.components.FillMode.Solid), static=True)
+        if boxes:
+            self.rec.log(self.path("world/obstacles/boxes"), rr.Boxes3D(
+                half_sizes=[[b.half_length_m, b.half_width_m, half_z] for b in boxes],
+                centers=[[b.x_m, b.y_m, half_z] for b in boxes],
+                quaternions=_yaw_quaternions_xyzw(np.array([b.theta_rad for b in boxes])),
+                colors=[COLORS["obstacle"]] * len(boxes),
+                fill_mode=rr.components.FillMode.Solid), static=True)
+
+    def log_collisions(self) -> None:
+        t = self.t
+        for who, col in (("robot", "collided"), ("target", "target_collided")):
+            flags = np.nan_to_num(t[col]) > 0.5 if col in t else np.zeros(0, bool)
+            if not flags.any():
+                continue
+            i = int(np.flatnonzero(flags)[0])
+            self.send(f"world/collisions/{who}", np.array([i]), rr.Points3D.columns(
+                positions=_xyz(t[f"{who}_x_m"][i:i + 1], t[f"{who}_y_m"][i:i + 1],
+                               3 * self.z_m),
+                colors=[COLORS["collision"]], radii=[0.15]))
+
     # -- world -----------------------------------------------------------------------
 
     def log_world(self) -> None:
@@ -243,9 +293,13 @@ class _Logger:
         # line of sight
         strips = np.stack([_xyz(t["robot_x_m"], t["robot_y_m"], z),
                            _xyz(t["target_x_m"], t["target_y_m"], z)], axis=1)
+        hidden = (np.nan_to_num(t["target_occluded"]) > 0.5 if "target_occluded" in t
+                  else np.zeros(self.n, bool))
+        colors = np.where(hidden[:, None], COLORS["line_of_sight_hidden"],
+                          COLORS["line_of_sight"])
         self.send("world/line_of_sight", allrows, rr.LineStrips3D.columns(
-            strips=list(strips), colors=np.tile(COLORS["line_of_sight"], (self.n, 1)),
-            radii=np.full(self.n, 0.01)))
+            strips=list(strips), colors=colors, radii=np.full(self.n, 0.01)))
+        self.log_collisions()
         # measurements
         pts = overlay.measured_points(t, self.result.scenario.sensor.bearing_frame)
         ok = np.all(np.isfinite(pts), axis=1)

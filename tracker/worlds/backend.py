@@ -20,6 +20,10 @@ from tracker.models import obstacles as geometry
 from tracker.models.odometry import EncoderOdometry
 from tracker.models.wheel_control import wheel_speeds_to_twist
 
+#: Obstacles are prisms of this height standing on the floor (the physics world's geoms,
+#: the video and the recording draw them so).
+OBSTACLE_HEIGHT_M = 0.4
+
 
 class Backend(Protocol):
     """What the runner needs of a world."""

@@ -40,7 +40,7 @@ from tracker.core.scenario import ObstacleConfig, PatchConfig, Scenario, Scenari
 from tracker.core.state import BackendStep, Pose2D, WheelCommand
 from tracker.models.obstacles import TYRE_HALF_WIDTH_M, chassis_half_width_m
 from tracker.models.wheel_control import WheelPI, WheelPIDesign, WheelPlant, design_wheel_pi
-from tracker.worlds.backend import EncoderModel, SimulationError
+from tracker.worlds.backend import OBSTACLE_HEIGHT_M, EncoderModel, SimulationError
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 SCENE_XML = MODELS_DIR / "scene.xml"
@@ -93,7 +93,6 @@ CARPET_MATERIAL = "carpet_pile"
 PATCH_GEOM_PREFIX = "patch_"  # patch_0, patch_1, ... in [[physics.patches]] order
 OBSTACLE_GEOM_PREFIX = "obstacle_"  # obstacle_<i>, i the index in [[obstacles]]
 OBSTACLE_MATERIAL = "obstacle_stone"
-OBSTACLE_HEIGHT_M = 0.4     # obstacles are prisms standing on the floor, this tall
 OBSTACLE_FRICTION = 0.5
 
 ROBOT_PREFIX = "robot_"
