@@ -183,6 +183,9 @@ class GuidanceConfig:
     safety_margin_m: float = _f(
         0.3, "collision cones grow each obstacle by the footprint's bounding radius and this",
         ge=0.0, le=100.0)
+    uncertainty_probability: float = _f(
+        0.95, "steering on the estimate, cones also grow by the semi-major axis of the "
+        "robot's position error ellipse of this probability (0: not at all)", ge=0.0, lt=1.0)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -13,15 +13,20 @@ and obstacle avoidance by the deviation constant (Belkhouche & Belkhouche).
 - ``pursuit``: theta_cmd = psi (N = 1, c = 0, whatever the config says).
 
 **Avoidance** (``avoid_obstacles``): each obstacle nearer than the target, grown by the
-footprint's bounding radius and ``safety_margin_m``, has a collision cone
+footprint's bounding radius and ``safety_margin_m`` (and, steering on the estimate, by
+the semi-major axis of the robot's position error ellipse at ``uncertainty_probability``:
+the obstacles are known, where the robot is is not), has a collision cone
 (:func:`tracker.models.obstacles.collision_cone`). While the course the law asks for
 (its heading command; for the rate law the heading it would reach in one step) lies
 in a cone (overlapping cones merged), the guidance *avoids*: it retunes the deviation
 constant, c_avoid = edge - (theta_cmd - c), so the commanded heading is the cone's edge
 on the side chosen when the episode began (the edge nearer the course). Once the law's
-own course is clear it *tracks* again with the scenario's c. Each switch happens where
-the course crosses a cone edge, so the heading command is continuous there (up to one
-step's motion of course and edge); :attr:`Guidance.max_switch_jump_rad` measures it.
+own course comes out through that edge it *tracks* again with the scenario's c (a
+course that swings out through the far edge keeps the robot on its side until it can
+leave through the chosen one). Each switch happens where the course crosses the
+followed edge, so the heading command is continuous there (up to one step's motion of
+course and edge); :attr:`Guidance.max_switch_jump_rad` measures it. The command does
+jump when an obstacle stops counting (the target is now nearer than it).
 
 The forward speed is the robot's constant ``speed_mps``, as in the seed.
 """
@@ -37,6 +42,9 @@ from tracker.models import obstacles as geometry
 from tracker.models.kinematics import los_rate
 
 TRACKING, AVOIDING = 0, 1
+#: While avoiding, the followed cone is found this far inside the last edge (rad): more
+#: than an edge moves in one control step.
+_PROBE_RAD = 0.02
 
 
 class Guidance:
@@ -51,6 +59,8 @@ class Guidance:
       n_switches: mode switches so far (into and out of avoidance).
       max_switch_jump_rad: the largest change of the commanded heading across a step
         with a switch (the continuity of the switching, measured).
+      grow_m: how far the cones grow the obstacles at the last command (m): footprint
+        bounding radius + safety margin (+ the position-uncertainty term on the estimate).
     """
 
     def __init__(self, cfg: GuidanceConfig, *, speed_mps: float, max_turn_rate_radps: float,
@@ -65,6 +75,9 @@ class Guidance:
         self._initial: tuple[float, float] | None = None  # (theta0, psi0), reference "initial"
         self._obstacles = tuple(obstacles) if cfg.avoid_obstacles else ()
         self._grow_m = footprint_radius_m + cfg.safety_margin_m
+        p = cfg.uncertainty_probability
+        self._ellipse_k = math.sqrt(-2.0 * math.log(1.0 - p)) if p > 0 else 0.0
+        self.grow_m = self._grow_m
         self._side = 0
         self.mode = TRACKING
         self.c_rad = cfg.c_rad if cfg.law != "pursuit" else 0.0
@@ -101,7 +114,8 @@ class Guidance:
 
     def command(self, *, robot_theta_rad: float, range_m: float, psi_rad: float,
                 target_vel_mps: tuple[float, float], robot_x_m: float = 0.0,
-                robot_y_m: float = 0.0) -> Twist2D:
+                robot_y_m: float = 0.0,
+                robot_pos_cov_m2: tuple[float, float, float] | None = None) -> Twist2D:
         """The twist to hold over the next control step.
 
         Args:
@@ -109,7 +123,14 @@ class Guidance:
           range_m, psi_rad: range and world line-of-sight angle robot -> target.
           target_vel_mps: target world velocity (vx, vy), used by the rate law only.
           robot_x_m, robot_y_m: robot position (true or estimated), used by avoidance.
+          robot_pos_cov_m2: (xx, xy, yy) covariance of an estimated robot position (m^2),
+            None on truth; avoidance grows the cones by its error ellipse's semi-major
+            axis at ``uncertainty_probability``, k sqrt(lambda_max), k = sqrt(-2 ln(1 - p)).
         """
+        if robot_pos_cov_m2 is not None and self._obstacles:
+            xx, xy, yy = robot_pos_cov_m2
+            lam = 0.5 * (xx + yy) + math.sqrt(0.25 * (xx - yy) ** 2 + xy * xy)
+            self.grow_m = self._grow_m + self._ellipse_k * math.sqrt(max(lam, 0.0))
         v, dt, w_max = self._v, self._dt, self._w_max
         c_track = 0.0 if self._cfg.law == "pursuit" else self._cfg.c_rad
         if self._cfg.law == "rate":
@@ -143,13 +164,28 @@ class Guidance:
         return Twist2D(v, omega)
 
     def _avoid(self, course: float, x: float, y: float, range_m: float) -> float | None:
-        """The cone edge to steer along, or None when the course is clear."""
+        """The cone edge to steer along, or None when the course is clear.
+
+        While avoiding on side s, the episode lasts until the law's course comes out of
+        the followed cone through the chosen edge (s * wrap(course - edge) >= 0): a course
+        that swings out through the far edge (the target crossing behind the obstacle)
+        keeps the robot on its side until the geometry lets the course out on it, so the
+        command never jumps across the cone.
+        """
         cones = []
         for shape in self._obstacles:
-            cone = geometry.collision_cone(shape, self._grow_m, x, y)
+            cone = geometry.collision_cone(shape, self.grow_m, x, y)
             # An obstacle beyond the target is not in the way of the chase.
             if cone.distance_m < range_m:
                 cones.append(cone)
+        side = self._side
+        if side != 0:
+            probe = self.heading_cmd_rad - side * _PROBE_RAD  # just inside the followed cone
+            interval = geometry.blocked_interval(probe, cones)
+            if interval is not None:
+                edge = probe + (interval[1] if side > 0 else interval[0])
+                if side * wrap_angle(course - edge) < 0.0:
+                    return edge
         interval = geometry.blocked_interval(course, cones)
         if interval is None:
             self._side = 0
