@@ -219,3 +219,16 @@ def test_avoidance_with_the_rate_law_uses_the_course_one_step_ahead():
     half = math.asin(1.5 / 5.0)
     tw = g.command(robot_theta_rad=0.0, range_m=10.0, psi_rad=0.0, target_vel_mps=(0, 0))
     assert g.mode == 1 and tw.omega_radps == pytest.approx(half / 0.1)
+
+
+def test_avoidance_does_not_jump_across_the_cone_when_the_course_leaves_by_the_far_edge():
+    g = _avoider()
+    half = math.asin(1.5 / 5.0)
+    g.command(robot_theta_rad=0.0, range_m=10.0, psi_rad=0.05, target_vel_mps=(0, 0))
+    assert g.mode == 1 and g.heading_cmd_rad == pytest.approx(half)  # left edge is nearer
+    # The course swings out past the right edge: still avoiding, on the left edge.
+    g.command(robot_theta_rad=half, range_m=10.0, psi_rad=-half - 0.1, target_vel_mps=(0, 0))
+    assert g.mode == 1 and g.heading_cmd_rad == pytest.approx(half)
+    # Out through the chosen (left) edge: tracking, continuously.
+    g.command(robot_theta_rad=half, range_m=10.0, psi_rad=half + 0.005, target_vel_mps=(0, 0))
+    assert g.mode == 0 and g.max_switch_jump_rad == pytest.approx(0.005)
