@@ -1,7 +1,8 @@
 """Plots and the self-contained report.html of a campaign, from its summary.json.
 
-Maps (heatmaps) of capture probability and mean capture time over the first two
-varied keys that have more than one value — one map per backend and per
+Polar capture-region maps when the campaign varies the target's initial bearing
+(:mod:`tracker.campaigns.polar`); maps (heatmaps) of capture probability and mean
+capture time over the first two varied keys that have more than one value — one map per backend and per
 combination of any further keys — or curves with Wilson error bars when only one
 key varies; capture-time box plots; Bar-Shalom NEES band plots for robot and target.
 """
@@ -21,6 +22,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter  # noqa: E402
 
+from tracker.campaigns.polar import plot_polar_maps  # noqa: E402
 from tracker.core import safe_io  # noqa: E402
 
 MAX_FACETS = 8
@@ -299,17 +301,39 @@ def answers(summary: dict) -> list[str]:
     return out
 
 
+def _outcomes(c: dict) -> str:
+    """'12 captured, 3 collided, 1 timeout' (outcomes that occurred)."""
+    counts = c.get("outcomes") or {}
+    return ", ".join(f"{n} {o}" for o, n in counts.items() if n) or "—"
+
+
+def outcome_totals(summary: dict) -> str:
+    """Outcome counts per backend over the whole campaign, as one sentence each."""
+    lines = []
+    for b in dict.fromkeys(c["backend"] for c in summary["cells"]):
+        tot: dict[str, int] = {}
+        for c in summary["cells"]:
+            if c["backend"] == b:
+                for o, n in (c.get("outcomes") or {}).items():
+                    tot[o] = tot.get(o, 0) + n
+        if tot.get("collided"):
+            said = ", ".join(f"{n} {o}" for o, n in tot.items() if n)
+            lines.append(f"<b>{html.escape(b)} world</b>, outcomes of all trials: {said}.")
+    return "".join(f"<p>{line}</p>" for line in lines)
+
+
 def cells_table(summary: dict) -> str:
     keys = [a["key"] for a in summary["axes"]]
     head = "".join(f"<th>{html.escape(k)}</th>" for k in keys) + (
-        "<th>backend</th><th>n</th><th>failed</th><th>P(capture) [Wilson 95 %]</th>"
+        "<th>backend</th><th>n</th><th>failed</th><th>outcomes</th>"
+        "<th>P(capture) [Wilson 95 %]</th>"
         "<th>capture time s, median [IQR]</th><th>miss distance m, median [IQR]</th>"
         "<th>robot NEES</th><th>target NEES</th><th>ellipse95 robot</th>"
         "<th>ellipse95 target</th><th>robot RMSE m</th><th>target RMSE m</th>")
     body = []
     for c in summary["cells"]:
         tds = [_fmt(c["values"][k]) for k in keys] + [
-            c["backend"], str(c["n_trials"]), str(c["n_failed"]), _ci(c),
+            c["backend"], str(c["n_trials"]), str(c["n_failed"]), _outcomes(c), _ci(c),
             _dist(c.get("capture_time_s")), _dist(c.get("min_range_m"))]
         cells = "".join(f"<td>{html.escape(t)}</td>" for t in tds)
         cells += f"<td>{_nees_cell(c['nees'].get('robot'))}</td>"
@@ -326,7 +350,7 @@ def write_sweep_report(summary: dict, out_dir: str | Path) -> Path:
     out_dir = Path(out_dir)
     plots = out_dir / "plots"
     plots.mkdir(parents=True, exist_ok=True)
-    maps = plot_maps(summary, plots)
+    maps = plot_polar_maps(summary, plots) + plot_maps(summary, plots)
     times = plot_capture_times(summary, plots)
     nees = [p for p in (plot_nees(summary, plots, "robot"), plot_nees(summary, plots, "target"))
             if p is not None]
@@ -349,6 +373,7 @@ def write_sweep_report(summary: dict, out_dir: str | Path) -> Path:
         f"{', '.join(camp['backends'])}. {summary['n_trials_done']} of "
         f"{camp['n_trials_planned']} trials done, {summary['n_failed']} failed; {status}.{speed}</p>"
         "<h2>Answers</h2>" + "".join(f"<p>{a}</p>" for a in answers(summary)) +
+        outcome_totals(summary) +
         "<h2>Capture maps</h2>" + img(f"<p>{embed_png(p)}</p>" for p in maps) +
         (f"<h2>Capture time</h2><p>{embed_png(times)}</p>" if times else "") +
         "<h2>Cells</h2>" + cells_table(summary) +

@@ -14,7 +14,9 @@ Per cell (one value per varied key) and backend, over the trials that did not fa
   series are those of results.parquet (every ``nees_dt_s``, see :mod:`tracker.campaigns.sweep`);
   trials stop at capture, so late steps average fewer trials and the band widens.
 - 95 % error-ellipse coverage of the true robot and target positions (share of
-  steps inside), averaged over trials; 0.95 for an honest filter.
+  steps inside), averaged over trials; 0.95 for an honest filter;
+- outcome counts (captured, collided, timeout, failed; every trial) and the closest
+  approach to an obstacle (``min_clearance_m``).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from scipy.stats import norm
 from tracker.estimation.consistency import nees_bounds
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+OUTCOMES = ("captured", "collided", "timeout", "failed")
 #: Share of time steps inside the band at or above which the filter is called honest.
 HONEST_SHARE = 0.85
 
@@ -127,6 +130,13 @@ def _mean(rows: Sequence[dict], key: str) -> float | None:
     return float(np.mean(v)) if v else None
 
 
+def _legacy_outcome(row: dict) -> str:
+    """The outcome of a row journalled before runs reported one."""
+    if row.get("failed"):
+        return "failed"
+    return "captured" if row.get("captured") else "timeout"
+
+
 def cell_summary(rows: Sequence[dict], values: dict, backend: str) -> dict:
     """The statistics of one cell and backend (rows of that cell only)."""
     ok = [r for r in rows if not r.get("failed")]
@@ -143,10 +153,15 @@ def cell_summary(rows: Sequence[dict], values: dict, backend: str) -> dict:
         "capture_time_s": distribution([r.get("capture_time_s") for r in ok if r.get("captured")]),
         "min_range_m": distribution([r.get("min_range_m") for r in ok]),
         "final_range_m": distribution([r.get("final_range_m") for r in ok]),
+        # every trial's outcome (failed ones included): captured, collided, timeout, failed
+        "outcomes": {o: sum(r.get("outcome", _legacy_outcome(r)) == o for r in rows)
+                     for o in OUTCOMES},
+        "min_clearance_m": distribution([r.get("min_clearance_m") for r in ok]),
     }
     for key in ("ellipse95_coverage_robot", "ellipse95_coverage_target", "robot_pos_rmse_m",
                 "target_pos_rmse_m", "odometry_final_error_m", "nees_robot_mean",
-                "nees_target_mean", "nis_mean", "path_length_m"):
+                "nees_target_mean", "nis_mean", "path_length_m", "time_avoiding_s",
+                "occluded_time_s"):
         out[f"mean_{key}"] = _mean(ok, key)
     nees = {}
     if ok:
@@ -181,6 +196,10 @@ def summarize(rows: Sequence[dict], campaign, *, complete: bool) -> dict:
             "capture.wilson95": "Wilson score interval, 95 %, over trials that did not fail",
             "capture_time_s": "captured trials only",
             "min_range_m": "miss distance: smallest true range of each trial",
+            "outcomes": "trials per outcome: captured; collided (touched an obstacle before any "
+                        "capture); timeout; failed",
+            "min_clearance_m": "closest approach of the robot's footprint to any obstacle, "
+                               "per trial (negative: overlapping)",
             "nees": "Bar-Shalom averaged NEES per time step over the trials running then; "
                     "band = chi2.ppf([0.025, 0.975], N*dof)/N; verdict 'honest' when at least "
                     f"{HONEST_SHARE:.0%} of steps are inside, else optimistic (mostly above: "

@@ -1,7 +1,8 @@
 """Monte Carlo campaigns: a grid of scenario variants, many seeded trials each.
 
 A campaign is a base scenario, axes (``--vary KEY=V1,V2`` or ``KEY=start:stop:count``,
-any scalar scenario key), a trial count and one or two backends. Every trial is a
+any scalar scenario key; ``KEY1+KEY2=a+b,c+d`` moves two keys together as one axis), a
+trial count and one or two backends. Every trial is a
 cell of the grid (one value per axis), a backend and a trial index; its seed is
 
     SeedSequence([scenario seed, sha256(cell text), trial index]) -> 63-bit integer
@@ -142,7 +143,12 @@ def _parse_range(key: str, item: str) -> list:
 
 
 def get_key(scenario: Scenario, dotted: str) -> Any:
-    """The value at a dotted key path (``guidance.N``, ``obstacles[0].enabled``)."""
+    """The value at a dotted key path (``guidance.N``, ``obstacles[0].enabled``); linked
+    keys (``guidance.law+guidance.reference``) give their values joined by '+'."""
+    if "+" in dotted:
+        parts = [get_key(scenario, k) for k in dotted.split("+")]
+        return "+".join(("true" if v else "false") if isinstance(v, bool) else str(v)
+                        for v in parts)
     node: Any = scenario
     for part in dotted.split("."):
         name, bracket, index = part.partition("[")

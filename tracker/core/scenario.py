@@ -808,9 +808,13 @@ def to_dict(scenario: Any) -> dict:
 
 def with_overrides(scenario: Scenario, overrides: dict[str, Any],
                    source: str = "--vary") -> Scenario:
-    """A copy with dotted keys set (``{"guidance.N": 5}``), validated like a file."""
+    """A copy with dotted keys set (``{"guidance.N": 5}``), validated like a file.
+
+    A key ``name[i].key`` sets an element of an array of tables (``obstacles[0].x_m``);
+    linked keys ``a.b+c.d`` take values ``"x+y"`` and set both (one sweep axis).
+    """
     data = to_dict(scenario)
-    for dotted, value in overrides.items():
+    for dotted, value in _expand_linked(overrides, source).items():
         keys = dotted.split(".")
         node = data
         for depth, key in enumerate(keys[:-1]):
@@ -841,6 +845,37 @@ def with_overrides(scenario: Scenario, overrides: dict[str, Any],
                                 f"(keys here: {', '.join(valid)})")
         node[keys[-1]] = value
     return from_dict(data, source)
+
+
+def _plain_value(text: str) -> Any:
+    """One part of a linked value, read as TOML would: bool, int, float, else string."""
+    t = text.strip()
+    if t in ("true", "false"):
+        return t == "true"
+    for kind in (int, float):
+        try:
+            return kind(t)
+        except ValueError:
+            pass
+    return t
+
+
+def _expand_linked(overrides: dict[str, Any], source: str) -> dict[str, Any]:
+    """Linked keys set together: ``{"guidance.law+guidance.reference": "linear+world"}``
+    is ``{"guidance.law": "linear", "guidance.reference": "world"}`` (one sweep axis that
+    moves two keys at once)."""
+    out: dict[str, Any] = {}
+    for dotted, value in overrides.items():
+        if "+" not in dotted:
+            out[dotted] = value
+            continue
+        keys = dotted.split("+")
+        parts = str(value).split("+")
+        if len(parts) != len(keys):
+            raise ScenarioError(f"{source}: {dotted} = {value!r}: a linked key takes one value "
+                                f"per key, joined by '+' ({len(keys)} here)")
+        out.update({k: _plain_value(v) for k, v in zip(keys, parts, strict=True)})
+    return out
 
 
 def key_paths(scenario: Scenario | None = None) -> list[str]:
