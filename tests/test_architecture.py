@@ -128,3 +128,19 @@ def test_heavy_libraries_stay_in_their_corners(library):
                    if any(d == library or d.startswith(library + ".") for d in deps))
     assert set(users) <= CORNERS[library], (
         f"{library} imported outside {sorted(CORNERS[library])}: {sorted(set(users) - CORNERS[library])}")
+
+
+def test_the_wheel_lists_every_package_and_maps_the_data_folders():
+    """pyproject.toml names the packages one by one (the data folders are mapped in):
+    a new subpackage missing from the list would be missing from the wheel."""
+    import tomllib
+
+    cfg = tomllib.loads((PACKAGE.parent / "pyproject.toml").read_text(encoding="utf-8"))
+    st = cfg["tool"]["setuptools"]
+    code = sorted(_module_name(p) for p in PACKAGE.rglob("__init__.py"))
+    assert sorted(p for p in st["packages"] if not p.startswith("tracker.data.")) == code
+    assert st["package-dir"] == {"tracker.data.models": "models",
+                                 "tracker.data.scenarios": "scenarios"}
+    for name, folder in st["package-dir"].items():
+        pattern = st["package-data"][name][0]
+        assert list((PACKAGE.parent / folder).glob(pattern)), f"{folder}/{pattern} is empty"

@@ -15,6 +15,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from tracker import assets
 from tracker.core import scenario as scenario_mod
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
@@ -22,7 +23,7 @@ EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 MAX_UMBMARK_RUNS = 100
 MAX_UMBMARK_SIDE_M = 100.0
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIO_DIR = assets.scenarios_dir()
 
 
 class BadInput(Exception):

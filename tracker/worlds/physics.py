@@ -35,6 +35,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from tracker import assets
 from tracker.core.run_data import PHYSICS_COLUMNS
 from tracker.core.scenario import ObstacleConfig, PatchConfig, Scenario, ScenarioError
 from tracker.core.state import BackendStep, Pose2D, WheelCommand
@@ -42,7 +43,7 @@ from tracker.models.obstacles import TYRE_HALF_WIDTH_M, chassis_half_width_m
 from tracker.models.wheel_control import WheelPI, WheelPIDesign, WheelPlant, design_wheel_pi
 from tracker.worlds.backend import OBSTACLE_HEIGHT_M, EncoderModel, SimulationError
 
-MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
+MODELS_DIR = assets.models_dir()
 SCENE_XML = MODELS_DIR / "scene.xml"
 ROBOT_XML = MODELS_DIR / "robot.xml"
 _LOG = logging.getLogger("tracker.mujoco")
