@@ -10,6 +10,7 @@ beside the package), the checkout's own folders are used, so an edit there shows
 from __future__ import annotations
 
 import importlib.resources
+import re
 from functools import cache
 from pathlib import Path
 
@@ -47,3 +48,28 @@ def models_dir() -> Path:
 def scenarios_dir() -> Path:
     """The bundled scenarios (``*.toml``)."""
     return data_dir("scenarios")
+
+
+#: A bundled scenario's name: a file name in scenarios/, never a path.
+BUNDLED_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_+-]*(\.[A-Za-z0-9_+-]+)*")
+
+
+def bundled_scenario_files() -> list[Path]:
+    """The bundled scenario files, sorted by name."""
+    folder = scenarios_dir()
+    return sorted(folder.glob("*.toml"))
+
+
+def bundled_scenario(name: str) -> Path | None:
+    """The bundled scenario called ``name`` (with or without ``.toml``), or None.
+
+    Only names are looked up, only inside the scenarios folder: no separators, no ``..``.
+    """
+    stem = name.removesuffix(".toml")
+    if not BUNDLED_NAME.fullmatch(stem):
+        return None
+    folder = scenarios_dir()
+    path = folder / f"{stem}.toml"
+    if path.parent.resolve() == folder.resolve() and path.is_file():
+        return path
+    return None

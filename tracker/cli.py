@@ -30,8 +30,6 @@ class BadInput(Exception):
     """Raised for anything the user must fix; becomes one message and exit 2."""
 
 
-#: A bundled scenario's name: a file name in scenarios/, never a path.
-_BUNDLED_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_+-]*(\.[A-Za-z0-9_+-]+)*")
 #: Longest name a run folder gets from a scenario name.
 MAX_FOLDER_NAME = 100
 
@@ -54,11 +52,9 @@ def resolve_scenario_path(text: str) -> Path:
     path = Path(text)
     if _exists(path):
         return path
-    name = text.removesuffix(".toml")
-    if _BUNDLED_NAME.fullmatch(name):
-        bundled = SCENARIO_DIR / f"{name}.toml"
-        if bundled.parent.resolve() == SCENARIO_DIR.resolve() and bundled.is_file():
-            return bundled
+    bundled = assets.bundled_scenario(text)
+    if bundled is not None:
+        return bundled
     names = ", ".join(p.stem for p in bundled_scenarios())
     raise BadInput(f"{shown}: no such file, nor a bundled scenario (bundled: {names})")
 
@@ -72,7 +68,7 @@ def safe_folder_name(name: str) -> str:
 
 
 def bundled_scenarios() -> list[Path]:
-    return sorted(SCENARIO_DIR.glob("*.toml")) if SCENARIO_DIR.is_dir() else []
+    return assets.bundled_scenario_files()
 
 
 def summary_line(path: Path) -> str:

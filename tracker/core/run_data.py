@@ -12,7 +12,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import chi2
 
 from tracker.core import slip
 from tracker.core.scenario import Scenario
@@ -70,10 +69,20 @@ class RunResult:
     failure: str | None = None
     qpos: np.ndarray | None = None
     extras: dict = field(default_factory=dict)
+    #: What was written of this run, name -> path (filled by :func:`tracker.run` with ``out``).
+    files: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
         return self.failure is None
+
+    def frame(self):
+        """The table as a pandas DataFrame (one row per control step; needs pandas)."""
+        try:
+            import pandas as pd
+        except ImportError as exc:
+            raise ImportError("RunResult.frame() needs pandas: pip install pandas") from exc
+        return pd.DataFrame(self.table)
 
 
 def batched_nees(errors: np.ndarray, covs: np.ndarray) -> np.ndarray:
@@ -183,6 +192,8 @@ def compute_metrics(scenario: Scenario, table: dict[str, np.ndarray], *,
     odo_ey = table["odo_y_m"] - ry
     m["odometry_pos_rmse_m"] = float(np.sqrt(np.mean(odo_ex**2 + odo_ey**2)))
     m["ellipse95_coverage_robot"] = _ellipse_coverage(table, "robot", ex, ey, chi2_95)
+    from scipy.stats import chi2  # (scipy.stats costs a second to import: only when needed)
+
     d2_odo = dead_reckoning_mahalanobis2(table, scenario.odometry.uncertainty)
     valid = np.isfinite(d2_odo)
     m["dead_reckoning_coverage95"] = (float(np.mean(d2_odo[valid] <= chi2.ppf(0.95, 3)))
