@@ -13,13 +13,13 @@
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 import numpy as np
 
 from tracker.core import runner, scenario
 from tracker.core.state import WheelCommand, WheelSpeeds
+from tracker.models.odometry import EncoderOdometry
 from tracker.worlds.physics import MujocoBackend, wheel_pi_design
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
@@ -37,8 +37,9 @@ def launch(physics: dict, seconds: float, until_m: float | None = None) -> str:
         if until_m is not None and step.robot.x_m - s0.robot.x_m >= until_m:
             break
     true_m = step.robot.x_m - s0.robot.x_m
-    per_tick = 2 * math.pi * backend.wheel_radius_m / sc.odometry.ticks_per_rev
-    dr_m = 0.5 * (step.encoder_left_ticks + step.encoder_right_ticks) * per_tick
+    travel = EncoderOdometry(wheel_radius_m=backend.wheel_radius_m,
+                             ticks_per_rev=sc.odometry.ticks_per_rev).travel
+    dr_m = 0.5 * sum(travel(step.encoder_left_ticks, step.encoder_right_ticks))
     return (f"true {true_m:6.3f} m, dead-reckoned {dr_m:6.3f} m ({100 * (dr_m - true_m) / true_m:+7.2f} %),"
             f" slip mean {np.mean(slips):.3f}, median {np.median(slips):.4f}")
 

@@ -26,16 +26,14 @@ from pathlib import Path
 import numpy as np
 
 from tracker.core import runner, scenario
-from tracker.core.state import WheelCommand, WheelSpeeds
+from tracker.core.state import WheelCommand, WheelSpeeds, wrap_angle
+from tracker.models.odometry import EncoderOdometry
 from tracker.worlds.physics import MujocoBackend
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 STILL = WheelSpeeds(0.0, 0.0)
 NO_NOISE = {"k_left_m": 0.0, "k_right_m": 0.0}
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+TICKS_PER_REV = scenario.Scenario().odometry.ticks_per_rev  # the scenarios' default
 
 
 def scenario_turn(mu: float) -> tuple[float, float]:
@@ -46,7 +44,7 @@ def scenario_turn(mu: float) -> tuple[float, float]:
     sc = dataclasses.replace(sc, physics=dataclasses.replace(sc.physics, patches=()))
     t = runner.run(sc, backend="physics").table
     i2 = int(np.searchsorted(t["t_s"], 2.0))
-    head = math.degrees(_wrap(t["odo_theta_rad"][i2] - t["robot_theta_rad"][i2]))
+    head = math.degrees(wrap_angle(t["odo_theta_rad"][i2] - t["robot_theta_rad"][i2]))
     pos = math.hypot(t["odo_x_m"][-1] - t["robot_x_m"][-1], t["odo_y_m"][-1] - t["robot_y_m"][-1])
     return head, pos
 
@@ -59,16 +57,14 @@ def _backend(physics: dict) -> MujocoBackend:
 class _Odo:
     """Encoder-predicted yaw and distance from the cumulative tick counts."""
 
-    def __init__(self, b: MujocoBackend):
-        self.per_tick = 2.0 * math.pi * b.wheel_radius_m / 2048
+    def __init__(self, b: MujocoBackend, ticks_per_rev: int):
+        self.encoders = EncoderOdometry(wheel_radius_m=b.wheel_radius_m,
+                                        ticks_per_rev=ticks_per_rev)
         self.base = b.wheelbase_m
         self.yaw = self.dist = 0.0
-        self.ticks = (0, 0)
 
     def add(self, step) -> None:
-        dl = (step.encoder_left_ticks - self.ticks[0]) * self.per_tick
-        dr = (step.encoder_right_ticks - self.ticks[1]) * self.per_tick
-        self.ticks = (step.encoder_left_ticks, step.encoder_right_ticks)
+        dl, dr = self.encoders.travel(step.encoder_left_ticks, step.encoder_right_ticks)
         self.yaw += (dr - dl) / self.base
         self.dist += 0.5 * (dl + dr)
 
@@ -87,13 +83,13 @@ def wheel_turn(mu: float) -> tuple[float, float]:
     b = _backend({"floor_friction": mu})
     b.reset()
     steps = _run(b, WheelSpeeds(20.0, 20.0), 50)
-    odo = _Odo(b)
+    odo = _Odo(b, TICKS_PER_REV)
     odo.add(steps[-1])
     odo.yaw = odo.dist = 0.0
     true, prev = 0.0, steps[-1].robot.theta_rad
     for s in _run(b, WheelSpeeds(10.0, 30.0), 100):
         odo.add(s)
-        true += _wrap(s.robot.theta_rad - prev)
+        true += wrap_angle(s.robot.theta_rad - prev)
         prev = s.robot.theta_rad
     return math.degrees(odo.yaw), math.degrees(true)
 
@@ -101,10 +97,10 @@ def wheel_turn(mu: float) -> tuple[float, float]:
 def spin(mu: float) -> float:
     b = _backend({"floor_friction": mu})
     prev = b.reset().robot.theta_rad
-    odo, true = _Odo(b), 0.0
+    odo, true = _Odo(b, TICKS_PER_REV), 0.0
     for s in _run(b, WheelSpeeds(-6.0, 6.0), 200):
         odo.add(s)
-        true += _wrap(s.robot.theta_rad - prev)
+        true += wrap_angle(s.robot.theta_rad - prev)
         prev = s.robot.theta_rad
     return true / odo.yaw
 
@@ -112,7 +108,7 @@ def spin(mu: float) -> float:
 def straight(mu: float, torque: float) -> float:
     b = _backend({"floor_friction": mu, "motor_torque_limit_Nm": torque})
     s0 = b.reset()
-    odo, s = _Odo(b), s0
+    odo, s = _Odo(b, TICKS_PER_REV), s0
     while math.hypot(s.robot.x_m - s0.robot.x_m, s.robot.y_m - s0.robot.y_m) < 5.0:
         s = _run(b, WheelSpeeds(20.0, 20.0), 1, odo)[0]
     return odo.dist / math.hypot(s.robot.x_m - s0.robot.x_m, s.robot.y_m - s0.robot.y_m)
@@ -121,7 +117,7 @@ def straight(mu: float, torque: float) -> float:
 def ice(mu: float) -> tuple[float, float]:
     b = _backend({"floor_friction": mu})
     s0 = b.reset()
-    odo = _Odo(b)
+    odo = _Odo(b, TICKS_PER_REV)
     steps = _run(b, WheelSpeeds(20.0, 20.0), 50, odo)
     slip = float(np.mean([0.5 * (s.slip_left + s.slip_right) for s in steps]))
     return slip, odo.dist / (steps[-1].robot.x_m - s0.robot.x_m)
