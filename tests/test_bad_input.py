@@ -217,6 +217,7 @@ def test_a_hostile_name_writes_under_runs_only(tmp_path, monkeypatch, capsys):
 def test_planted_symlinks_under_temporary_names_are_never_followed(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
+    (out / "metrics.json").write_text("{}")  # an earlier run's folder, with links planted
     victim = tmp_path / "victim.txt"
     victim.write_text("keep me")
     for name in ("metrics.json.tmp", "trajectory.csv.tmp", ".metrics.json.tmp",
@@ -226,7 +227,17 @@ def test_planted_symlinks_under_temporary_names_are_never_followed(tmp_path, cap
     code, _, err = _main(["run", tmp_path / "s.toml", "--out", out, "--quiet"], capsys)
     assert code == 0, err
     assert victim.read_text() == "keep me"
-    assert not [p for p in out.rglob("*") if p.name.endswith(".tmp") and not p.is_symlink()]
+    assert not [p for p in tmp_path.rglob("*") if p.name.endswith((".tmp", ".partial"))]
+
+
+def test_a_folder_that_is_not_tracker_output_is_never_replaced(tmp_path, capsys):
+    (tmp_path / "s.toml").write_text(SHORT)
+    mine = tmp_path / "documents"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("precious")
+    code, _, err = _main(["run", tmp_path / "s.toml", "--out", mine], capsys)
+    assert code == 2 and "holds other files (thesis.tex) and no tracker output" in err
+    assert [p.name for p in mine.iterdir()] == ["thesis.tex"]
 
 
 def test_an_unwritable_out_is_refused_up_front(tmp_path, capsys):

@@ -93,8 +93,11 @@ def load_scenario(text: str, overrides: dict | None = None) -> scenario_mod.Scen
     return sc
 
 
-def out_dir(args, default: str) -> Path:
+def out_dir(args, default: str, *, replace: bool = True) -> Path:
     """``--out`` checked (or ``default`` under runs/ when it is not given).
+
+    ``replace``: the command replaces the folder whole (run, compare, umbmark,
+    reproduce), so a folder holding anything but this package's output is refused.
 
     Raises:
       BadInput: an empty or unusable path, an existing non-directory, or a place this
@@ -108,6 +111,13 @@ def out_dir(args, default: str) -> Path:
             raise BadInput("--out '': give a directory")
         out = Path(text)
     check_out_dir(out)
+    if replace:
+        from tracker.sinks import files as outputs
+
+        try:
+            outputs.check_replaceable(out)
+        except outputs.NotAnOutputFolder as exc:
+            raise BadInput(f"--out {exc}") from None
     return out
 
 
@@ -193,17 +203,41 @@ def cmd_run(args) -> int:
     video_cfg = _video_config(args, sc)  # checked before the run: bad flags write nothing
     if video_cfg is not None and args.quiet:
         video_cfg = dataclasses.replace(video_cfg, progress=False)
-    from tracker.core import runner
+    from tracker.core import interrupts, runner
     from tracker.sinks import files as outputs
 
-    result = runner.run(sc, args.backend)
-    outputs.write_run(result, out)
+    # Ctrl-C or SIGTERM during the loop ends it at the next control step; the files are
+    # then written (failed: true, the signal in failure) and the exit code says which.
+    with interrupts.stop_on_signals() as stop:
+        result = runner.run(sc, args.backend, stop=stop)
+        sinks_ok = True
+        with outputs.OutputFolder(out) as folder:
+            outputs.write_run_files(result, folder.path)
+            if stop.signum is None:
+                try:
+                    with stop.raising():  # a signal during a video stops the video
+                        sinks_ok = _write_sinks(result, folder.path, video_cfg, args.rrd, out)
+                except KeyboardInterrupt:
+                    sinks_ok = False
+                    print("error: interrupted while writing --video/--rrd; they are not "
+                          "written", file=sys.stderr)
+            folder.commit(result.metrics)
     m = result.metrics
     cap = f"captured at {m['capture_time_s']:.2f} s" if m["captured"] else "not captured"
+    rtf = "" if m["realtime_factor"] is None else f"; {m['realtime_factor']:.0f}x real time"
     print(f"{sc.name} [{result.backend}]: {cap}; min range {m['min_range_m']:.2f} m; "
-          f"robot RMSE {m['robot_pos_rmse_m']:.3f} m; {m['realtime_factor']:.0f}x real time")
+          f"robot RMSE {m['robot_pos_rmse_m']:.3f} m{rtf}")
     print(f"wrote {out}/ (trajectory.csv, metrics.json, scenario.toml, report.html, plots/)")
-    if not _write_sinks(result, out, video_cfg, args.rrd):
+    if stop.exit_code is not None:
+        if result.failure and result.failure.endswith(stop.reason):
+            print(f"error: {stop.reason}: the run stopped at {result.failure.split(':')[0]}; "
+                  f"{out}/ keeps every step simulated (metrics.json says failed: true)",
+                  file=sys.stderr)
+        else:
+            print(f"error: {stop.reason} after the run had finished; {out}/ is complete",
+                  file=sys.stderr)
+        return stop.exit_code
+    if not sinks_ok:
         return EXIT_FAILED
     if result.failure:
         print(f"error: run failed: {result.failure} (files keep every step up to it)",
@@ -252,20 +286,25 @@ class _NoVideo(Exception):
     """--video asked for where no offscreen GL context can be made (exit 1)."""
 
 
-def _write_sinks(result, out: Path, video_cfg, rrd: bool) -> bool:
-    """D/video.mp4 and D/run.rrd after the run's files; False (with a message) on failure."""
+def _write_sinks(result, out: Path, video_cfg, rrd: bool, shown: Path) -> bool:
+    """D/video.mp4 and D/run.rrd after the run's files; False (with a message) on failure.
+
+    ``out`` is where they are written (the run's staging folder), ``shown`` the folder
+    named in the messages (where they will be)."""
     try:
         if video_cfg is not None:
             from tracker.sinks import render
 
             stats = render.write_video(result, out / "video.mp4", video_cfg)
-            print(f"wrote {stats.path} ({stats.n_frames} frames, {stats.width}x{stats.height}, "
-                  f"{stats.size_bytes / 1e6:.1f} MB, {stats.fps_rendered:.0f} frames/s)")
+            print(f"wrote {shown / 'video.mp4'} ({stats.n_frames} frames, {stats.width}x"
+                  f"{stats.height}, {stats.size_bytes / 1e6:.1f} MB, "
+                  f"{stats.fps_rendered:.0f} frames/s)")
         if rrd:
             from tracker.sinks import rerun_sink
 
             path = rerun_sink.write_run_recording(result, out / "run.rrd")
-            print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB; open with: rerun {path})")
+            print(f"wrote {shown / 'run.rrd'} ({path.stat().st_size / 1e6:.1f} MB; open with: "
+                  f"rerun {shown / 'run.rrd'})")
     except Exception as exc:  # the run's own files are already written and stay
         print(f"error: writing --video/--rrd failed: {type(exc).__name__}: {exc}", file=sys.stderr)
         return False
@@ -287,16 +326,21 @@ def cmd_compare(args) -> int:
     video_cfg = _video_config(args, sc)
     if args.rrd:
         _check_optional("--rrd", "tracker.sinks.rerun_sink", "the rerun recording")
+    from tracker.sinks import files as outputs
     from tracker.studies import compare
+
     comp = compare.compare(sc, progress=None if args.quiet else
                            (lambda name: print(f"running {name} ...", file=sys.stderr)))
     extra_error = None
-    try:
-        compare.write_comparison(comp, out, video=video_cfg, rrd=args.rrd, quiet=args.quiet)
-    except Exception as exc:  # video/rrd sinks: the comparison files are already written
-        if not (args.video or args.rrd):
-            raise
-        extra_error = f"{type(exc).__name__}: {exc}"
+    with outputs.OutputFolder(out, marker="comparison.json") as folder:
+        try:
+            compare.write_comparison(comp, folder.path, video=video_cfg, rrd=args.rrd,
+                                     quiet=args.quiet)
+        except Exception as exc:  # video/rrd sinks: the comparison files are already written
+            if not (args.video or args.rrd) or not (folder.path / "report.html").exists():
+                raise
+            extra_error = f"{type(exc).__name__}: {exc}"
+        folder.commit()
     mi, mp = comp.runs["ideal"].metrics, comp.runs["physics"].metrics
 
     def cap(m):
@@ -354,7 +398,11 @@ def cmd_umbmark(args) -> int:
     res = umbmark.run_umbmark(sc, world=args.world, runs_per_direction=args.runs,
                               side_m=args.side, progress=None if args.quiet else
                               (lambda text: print(text, file=sys.stderr)))
-    data = umbmark.write_result(res, out)
+    from tracker.sinks import files as outputs
+
+    with outputs.OutputFolder(out, marker="umbmark.json") as folder:
+        data = umbmark.write_result(res, folder.path)
+        folder.commit()
     est = data["estimate"]
     if est is not None:
         print(f"{sc.name} [{args.world}]: Ed = {est['Ed']:.6f} (built in "
@@ -372,9 +420,12 @@ def cmd_umbmark(args) -> int:
 
 def cmd_reproduce(args) -> int:
     out = out_dir(args, "reproduce")
+    from tracker.sinks import files as outputs
     from tracker.studies.reproduce import reproduce
 
-    reproduce(out)
+    with outputs.OutputFolder(out, marker="reproduce.json") as folder:
+        reproduce(folder.path)
+        folder.commit()
     print(f"wrote {out}/report.html and the seed's figures 6-14")
     return EXIT_OK
 
@@ -400,7 +451,7 @@ def cmd_sweep(args) -> int:
         campaign = sweep.Campaign(base=base, axes=axes, trials=args.trials,
                                   backends=sweep.backends_of(args.backend))
         campaign.check_size()
-        out = out_dir(args, f"sweep-{safe_folder_name(base.name)}")
+        out = out_dir(args, f"sweep-{safe_folder_name(base.name)}", replace=False)
         if args.backend != "ideal":
             for values in sweep.grid(axes):  # the physics world's own rules, per cell
                 cell = scenario_mod.with_overrides(base, values, source="--vary")
@@ -525,9 +576,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process is (cleanup runs as for Ctrl-C)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise _Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    import signal
+    import threading
+
+    old_term = None
+    if threading.current_thread() is threading.main_thread():
+        old_term = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         return args.func(args)
     except (BadInput, scenario_mod.ScenarioError) as exc:
@@ -536,13 +601,19 @@ def main(argv: list[str] | None = None) -> int:
     except _NoVideo as exc:
         print(f"error: --video: {exc}; nothing written", file=sys.stderr)
         return EXIT_FAILED
+    except _Terminated:
+        print("terminated (SIGTERM); no output folder half written", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print("interrupted; no output folder half written", file=sys.stderr)
         return 130
     except OSError as exc:  # a full disk, a folder made read-only under us
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"error: cannot write: {where}{exc.strerror or exc}", file=sys.stderr)
         return EXIT_FAILED
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
 
 
 if __name__ == "__main__":

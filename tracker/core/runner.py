@@ -41,7 +41,8 @@ def rng_streams(seed: int) -> dict[str, np.random.Generator]:
     return {n: np.random.default_rng(c) for n, c in zip(names, children, strict=True)}
 
 
-def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=None) -> RunResult:
+def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=None,
+        stop=None) -> RunResult:
     """Run one scenario in one world.
 
     Args:
@@ -50,6 +51,9 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
       odometry_hook: an :class:`~tracker.estimation.slip_aware.OdometryNoiseHook` that scales
         the wheel noise the filter assumes; by default the slip-aware one when
         ``odometry.slip_aware`` is on, else none.
+      stop: a :class:`~tracker.core.interrupts.StopRequest` checked once a control step;
+        when its ``reason`` is set the run ends there as a failed run (``failure`` says
+        why) with every step so far in the table.
 
     Returns:
       A RunResult; on a world that diverged, ``failure`` says why and the table holds every
@@ -88,6 +92,9 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
     rec.state(0, s0, odo, target_twist)
 
     for k in range(n_steps):
+        if stop is not None and stop.reason is not None:
+            failure = f"t = {k * dt:.3f} s: {stop.reason}"
+            break
         target_twist = steer_clear(step.target, maneuver.twist(k * dt), shapes,
                                    grow_m=target_grow_m, control_dt_s=dt)
         twist = _guide(scenario, guidance, estimator, step, target_twist, rec, k)

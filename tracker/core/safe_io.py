@@ -25,7 +25,10 @@ def _umask() -> int:
 
 #: Mode of files this package writes: rw for everyone the process's umask allows (read
 #: once at import; mkstemp's own 0600 would hide outputs from the user's group).
-FILE_MODE = 0o666 & ~_umask()
+_UMASK = _umask()
+FILE_MODE = 0o666 & ~_UMASK
+#: Mode of folders it makes with tempfile (whose own 0700 would hide them likewise).
+DIR_MODE = 0o777 & ~_UMASK
 
 
 def temp_name(path: str | os.PathLike) -> Path:
