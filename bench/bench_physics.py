@@ -4,18 +4,21 @@ One scenario (default: scenarios/physics_ice_patch.toml) is run once to record w
 happens, then three loops are timed on the same compiled model, interleaved in
 rounds so machine load hits them alike, best round of each reported:
 
-  raw        a bare Python loop of mujoco.mj_step replaying the motor torques of the
-             recorded run (held over each control step), so the physics does the
-             same work with no Python around it: the floor cost;
-  backend    MujocoBackend.step replaying the recorded wheel commands: the wheel PI
-             before every mj_step, encoders, slip, poses, divergence check (the
-             physics world's whole Python side);
+  raw        a bare Python loop of mujoco.mj_step, one call per physics step,
+             replaying the actuator inputs of the recorded run (the wheel-speed
+             targets and PI activations written at each control step), so the
+             physics does the same work with no Python around it: the floor cost
+             (also printed: the same replay with one mj_step(model, data, nstep)
+             call per control step, which saves the per-call overhead);
+  backend    MujocoBackend.step replaying the recorded wheel commands: the PI's
+             integrals and anti-windup, one mj_step(model, data, nstep), encoders,
+             slip, poses, divergence check (the physics world's whole Python side);
   runner     tracker.core.runner.run(scenario, backend): the full closed loop (guidance,
              odometry, EKF, sensing, the trajectory table).
 
 Rates are physics steps per CPU second of this process; ratios are closed-loop /
-raw, and the issue's target is >= 0.5 (the Python side costs no more than the
-physics). The runner line also gives the real-time factor (simulated seconds per
+raw (issue 12: at least 0.7, goal 0.8).
+The runner line also gives the real-time factor (simulated seconds per
 wall-clock second).
 
   /work/venv/bin/python bench/bench_physics.py [SCENARIO.toml] [--rounds N]
@@ -24,15 +27,18 @@ wall-clock second).
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # this tree, not an install
 
 import mujoco
 import numpy as np
 
-from tracker.core import runner
-from tracker.core import scenario as scenario_mod
-from tracker.worlds.physics import MujocoBackend
+from tracker.core import runner  # noqa: E402
+from tracker.core import scenario as scenario_mod  # noqa: E402
+from tracker.worlds.physics import MujocoBackend  # noqa: E402
 
 # CPU time of this process: on a shared machine, wall-clock rates mostly measure the
 # neighbours. (The real-time factor is wall-clock, as a user would see it.)
@@ -41,27 +47,36 @@ DEFAULT = Path(__file__).resolve().parent.parent / "scenarios" / "physics_ice_pa
 
 
 class _Recording(MujocoBackend):
-    """A MujocoBackend that keeps each control step's command and final torques."""
+    """A MujocoBackend that keeps each control step's command and actuator inputs."""
 
     def __init__(self, *args):
         super().__init__(*args)
-        self.commands, self.torques = [], []
+        self.commands, self.controls, self.activations = [], [], []
 
-    def step(self, command):
-        out = super().step(command)
-        self.commands.append(command)
-        self.torques.append(self.data.ctrl.copy())
+    def _carry_integrals(self, reference):
+        out = super()._carry_integrals(reference)
+        self.controls.append(list(reference))
+        self.activations.append(list(out))
         return out
 
+    def step(self, command):
+        self.commands.append(command)
+        return super().step(command)
 
-def raw_rate(model: mujoco.MjModel, torques: np.ndarray, n_sub: int) -> float:
+
+def raw_rate(model: mujoco.MjModel, controls: np.ndarray, activations: np.ndarray,
+             n_sub: int, *, one_call: bool = False) -> float:
     data = mujoco.MjData(model)
     t0 = CLOCK()
-    for row in torques:
-        data.ctrl[:] = row
-        for _ in range(n_sub):
-            mujoco.mj_step(model, data)
-    return len(torques) * n_sub / (CLOCK() - t0)
+    for ctrl, act in zip(controls, activations, strict=True):
+        data.ctrl[:] = ctrl
+        data.act[:] = act
+        if one_call:
+            mujoco.mj_step(model, data, n_sub)
+        else:
+            for _ in range(n_sub):
+                mujoco.mj_step(model, data)
+    return len(controls) * n_sub / (CLOCK() - t0)
 
 
 def backend_rate(backend: MujocoBackend, commands: list) -> float:
@@ -89,12 +104,13 @@ def main(argv: list[str] | None = None) -> None:
     scenario = scenario_mod.load(args.scenario)
     recorder = _Recording(scenario, np.random.default_rng(scenario.seed))
     runner.run(scenario, recorder)
-    torques = np.array(recorder.torques)
+    controls, activations = np.array(recorder.controls), np.array(recorder.activations)
     backend = MujocoBackend(scenario, np.random.default_rng(scenario.seed))
     n_sub = scenario.physics_steps_per_control
-    raw, closed, full, rtf = [], [], [], []
+    raw, raw_n, closed, full, rtf = [], [], [], [], []
     for _ in range(args.rounds):
-        raw.append(raw_rate(backend.model, torques, n_sub))
+        raw.append(raw_rate(backend.model, controls, activations, n_sub))
+        raw_n.append(raw_rate(backend.model, controls, activations, n_sub, one_call=True))
         closed.append(backend_rate(backend, recorder.commands))
         rate, factor = runner_rate(scenario, backend)
         full.append(rate)
@@ -102,9 +118,10 @@ def main(argv: list[str] | None = None) -> None:
     best_raw = max(raw)
     m = backend.model
     print(f"{scenario.name}: nq={m.nq} nv={m.nv} nu={m.nu}, timestep {m.opt.timestep} s, "
-          f"{n_sub} physics steps per control step, {len(torques) * n_sub} physics steps "
+          f"{n_sub} physics steps per control step, {len(controls) * n_sub} physics steps "
           f"per run; {args.rounds} interleaved rounds, best of each")
     print(f"raw mj_step          {best_raw:10.0f} steps/s")
+    print(f"raw mj_step(nstep)   {max(raw_n):10.0f} steps/s   ratio {max(raw_n) / best_raw:.2f}")
     print(f"backend closed loop  {max(closed):10.0f} steps/s   ratio {max(closed) / best_raw:.2f}")
     print(f"runner closed loop   {max(full):10.0f} steps/s   ratio {max(full) / best_raw:.2f}"
           f"   real-time factor {max(rtf):.1f}x")

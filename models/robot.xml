@@ -44,7 +44,16 @@
               material="caster_steel"/>
       </default>
       <default class="motor">
-        <motor gear="1" ctrlrange="-0.6 0.6" forcerange="-0.6 0.6"/>
+        <!-- The wheel-speed PI as the actuator's own dynamics: the control is the
+             wheel-speed target w_ref (rad/s), the activation a integrates it
+             (dyntype integrator, da/dt = w_ref), and the torque is
+             ki a - ki q - kp dq/dt = kp (w_ref - w) + ki I, clamped to forcerange,
+             with the integral I = a - q - (kp/ki) w_ref. tracker.world sets
+             gainprm = ki and biasprm = (0, -ki, -kp) from the python-control design
+             and keeps I within the torque limit (anti-windup) once per control step.
+             The values here are placeholders the compiler needs. -->
+        <general dyntype="integrator" gaintype="fixed" biastype="affine" gainprm="1"
+                 biasprm="0 -1 0" gear="1" forcerange="-0.6 0.6"/>
       </default>
     </default>
   </default>
@@ -84,8 +93,8 @@
   </worldbody>
 
   <actuator>
-    <motor name="left_motor" class="motor" joint="left_wheel_joint"/>
-    <motor name="right_motor" class="motor" joint="right_wheel_joint"/>
+    <general name="left_motor" class="motor" joint="left_wheel_joint"/>
+    <general name="right_motor" class="motor" joint="right_wheel_joint"/>
   </actuator>
 
   <sensor>

@@ -8,7 +8,13 @@
      The offscreen buffer is sized for 1280x960 video (and up to 1920x1440). -->
 <mujoco model="tracker_scene">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <!-- Euler: semi-implicit, with joint damping taken implicitly (eulerdamp), which is
+       all implicitfast adds for this model's passive forces (the two gave the same
+       bits with torque motors). The difference is the wheel motors' speed term
+       -kp dq/dt: Euler applies it explicitly, held over the step, as the sampled PI of
+       the python-control design does (implicitfast would take it implicitly, and the
+       speed step overshoots 18 % instead of the design's 15 %). -->
+  <option timestep="0.002" integrator="Euler" cone="elliptic" impratio="10"/>
 
   <visual>
     <global offwidth="1920" offheight="1440"/>

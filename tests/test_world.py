@@ -41,7 +41,7 @@ def test_model_object_counts():
     m = world.compile_model(scenario.Scenario())
     # Two robots, each: free joint (7 qpos, 6 dof) + two wheel hinges; geoms: floor +
     # per robot chassis, heading arrow, 2 casters, 2 visual tyres, 2 contact spheres.
-    assert (m.nq, m.nv, m.nu, m.na) == (18, 16, 4, 0)
+    assert (m.nq, m.nv, m.nu, m.na) == (18, 16, 4, 4)  # one PI integrator per motor
     assert (m.nbody, m.njnt, m.ngeom, m.nsite, m.nsensor) == (7, 6, 17, 6, 14)
     assert (m.ncam, m.nlight) == (3, 2)
     with_patches = world.compile_model(scenario.from_dict({"physics": {"patches": [ICE, CARPET]}}))
@@ -97,7 +97,8 @@ def test_options_and_offscreen_buffer():
     m = world.compile_model(scenario.from_dict({"physics": {"timestep_s": 0.001,
                                                             "noslip_iterations": 2}}))
     assert m.opt.timestep == 0.001 and m.opt.noslip_iterations == 2
-    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    assert m.opt.enableflags == 0 and not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
     assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
     assert m.vis.global_.offwidth >= 1280 and m.vis.global_.offheight >= 960
 
@@ -245,7 +246,8 @@ def test_wheel_speed_step_in_mujoco_matches_the_pi_design():
     overshoot_pct = 100.0 * (speeds.max() - 11.0)
     settled = next(i for i in range(len(speeds)) if np.all(np.abs(speeds[i:] - 11.0) < 0.02))
     assert overshoot_pct == pytest.approx(design.overshoot_pct, abs=1.0)
-    assert 0.002 * (settled + 1) == pytest.approx(design.settling_time_s, abs=0.01)
+    # (sample i is the sensor reading of step i: the state i physics steps after the step)
+    assert 0.002 * settled == pytest.approx(design.settling_time_s, abs=0.01)
 
 
 def test_gyro_and_wheel_speeds_report_a_spin():

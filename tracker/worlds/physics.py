@@ -6,16 +6,25 @@ MjSpec: wheels sized from ``[robot]``, initial poses, floor friction, patches of
 other friction, torque limits, and the deliberate geometry errors of ``[physics]``
 (for UMBmark). :class:`MujocoBackend` implements :class:`tracker.worlds.backend.Backend`.
 
-Wheel-speed control, and why it runs in Python. Each wheel has a discrete PI with
-anti-windup (:class:`tracker.models.wheel_control.WheelPI`) updated every physics step,
-its torque held over the step: so the python-control design of
-:func:`wheel_pi_design` (sampled at the physics timestep, ZOH) is exactly what runs.
-MuJoCo 4's ``pid`` actuator integrates *position* error, not speed error; and a
-PI computed once per control step (50 Hz) would have to be slowed from 30 to about
-8 rad/s (settling 0.6 s instead of 0.17 s) to stay stable on a slipping wheel,
-whose inertia is ~5x smaller than the rolling one (``design_wheel_pi`` reports
-``free_wheel_stable``). A plain-float PI per physics step costs about a tenth of an
-``mj_step`` here (bench/bench_physics.py measures the whole backend against it).
+Wheel-speed control runs inside MuJoCo. Each wheel motor is a general actuator whose
+control is the wheel-speed target w_ref and whose activation integrates it
+(``dyntype="integrator"``); with gain ki on the activation and affine bias
+(0, -ki, -kp) on the joint angle and speed, its torque is
+``kp (w_ref - w) + ki I``, clamped to the torque limit (``forcerange``), where the
+integral of the speed error I = act - q - (kp / ki) w_ref. Evaluated at every physics
+step on the step's state and held over it (the scene integrates with ``Euler``, which
+takes the speed term explicitly, see models/scene.xml), this is the sampled PI of
+:func:`wheel_pi_design` (period = physics timestep, ZOH), and the physics steps of one
+control step run in one ``mj_step(model, data, nstep)`` call. Once per control step
+the backend moves the activation so that I carries over a change of w_ref (the
+kp w_ref term is carried in it, and the first step's error is integrated with the new
+target, as the sampled PI does) and applies the anti-windup: when the step ended
+saturated with the error pushing further into saturation, I keeps its value from the
+start of the step (conditional integration, sampled at the control rate; the Python
+:class:`tracker.models.wheel_control.WheelPI` does the same every physics step).
+Why not once per control step in Python: a PI at 50 Hz would have to be slowed from
+30 to about 8 rad/s to stay stable on a slipping wheel, whose inertia is ~5x smaller
+than the rolling one (``design_wheel_pi`` reports ``free_wheel_stable``).
 
 Geometry is read back from the compiled model (``true_*`` attributes); the geometry
 the robot *believes* (``wheel_radius_m``, ``wheelbase_m``, what odometry uses) is
@@ -39,7 +48,7 @@ from tracker.core.run_data import PHYSICS_COLUMNS
 from tracker.core.scenario import ObstacleConfig, PatchConfig, Scenario, ScenarioError
 from tracker.core.state import BackendStep, Pose2D, WheelCommand
 from tracker.models.obstacles import TYRE_HALF_WIDTH_M, chassis_half_width_m
-from tracker.models.wheel_control import WheelPI, WheelPIDesign, WheelPlant, design_wheel_pi
+from tracker.models.wheel_control import PIGains, WheelPIDesign, WheelPlant, design_wheel_pi
 from tracker.worlds.backend import OBSTACLE_HEIGHT_M, EncoderModel, SimulationError
 
 MODELS_DIR = assets.models_dir()
@@ -146,9 +155,9 @@ def _robot_spec(radius_left_m: float, radius_right_m: float, wheelbase_m: float,
         spec.geom(geom).size = [radius, TYRE_HALF_WIDTH_M, 0.0]
         spec.geom(contact).size = [radius, 0.0, 0.0]
     for name in (LEFT_MOTOR, RIGHT_MOTOR):
-        motor = spec.actuator(name)
-        motor.ctrlrange = [-torque_limit_Nm, torque_limit_Nm]
-        motor.forcerange = [-torque_limit_Nm, torque_limit_Nm]
+        # The control is a wheel-speed target (unlimited here: the runner saturates
+        # it); the torque is what the motor limit clamps.
+        spec.actuator(name).forcerange = [-torque_limit_Nm, torque_limit_Nm]
     if rgba is not None:
         spec.material(BODY_MATERIAL).rgba = list(rgba)
     return spec
@@ -272,13 +281,36 @@ def compile_model(scenario: Scenario) -> mujoco.MjModel:
     ``target_`` at their initial poses; wheels sized from ``robot.wheel_radius_m``
     and ``robot.wheelbase_m`` (the robot's also scaled by ``physics.*_error``);
     floor friction, patches (``patch_<i>`` boxes) and torque limits from
-    ``[physics]``. Variants (a floor that does not slip, say) are scenario variants:
+    ``[physics]``; the wheel motors carry the gains of :func:`wheel_pi_design`.
+    Variants (a floor that does not slip, say) are scenario variants:
     see :func:`no_slip_variant`.
 
     Raises:
-      tracker.core.scenario.ScenarioError: wheel geometry models/robot.xml cannot carry.
+      tracker.core.scenario.ScenarioError: wheel geometry models/robot.xml cannot carry,
+        or a wheel PI that is unstable at the physics timestep.
     """
-    return build_spec(scenario).compile()
+    return _compile(scenario)[0]
+
+
+def _compile(scenario: Scenario) -> tuple[mujoco.MjModel, WheelPIDesign]:
+    model = build_spec(scenario).compile()
+    try:
+        design = wheel_pi_design(scenario, model)
+    except ValueError as exc:
+        raise ScenarioError(
+            f"scenario {scenario.name!r}: physics.wheel_pi_bandwidth_radps = "
+            f"{scenario.physics.wheel_pi_bandwidth_radps}: {exc}") from None
+    set_wheel_pi_gains(model, design.gains)
+    return model, design
+
+
+def set_wheel_pi_gains(model: mujoco.MjModel, gains: PIGains) -> None:
+    """Write the PI gains into every wheel motor of a compiled model (in place).
+
+    Torque = gainprm[0] act + biasprm[1] q + biasprm[2] dq/dt = ki (act - q) - kp dq/dt.
+    """
+    model.actuator_gainprm[:, 0] = gains.ki_Nm_per_rad
+    model.actuator_biasprm[:, :3] = (0.0, -gains.ki_Nm_per_rad, -gains.kp_Nms_per_rad)
 
 
 def robot_weight_N(scenario: Scenario) -> float:
@@ -308,6 +340,7 @@ class _RobotIds:
     dof_wheels: tuple[int, int]
     actuators: tuple[int, int]
     gyro: int
+    encoders: tuple[int, int]
     hub_velocity: tuple[int, int]
     wheel_speed: tuple[int, int]
     tyres: tuple[int, int]  # the contact spheres: their radius is the rolling radius
@@ -335,6 +368,8 @@ def _ids(model: mujoco.MjModel, prefix: str) -> _RobotIds:
         dof_wheels=tuple(int(model.jnt_dofadr[i]) for i in joints),
         actuators=(obj(a, LEFT_MOTOR), obj(a, RIGHT_MOTOR)),
         gyro=int(model.sensor_adr[obj(s, GYRO_SENSOR)]),
+        encoders=(int(model.sensor_adr[obj(s, LEFT_ENCODER_SENSOR)]),
+                  int(model.sensor_adr[obj(s, RIGHT_ENCODER_SENSOR)])),
         wheel_speed=(int(model.sensor_adr[obj(s, LEFT_WHEEL_SPEED_SENSOR)]),
                      int(model.sensor_adr[obj(s, RIGHT_WHEEL_SPEED_SENSOR)])),
         hub_velocity=(int(model.sensor_adr[obj(s, LEFT_HUB_VELOCITY_SENSOR)]),
@@ -364,12 +399,12 @@ def wheel_plant(model: mujoco.MjModel, prefix: str = ROBOT_PREFIX) -> WheelPlant
     act = ids.actuators[0]
     return WheelPlant(inertia_kgm2=free + 0.5 * mass * radius**2, free_inertia_kgm2=free,
                       damping_Nms_per_rad=float(model.dof_damping[dof]),
-                      torque_limit_Nm=float(model.actuator_ctrlrange[act, 1]))
+                      torque_limit_Nm=float(model.actuator_forcerange[act, 1]))
 
 
 def wheel_pi_design(scenario: Scenario, model: mujoco.MjModel | None = None) -> WheelPIDesign:
     """The wheel-speed PI the physics backend runs for ``scenario``, with its checks."""
-    model = compile_model(scenario) if model is None else model
+    model = build_spec(scenario).compile() if model is None else model
     return design_wheel_pi(wheel_plant(model), period_s=float(model.opt.timestep),
                            bandwidth_radps=scenario.physics.wheel_pi_bandwidth_radps,
                            damping_ratio=scenario.physics.wheel_pi_damping_ratio)
@@ -378,15 +413,16 @@ def wheel_pi_design(scenario: Scenario, model: mujoco.MjModel | None = None) -> 
 class MujocoBackend:
     """Robot and target as MuJoCo robots on a floor with friction patches.
 
-    Per control step it steps the model ``control_dt / timestep`` times, updating
-    each wheel's PI before every ``mj_step``, then reads encoders (wheel ``qpos``,
-    with the scenario's Chong-Kleeman noise, quantised), true chassis poses, the
-    gyro, per-wheel slip, torques and wheel speeds.
+    Per control step it sets the four wheel-speed targets as the motors' controls,
+    carries the PI integrals across the change (anti-windup included, see the module
+    docstring), steps the model ``control_dt / timestep`` times in one
+    ``mj_step(model, data, nstep)`` call, then reads encoders, gyro, wheel speeds and
+    slip from the MJCF sensors, and true chassis poses and torques from the state.
 
-    Truth (poses, wheel speeds, wheel angles for the encoders) is the state at the
-    end of the control step. The gyro and the slip inputs are MuJoCo sensor samples,
-    which mj_step takes before it integrates: 1 physics step older, as a real IMU
-    sample is never quite at the control instant.
+    Truth (poses, torques) is the state at the end of the control step. The sensors
+    are MuJoCo sensor samples, which mj_step takes before it integrates: 1 physics
+    step older, all of one instant, as a real IMU and encoder sample is never quite
+    at the control instant.
 
     Slip, per wheel: (rim speed - hub speed) / max(|rim|, |hub|) along the chassis'
     forward axis, clipped to [-1, 1]: 0 rolling, 1 spinning in place, -1 locked and
@@ -414,7 +450,7 @@ class MujocoBackend:
 
     def __init__(self, scenario: Scenario, encoder_rng: np.random.Generator):
         self._scenario = scenario
-        self.model = compile_model(scenario)
+        self.model, self.pi_design = _compile(scenario)
         self.data = mujoco.MjData(self.model)
         m, phys = self.model, scenario.physics
         self._robot = _ids(m, ROBOT_PREFIX)
@@ -427,29 +463,31 @@ class MujocoBackend:
             self.true_wheel_radii_m[0] / (1.0 + phys.left_wheel_radius_error)
             + self.true_wheel_radii_m[1] / (1.0 + phys.right_wheel_radius_error))
         self.wheelbase_m = self.true_wheelbase_m / (1.0 + phys.wheelbase_error)
-        try:
-            self.pi_design = wheel_pi_design(scenario, m)
-        except ValueError as exc:
-            raise ScenarioError(
-                f"scenario {scenario.name!r}: physics.wheel_pi_bandwidth_radps = "
-                f"{phys.wheel_pi_bandwidth_radps}: {exc}") from None
-        plant = self.pi_design.plant
-        self.max_wheel_speed_radps = 0.5 * plant.torque_limit_Nm / plant.damping_Nms_per_rad
+        gains = self.pi_design.gains
+        self.max_wheel_speed_radps = (0.5 * gains.torque_limit_Nm
+                                      / self.pi_design.plant.damping_Nms_per_rad)
         self._n_sub = scenario.physics_steps_per_control
-        self._pi = WheelPI(self.pi_design.gains, 4)
         # Control order = actuator order; speeds and targets are gathered in that order.
-        wheels = [(a, d, k) for ids, k0 in ((r, 0), (self._target, 2))
-                  for a, d, k in zip(ids.actuators, ids.dof_wheels, (k0, k0 + 1), strict=True)]
+        wheels = [(a, d, q, k) for ids, k0 in ((r, 0), (self._target, 2))
+                  for a, d, q, k in zip(ids.actuators, ids.dof_wheels, ids.qpos_wheels,
+                                        (k0, k0 + 1), strict=True)]
         wheels.sort()
-        if [a for a, _, _ in wheels] != list(range(m.nu)):
-            raise ValueError(f"expected 4 wheel motors as the only actuators, nu = {m.nu}")
-        self._dofs = tuple(d for _, d, _ in wheels)
-        self._command_slot = tuple(k for _, _, k in wheels)
+        if [w[0] for w in wheels] != list(range(m.nu)) or m.na != m.nu:
+            raise ValueError(f"expected 4 wheel motors with one activation each as the only "
+                             f"actuators, nu = {m.nu}, na = {m.na}")
+        self._dofs = tuple(w[1] for w in wheels)
+        self._qpos_adr = tuple(w[2] for w in wheels)
+        self._command_slot = tuple(w[3] for w in wheels)
+        self._kp, self._ki = gains.kp_Nms_per_rad, gains.ki_Nm_per_rad
+        self._limit = gains.torque_limit_Nm
+        self._period = float(m.opt.timestep)
         self._encoders = EncoderModel(
             wheel_radius_m=self.wheel_radius_m, ticks_per_rev=scenario.odometry.ticks_per_rev,
             k_left_m=scenario.odometry.k_left_m, k_right_m=scenario.odometry.k_right_m,
             rng=encoder_rng)
         self._wheel_angle = [0.0, 0.0]
+        self._reference = [0.0] * 4
+        self._integral = [0.0] * 4
         self._obstacle_geoms = np.array(
             [i for i in range(m.ngeom) if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i)
                                            or "").startswith(OBSTACLE_GEOM_PREFIX)], dtype=int)
@@ -471,32 +509,31 @@ class MujocoBackend:
     def reset(self) -> BackendStep:
         mujoco.mj_resetData(self.model, self.data)
         mujoco.mj_forward(self.model, self.data)
-        self._pi.reset()
         self._encoders.reset()
         self._wheel_angle = [0.0, 0.0]
+        self._reference = [0.0] * 4
+        self._integral = [0.0] * 4
         self._control_steps = 0
-        return self._report(0, 0, 0)
+        return self._report(0, 0, 0, self.data.sensordata.tolist())
 
     def step(self, command: WheelCommand) -> BackendStep:
         m, d = self.model, self.data
         c = (command.robot.left_radps, command.robot.right_radps,
              command.target.left_radps, command.target.right_radps)
-        targets = [c[k] for k in self._command_slot]
-        qvel, ctrl, update, mj_step = d.qvel, d.ctrl, self._pi.update, mujoco.mj_step
-        d0, d1, d2, d3 = self._dofs
-        for _ in range(self._n_sub):
-            v = qvel.tolist()  # plain floats: numpy scalars would slow the PI down
-            ctrl[:] = update(targets, (v[d0], v[d1], v[d2], v[d3]))
-            mj_step(m, d)
+        reference = [c[k] for k in self._command_slot]
+        d.act[:] = self._carry_integrals(reference)
+        d.ctrl[:] = reference
+        mujoco.mj_step(m, d, self._n_sub)
         self._control_steps += 1
         self._check()
-        q = d.qpos
-        angle = (q.item(self._robot.qpos_wheels[0]), q.item(self._robot.qpos_wheels[1]))
+        sensors = d.sensordata.tolist()
+        ids = self._robot
+        angle = (sensors[ids.encoders[0]], sensors[ids.encoders[1]])
         r = self.wheel_radius_m
         left, right = self._encoders.advance((angle[0] - self._wheel_angle[0]) * r,
                                              (angle[1] - self._wheel_angle[1]) * r)
         self._wheel_angle = list(angle)
-        report = self._report(left, right, self._n_sub)
+        report = self._report(left, right, self._n_sub, sensors)
         if self._obstacle_geoms.size:
             hits = self._obstacle_contacts()
             if any(hits):
@@ -504,6 +541,44 @@ class MujocoBackend:
         return report
 
     # -- internals ------------------------------------------------------------------
+
+    def _carry_integrals(self, reference: list[float]) -> list[float]:
+        """Activations for the next control step: I carried over, kp w_ref added.
+
+        The motor torque is ki (act - q) - kp w = kp (w_ref - w) + ki I with
+        I = act - q - (kp / ki) w_ref. At the end of a control step I is read back from
+        the state and the PI's update of the next physics step is applied under the
+        new reference: if that step would start saturated with the error pushing
+        further into saturation, I keeps its value from the start of the control step
+        that just ended (conditional integration, checked once per control step; with
+        one physics step per control step it is :class:`WheelPI` exactly). The
+        returned activations hold that I under the new reference.
+
+        Args:
+          reference: the four wheel-speed targets (rad/s), in actuator order.
+
+        Returns:
+          The four activations (rad) to write into ``data.act``.
+        """
+        d = self.data
+        q, v, act = d.qpos.tolist(), d.qvel.tolist(), d.act.tolist()
+        kp, ki, lim = self._kp, self._ki, self._limit
+        ratio = kp / ki
+        old, integral, period = self._reference, self._integral, self._period
+        out = []
+        for i in range(4):
+            angle, target = q[self._qpos_adr[i]], reference[i]
+            e = target - v[self._dofs[i]]
+            # The integral the state holds, with the last physics step's error
+            # period * (old - w) taken under the new target, as the sampled PI
+            # integrates the error of the step it computes.
+            candidate = act[i] - angle - ratio * old[i] + period * (target - old[i])
+            u = kp * e + ki * candidate
+            if not ((u > lim and e > 0.0) or (u < -lim and e < 0.0)):
+                integral[i] = candidate
+            out.append(angle + integral[i] + ratio * target)
+        self._reference = reference
+        return out
 
     def _check(self) -> None:
         """Raise if MuJoCo warned since reset.
@@ -526,23 +601,25 @@ class MujocoBackend:
         a = ids.qpos_root
         return Pose2D(q[a], q[a + 1], yaw_from_quat(q[a + 3], q[a + 4], q[a + 5], q[a + 6]))
 
-    def _report(self, left_ticks: int, right_ticks: int, n_steps: int) -> BackendStep:
+    def _report(self, left_ticks: int, right_ticks: int, n_steps: int,
+                sensors: list[float]) -> BackendStep:
         # Plain lists: indexing numpy arrays one scalar at a time costs more than this.
         d, ids = self.data, self._robot
         qpos = d.qpos
-        q, v, sensors, force = qpos.tolist(), d.qvel.tolist(), d.sensordata.tolist(), \
-            d.actuator_force.tolist()
-        slips, skids = [], []
+        q, v, force = qpos.tolist(), d.qvel.tolist(), d.actuator_force.tolist()
+        slips, skids, speeds = [], [], []
         roll_rate = sensors[ids.gyro]  # chassis x, rad/s (the hub sites share its frame)
         for k in range(2):
             # Sensor pair of one instant: jointvel and the hub's velocimeter (body x, y).
-            rim = sensors[ids.wheel_speed[k]] * self.true_wheel_radii_m[k]
+            speed = sensors[ids.wheel_speed[k]]
+            rim = speed * self.true_wheel_radii_m[k]
             hub = sensors[ids.hub_velocity[k]]
             scale = max(abs(rim), abs(hub))
             slip = 0.0 if scale < SLIP_SPEED_FLOOR_MPS else (rim - hub) / scale
             slips.append(min(1.0, max(-1.0, slip)))
             skids.append(sensors[ids.hub_velocity[k] + 1]
                          + roll_rate * self.true_wheel_radii_m[k])
+            speeds.append(speed)
         v_long = 0.5 * (sensors[ids.hub_velocity[0]] + sensors[ids.hub_velocity[1]])
         v_lat = 0.5 * (sensors[ids.hub_velocity[0] + 1] + sensors[ids.hub_velocity[1] + 1])
         sideslip = (0.0 if math.hypot(v_long, v_lat) < SIDESLIP_SPEED_FLOOR_MPS
@@ -556,7 +633,6 @@ class MujocoBackend:
             gyro_z_radps=sensors[ids.gyro + 2],
             slip_left=slips[0], slip_right=slips[1],
             torque_left_Nm=force[ids.actuators[0]], torque_right_Nm=force[ids.actuators[1]],
-            wheel_speed_left_radps=v[ids.dof_wheels[0]],
-            wheel_speed_right_radps=v[ids.dof_wheels[1]],
+            wheel_speed_left_radps=speeds[0], wheel_speed_right_radps=speeds[1],
             n_physics_steps=n_steps, qpos=qpos.copy(), lateral_velocity_mps=lateral,
             skid_left_mps=skids[0], skid_right_mps=skids[1], sideslip_rad=sideslip)
