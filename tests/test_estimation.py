@@ -441,3 +441,59 @@ def test_a_lost_target_track_is_restarted_from_the_observation():
     assert p[3, 2] == pytest.approx(-8.0 * p[2, 2], rel=1e-9)  # d x_T / d theta_R = -r sin(phi)
     ok, _ = est.update(obs)
     assert ok and est.n_accepted == 1
+
+
+# ---- the fast filter against a frozen copy of the filterpy-update code (issue 12) ----
+
+
+@pytest.mark.parametrize(("model", "frame"), [("cv", "robot"), ("cv", "world"), ("ctrv", "robot")])
+def test_fast_filter_gives_the_frozen_filters_estimates(model, frame):
+    # The same wheel travels and observations (target and two landmarks, some gated out,
+    # lost tracks restarted) through today's filter and the frozen pre-issue-12 copy,
+    # whose update was filterpy's: every estimate to 1e-12, every covariance to 1e-12 of
+    # its largest entry. CV over 1500 steps (30 s); CTRV over the 230 steps up to its
+    # second restart, after which its weakly observed turn rate amplifies the rounding
+    # differences of two correct implementations (1e-7 by step 1500).
+    import frozen_ekf
+
+    sc = scenario.from_dict({
+        "sensor": {"bearing_frame": frame},
+        "estimation": {"target_model": model, "reinit_after_rejections": 3,
+                       "landmarks": [{"x_m": 5.0, "y_m": 0.0}, {"x_m": 0.0, "y_m": 8.0}]},
+    }, "test")
+    args = (sc, Pose2D(0.0, 0.0, 0.3), Pose2D(6.0, 4.0, 1.0), 0.8)
+    fast = JointEstimator(*args, np.random.default_rng(3))
+    frozen = frozen_ekf.JointEstimator(*args, np.random.default_rng(3))
+    rng = np.random.default_rng(4)
+    robot, target = np.array([0.0, 0.0, 0.3]), np.array([6.0, 4.0])
+    updates, worst_x, worst_p = 0, 0.0, 0.0
+    n_steps = 1500 if model == "cv" else 230
+    for k in range(n_steps):
+        d_left, d_right = 0.02 + 0.004 * rng.standard_normal(2)
+        scale = 1.0 if k % 7 else 3.0
+        fast.predict(d_left, d_right, scale)
+        frozen.predict(d_left, d_right, scale)
+        robot = odometry.step_pose(robot, d_left, d_right, sc.robot.wheelbase_m)
+        target += 0.016 * np.array([math.cos(0.001 * k), math.sin(0.001 * k)])
+        if k % 5 == 0:
+            points = [(None, target)] + [(j, np.array(p)) for j, p in
+                                         enumerate(((5.0, 0.0), (0.0, 8.0)))]
+            for landmark, (px, py) in points:
+                dx, dy = px - robot[0], py - robot[1]
+                psi = math.atan2(dy, dx)
+                bearing = wrap_angle(psi - robot[2]) if frame == "robot" else psi
+                outlier = 2.0 if k % 95 == 0 else 0.0  # now and then far outside the gate
+                obs = Observation(range_m=math.hypot(dx, dy) + 0.3 * rng.standard_normal()
+                                  + outlier, bearing_rad=wrap_angle(
+                                      bearing + 0.2 * rng.standard_normal() + outlier),
+                                  landmark=landmark)
+                got, want = fast.update(obs), frozen.update(obs)
+                assert got[0] == want[0]
+                assert got[1] == pytest.approx(want[1], rel=1e-12, abs=1e-12)
+                updates += got[0]
+        worst_x = max(worst_x, float(np.abs(fast.x - frozen.x).max()))
+        worst_p = max(worst_p, float(np.abs(fast.P - frozen.P).max() / np.abs(frozen.P).max()))
+    assert worst_x < 1e-12 and worst_p < 1e-12
+    assert updates > n_steps / 3 and fast.n_rejected > 5 and fast.n_reinitialised >= 1
+    assert (fast.n_accepted, fast.n_rejected, fast.n_reinitialised) == (
+        frozen.n_accepted, frozen.n_rejected, frozen.n_reinitialised)

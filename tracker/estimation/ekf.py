@@ -11,8 +11,23 @@ kL|dsL|) Fd^T; the target block is its motion model with white-acceleration nois
 
 Update: innovation y = z - h(x) with the bearing wrapped, S = H P H^T + R; the
 observation is accepted only if y^T S^-1 y is inside the chi-square gate
-(predict-match-update, seed ch. 3); then filterpy's Joseph-form update. NEES and NIS
-are computed here with angles wrapped (filterpy's do not wrap).
+(predict-match-update, seed ch. 3); then the Joseph-form update
+P = (I - K H) P (I - K H)^T + K R K^T, K = P H^T S^-1. NEES and NIS are computed
+here with angles wrapped (filterpy's do not wrap).
+
+Cost (issue 12). The state lives in filterpy's ExtendedKalmanFilter (``x``, ``P``,
+``F``, ``Q``, ``R``, and ``K``, ``S``, ``y`` of the last update), but the filter's
+arithmetic is written here for its structure, because at n = 7 numpy's per-call
+overhead, not arithmetic, is the cost: the predict is one pair of BLAS products
+F P F^T (two calls: cheaper than any block-wise or scalar form in CPython, measured
+3.9 against 17 us for the unrolled scalar blocks) with F changed in its two
+odometry entries only and the noise written into Q's robot block; the robot/target
+structure enters where it saves calls: h and H on floats, S = H (P H^T) + R and
+its inverse as 2 x 2 scalars (no inv, no solve), one S for the gate and the
+update, the gain K = (P H^T) S^-1 and the Joseph form in five BLAS calls with the
+diagonal R as a column scale. filterpy's own predict/update add copies, deep copies
+and a general inverse per call (~75 % of their time here). The same estimates as
+filterpy's update to 1e-12 (tests/test_estimation.py against a frozen copy).
 
 Only this module imports filterpy.
 """
@@ -271,6 +286,11 @@ class JointEstimator:
         self._ekf = ModelEKF(n, 2, self._step)
         self._ekf.x = x0
         self._ekf.P = np.diag(sig**2)
+        self._ekf.F, self._ekf.Q, self._ekf.R = self._F, self._Q, self._R
+        self._r_diag = (float(self._R[0, 0]), float(self._R[1, 1]))
+        self._r_col = np.array(self._r_diag)
+        self._identity = np.eye(n)
+        self._h_tail = [0.0] * (n - 5)
         self._init_vel_sigma = ts
         self._reinit_after = est.reinit_after_rejections
         self._consecutive_rejections = 0
@@ -338,35 +358,82 @@ class JointEstimator:
 
     def predict(self, d_left_m: float, d_right_m: float,
                 k_scale: float = 1.0) -> None:
-        """Propagate with one step of wheel travel; ``k_scale`` inflates the wheel noise."""
-        x = self._ekf.x
-        theta = float(x[2])
-        self._F[:3, :3] = odometry.pose_jacobian(theta, d_left_m, d_right_m, self._b)
-        self._Q[:3, :3] = odometry.wheel_travel_noise(
-            theta, d_left_m, d_right_m, wheelbase_m=self._b,
-            k_left_m=self._k[0] * k_scale, k_right_m=self._k[1] * k_scale)
+        """Propagate with one step of wheel travel; ``k_scale`` inflates the wheel noise.
+
+        x = f(x, u) and P = F P F^T + Q, F = blockdiag(Fp, F_target) where the
+        odometry Jacobian Fp differs from I in (0, 2) and (1, 2) only, and Q =
+        blockdiag(Fd diag(kR|dsR|, kL|dsL|) Fd^T, Q_target) (see module docstring).
+        """
+        ekf = self._ekf
+        x = ekf.x
+        b = self._b
+        theta = x.item(2)
+        ds = 0.5 * (d_right_m + d_left_m)
+        thm = theta + 0.5 * (d_right_m - d_left_m) / b
+        c, s = math.cos(thm), math.sin(thm)
+        f, q = self._F, self._Q
+        f[0, 2] = -ds * s
+        f[1, 2] = ds * c
+        xx, xy, xt, yy, yt, tt = odometry._wheel_noise_terms(
+            c, s, ds, d_left_m, d_right_m, b, self._k[0] * k_scale, self._k[1] * k_scale)
+        q[:3, :3] = ((xx, xy, xt), (xy, yy, yt), (xt, yt, tt))
         if self.ctrv:
-            self._F[3:, 3:] = ctrv_jacobian(x[3:], self._dt)
-            self._Q[3:, 3:] = ctrv_process_noise(x[3:], self._dt, self._accel, self._yaw_accel)
-        self._ekf.F = self._F
-        self._ekf.Q = self._Q
-        self._ekf.predict(u=(d_left_m, d_right_m))
+            f[3:, 3:] = ctrv_jacobian(x[3:], self._dt)
+            q[3:, 3:] = ctrv_process_noise(x[3:], self._dt, self._accel, self._yaw_accel)
+        ekf.x = ekf.x_prior = self._step(x, (d_left_m, d_right_m))
+        ekf.P = ekf.P_prior = np.dot(np.dot(f, ekf.P), f.T) + q
 
     # -- update -------------------------------------------------------------------
 
-    def _update(self, z: np.ndarray, point_xy) -> tuple[bool, float]:
+    def _update(self, range_m: float, bearing_rad: float, point_xy) -> tuple[bool, float]:
+        """Gate and apply one range/bearing observation (to the target or a fixed point).
+
+        h and H on floats (H is non-zero in the robot and target-position columns
+        only), M = P H^T, S = H M + R and S^-1 as 2 x 2 scalars; NIS = y^T S^-1 y gates;
+        K = M S^-1, x += K y (angles wrapped), and Joseph's
+        P = (I - K H) P (I - K H)^T + K R K^T with R diagonal as a column scale of K.
+        """
         ekf = self._ekf
-        hx, jac = range_bearing(ekf.x, point_xy, self._robot_frame)
-        y = _residual(z, hx)
-        s = np.dot(np.dot(jac, ekf.P), jac.T) + self._R
-        nis = float(y @ np.linalg.solve(s, y))
+        x = ekf.x
+        rx, ry, rth, tx, ty = x[:5].tolist()
+        if point_xy is None:
+            dx, dy = tx - rx, ty - ry
+        else:
+            dx, dy = point_xy[0] - rx, point_xy[1] - ry
+        r2 = dx * dx + dy * dy
+        r = math.sqrt(r2)
+        psi = math.atan2(dy, dx)
+        robot_frame = self._robot_frame
+        y0 = range_m - r
+        y1 = wrap_angle(bearing_rad - (wrap_angle(psi - rth) if robot_frame else psi))
+        a, bb, cr, cb = -dx / r, -dy / r, dy / r2, -dx / r2
+        h_theta = -1.0 if robot_frame else 0.0
+        if point_xy is None:
+            h = np.array(((a, bb, 0.0, -a, -bb, *self._h_tail),
+                          (cr, cb, h_theta, -cr, -cb, *self._h_tail)))
+        else:
+            h = np.array(((a, bb, 0.0, 0.0, 0.0, *self._h_tail),
+                          (cr, cb, h_theta, 0.0, 0.0, *self._h_tail)))
+        m = np.dot(ekf.P, h.T)
+        (s00, s01), (s10, s11) = np.dot(h, m).tolist()
+        r0, r1 = self._r_diag
+        s00 += r0
+        s11 += r1
+        s01 = 0.5 * (s01 + s10)
+        det = s00 * s11 - s01 * s01
+        i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+        nis = y0 * (i00 * y0 + i01 * y1) + y1 * (i01 * y0 + i11 * y1)
         if nis > self.gate:
             return False, nis
-        ekf.update(z, HJacobian=lambda _x: jac, Hx=lambda _x: hx, R=self._R,
-                   residual=_residual)
-        ekf.x[2] = wrap_angle(ekf.x[2])
+        k = np.dot(m, ((i00, i01), (i01, i11)))
+        x = x + np.dot(k, (y0, y1))
+        x[2] = wrap_angle(x.item(2))
         if self.ctrv:
-            ekf.x[5] = wrap_angle(ekf.x[5])
+            x[5] = wrap_angle(x.item(5))
+        a_mat = self._identity - np.dot(k, h)
+        kr = k * self._r_col
+        ekf.P = np.dot(np.dot(a_mat, ekf.P), a_mat.T) + np.dot(kr, k.T)
+        ekf.x, ekf.K, ekf.S = x, k, ((s00, s01), (s01, s11))
         return True, nis
 
     def reinitialise_target(self, z: np.ndarray) -> None:
@@ -411,9 +478,8 @@ class JointEstimator:
 
     def update(self, obs: Observation) -> tuple[bool, float]:
         """Gate and apply one observation; returns (accepted, NIS before the update)."""
-        z = np.array([obs.range_m, obs.bearing_rad])
         if obs.landmark is None:
-            ok, nis = self._update(z, None)
+            ok, nis = self._update(obs.range_m, obs.bearing_rad, None)
             if ok:
                 self.n_accepted += 1
                 self._consecutive_rejections = 0
@@ -421,9 +487,10 @@ class JointEstimator:
                 self.n_rejected += 1
                 self._consecutive_rejections += 1
                 if 0 < self._reinit_after <= self._consecutive_rejections:
-                    self.reinitialise_target(z)
+                    self.reinitialise_target(np.array([obs.range_m, obs.bearing_rad]))
         else:
-            ok, nis = self._update(z, self._landmarks[obs.landmark])
+            ok, nis = self._update(obs.range_m, obs.bearing_rad,
+                                   self._landmarks[obs.landmark])
             if ok:
                 self.n_landmark_accepted += 1
             else:

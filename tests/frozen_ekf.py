@@ -1,0 +1,415 @@
+"""A frozen copy of the joint EKF as it was before issue 12 (tracker/estimation/ekf.py at
+commit 4ea34a2), the reference the fast filter must reproduce to 1e-12. Do not edit."""
+# ruff: noqa
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+from tracker.core.scenario import Scenario
+from tracker.core.state import Pose2D, wrap_angle
+from tracker.models import odometry
+from tracker.models.sensing import Observation
+
+ROBOT = slice(0, 3)
+TARGET_POS = slice(3, 5)
+_CTRV_SMALL_TURN = 1e-6
+
+
+def ellipse_scale(probability: float) -> float:
+    """k such that the k-sigma ellipse holds ``probability`` of a 2-D Gaussian."""
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f"probability must be in (0, 1), got {probability}")
+    return math.sqrt(-2.0 * math.log(1.0 - probability))
+
+
+def error_ellipse(cov_2x2, probability: float) -> tuple[float, float, float]:
+    """Semi-axes and orientation of the ``probability`` error ellipse (seed ch. 8).
+
+    Semi-axes are k sqrt(lambda_1), k sqrt(lambda_2) for the eigenvalues of the 2x2
+    position covariance, k = sqrt(-2 ln(1 - p)); the major axis makes the angle
+    (1/2) atan2(2 s_xy, s_xx - s_yy) with +x (the seed squares the variances here:
+    that is a bug).
+
+    Args:
+      cov_2x2: (2, 2) symmetric positive semi-definite covariance (m^2).
+      probability: in (0, 1); 0.394 -> k = 1, 0.865 -> 2, 0.95 -> 2.447, 0.989 -> 3.
+
+    Returns:
+      (semi_major_m, semi_minor_m, angle_rad), angle in (-pi/2, pi/2].
+
+    Raises:
+      ValueError: bad probability, or a covariance that is not 2x2 symmetric PSD.
+    """
+    k = ellipse_scale(probability)
+    c = np.asarray(cov_2x2, dtype=float)
+    if c.shape != (2, 2) or not np.all(np.isfinite(c)):
+        raise ValueError(f"cov_2x2 must be a finite 2x2 matrix, got shape {c.shape}")
+    sxx, sxy, syy = c[0, 0], 0.5 * (c[0, 1] + c[1, 0]), c[1, 1]
+    if abs(c[0, 1] - c[1, 0]) > 1e-9 * max(1.0, abs(sxx) + abs(syy)):
+        raise ValueError("cov_2x2 must be symmetric")
+    mean = 0.5 * (sxx + syy)
+    half_diff = math.hypot(0.5 * (sxx - syy), sxy)
+    lam1, lam2 = mean + half_diff, mean - half_diff
+    if lam2 < -1e-12 * max(1.0, lam1):
+        raise ValueError(f"cov_2x2 must be positive semi-definite (eigenvalue {lam2:g})")
+    angle = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    return k * math.sqrt(lam1), k * math.sqrt(max(lam2, 0.0)), angle
+
+
+def nees(error: np.ndarray, cov: np.ndarray) -> float:
+    """Normalised estimation error squared e^T P^-1 e (angles already wrapped in e)."""
+    return float(error @ np.linalg.solve(cov, error))
+
+
+# ---- target motion models: f and its Jacobian beside it ---------------------------
+
+
+def cv_transition(dt_s: float) -> np.ndarray:
+    """Constant velocity: F for [x, y, vx, vy]."""
+    f = np.eye(4)
+    f[0, 2] = f[1, 3] = dt_s
+    return f
+
+
+def cv_process_noise(dt_s: float, accel_sigma_mps2: float) -> np.ndarray:
+    """Continuous white-noise acceleration, integrated over one step.
+
+    The acceleration is white with intensity q = sigma^2 * 1 s (m^2/s^3), so that
+    sigma is the standard deviation of the velocity change over one second whatever
+    the control step: per axis Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]] for (position,
+    velocity). (A per-step discrete sigma would make the noise depend on dt.)
+    """
+    q = np.zeros((4, 4))
+    a, b, c = dt_s**3 / 3.0, dt_s**2 / 2.0, dt_s
+    for i in (0, 1):
+        q[i, i], q[i, i + 2], q[i + 2, i], q[i + 2, i + 2] = a, b, b, c
+    return q * accel_sigma_mps2**2
+
+
+def ctrv_step(x: np.ndarray, dt_s: float) -> np.ndarray:
+    """Constant turn rate and velocity, exact along the arc: [x, y, theta, v, omega]."""
+    px, py, th, v, w = x
+    if abs(w) > _CTRV_SMALL_TURN:
+        th1 = th + w * dt_s
+        px += v / w * (math.sin(th1) - math.sin(th))
+        py += v / w * (math.cos(th) - math.cos(th1))
+    else:
+        px += v * dt_s * math.cos(th) - 0.5 * v * w * dt_s**2 * math.sin(th)
+        py += v * dt_s * math.sin(th) + 0.5 * v * w * dt_s**2 * math.cos(th)
+    return np.array([px, py, wrap_angle(th + w * dt_s), v, w])
+
+
+def ctrv_jacobian(x: np.ndarray, dt_s: float) -> np.ndarray:
+    """d ctrv_step / d x, (5, 5)."""
+    _, _, th, v, w = x
+    f = np.eye(5)
+    f[2, 4] = dt_s
+    if abs(w) > _CTRV_SMALL_TURN:
+        th1 = th + w * dt_s
+        s0, c0, s1, c1 = math.sin(th), math.cos(th), math.sin(th1), math.cos(th1)
+        f[0, 2] = v / w * (c1 - c0)
+        f[0, 3] = (s1 - s0) / w
+        f[0, 4] = v / w**2 * (s0 - s1) + v * dt_s * c1 / w
+        f[1, 2] = v / w * (s1 - s0)
+        f[1, 3] = (c0 - c1) / w
+        f[1, 4] = v / w**2 * (c1 - c0) + v * dt_s * s1 / w
+    else:
+        s0, c0 = math.sin(th), math.cos(th)
+        f[0, 2] = -v * dt_s * s0
+        f[0, 3] = dt_s * c0
+        f[0, 4] = -0.5 * v * dt_s**2 * s0
+        f[1, 2] = v * dt_s * c0
+        f[1, 3] = dt_s * s0
+        f[1, 4] = 0.5 * v * dt_s**2 * c0
+    return f
+
+
+def ctrv_process_noise(x: np.ndarray, dt_s: float, accel_sigma_mps2: float,
+                       yaw_accel_sigma_radps2: float) -> np.ndarray:
+    """White longitudinal and yaw acceleration, intensities sigma^2 * 1 s, mapped
+    through G = d x'/d(a, alpha) for an acceleration held over the step.
+
+    The speed and turn-rate variances grow by sigma^2 dt per step, as in
+    :func:`cv_process_noise`, whatever the control step.
+    """
+    th = x[2]
+    g = np.array([
+        [0.5 * dt_s**2 * math.cos(th), 0.0],
+        [0.5 * dt_s**2 * math.sin(th), 0.0],
+        [0.0, 0.5 * dt_s**2],
+        [dt_s, 0.0],
+        [0.0, dt_s],
+    ])
+    return g @ np.diag([accel_sigma_mps2**2 / dt_s, yaw_accel_sigma_radps2**2 / dt_s]) @ g.T
+
+
+# ---- measurement model ----------------------------------------------------------
+
+
+def range_bearing(x: np.ndarray, point_xy: tuple[float, float] | None,
+                  robot_frame: bool) -> tuple[np.ndarray, np.ndarray]:
+    """h(x) = [range, bearing] to the target (point_xy None) or a fixed point, and H.
+
+    Bearing is psi - theta_R in the robot frame, psi in the world frame.
+    Returns (h (2,), H (2, n)).
+    """
+    n = x.shape[0]
+    if point_xy is None:
+        dx, dy = x[3] - x[0], x[4] - x[1]
+    else:
+        dx, dy = point_xy[0] - x[0], point_xy[1] - x[1]
+    r2 = dx * dx + dy * dy
+    r = math.sqrt(r2)
+    psi = math.atan2(dy, dx)
+    h = np.array([r, wrap_angle(psi - x[2]) if robot_frame else psi])
+    # Built from two lists in one call (cheaper than element-wise writes into zeros).
+    tail = [0.0] * (n - 5)
+    if point_xy is None:
+        row_r = [-dx / r, -dy / r, 0.0, dx / r, dy / r, *tail]
+        row_b = [dy / r2, -dx / r2, -1.0 if robot_frame else 0.0, -dy / r2, dx / r2, *tail]
+    else:
+        row_r = [-dx / r, -dy / r, 0.0, 0.0, 0.0, *tail]
+        row_b = [dy / r2, -dx / r2, -1.0 if robot_frame else 0.0, 0.0, 0.0, *tail]
+    return h, np.array([row_r, row_b])
+
+
+def _residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
+    y = z - hx
+    y[1] = wrap_angle(y[1])
+    return y
+
+
+class ModelEKF(ExtendedKalmanFilter):
+    """filterpy's ExtendedKalmanFilter whose prediction is a plain function.
+
+    ``predict_x`` applies ``step(x, u) -> x'``; the caller sets ``F`` and ``Q`` (the
+    Jacobian and process noise at the current estimate) before each ``predict``, and
+    updates through filterpy's Joseph-form ``update``. Other modules build their
+    filters with this, so that filterpy is imported here only.
+    """
+
+    def __init__(self, dim_x: int, dim_z: int, step):
+        super().__init__(dim_x=dim_x, dim_z=dim_z)
+        self._step = step
+
+    def predict_x(self, u=0):
+        self.x = self._step(self.x, u)
+
+
+class JointEstimator:
+    """Robot pose and target state in one EKF, built once from the scenario.
+
+    Args:
+      scenario: the resolved scenario (estimation, odometry, sensor, robot blocks).
+      robot0, target0: true initial poses; the initial estimate is drawn from them
+        with the configured initial sigmas (so the prior is honest).
+      target_speed0_mps: the target's true initial speed (for the prior's mean).
+      rng: the estimator's own random stream (initial-estimate draw only).
+    """
+
+    def __init__(self, scenario: Scenario, robot0: Pose2D, target0: Pose2D,
+                 target_speed0_mps: float, rng: np.random.Generator):
+        est = scenario.estimation
+        self._dt = scenario.sim.control_dt_s
+        self._b = scenario.robot.wheelbase_m
+        self._k = (scenario.odometry.k_left_m, scenario.odometry.k_right_m)
+        self._robot_frame = scenario.sensor.bearing_frame == "robot"
+        self._landmarks = tuple((lm.x_m, lm.y_m) for lm in est.landmarks)
+        sr, sb = scenario.sensor.range_sigma_m, scenario.sensor.bearing_sigma_rad
+        # A zero sigma is allowed in a scenario but would make S singular: floor it.
+        self._R = np.diag([max(sr, 1e-6) ** 2, max(sb, 1e-6) ** 2])
+        self.gate = float(chi2.ppf(est.gate_probability, 2))
+        self.ctrv = est.target_model == "ctrv"
+        n = 8 if self.ctrv else 7
+        self.dim_x = n
+
+        ps, ts = est.init_target_pos_sigma_m, est.init_target_vel_sigma_mps
+        robot_sig = [est.init_robot_pos_sigma_m] * 2 + [est.init_robot_theta_sigma_rad]
+        vx, vy = (target_speed0_mps * math.cos(target0.theta_rad),
+                  target_speed0_mps * math.sin(target0.theta_rad))
+        if self.ctrv:
+            truth = [target0.x_m, target0.y_m, target0.theta_rad, target_speed0_mps, 0.0]
+            speed = max(target_speed0_mps, 0.1)
+            target_sig = [ps, ps, min(ts / speed, math.pi / 2), ts, 0.3]
+        else:
+            truth = [target0.x_m, target0.y_m, vx, vy]
+            target_sig = [ps, ps, ts, ts]
+        sig = np.array(robot_sig + target_sig)
+        x0 = np.array([robot0.x_m, robot0.y_m, robot0.theta_rad, *truth])
+        x0 = x0 + sig * rng.standard_normal(n)
+        x0[2] = wrap_angle(x0[2])
+        if self.ctrv:
+            x0[5] = wrap_angle(x0[5])
+
+        self._accel = est.target_accel_sigma_mps2
+        self._yaw_accel = est.target_turn_accel_sigma_radps2
+        self._F = np.eye(n)
+        self._Q = np.zeros((n, n))
+        if not self.ctrv:
+            self._F[3:, 3:] = cv_transition(self._dt)
+            self._Q[3:, 3:] = cv_process_noise(self._dt, self._accel)
+        self._ekf = ModelEKF(n, 2, self._step)
+        self._ekf.x = x0
+        self._ekf.P = np.diag(sig**2)
+        self._init_vel_sigma = ts
+        self._reinit_after = est.reinit_after_rejections
+        self._consecutive_rejections = 0
+        self.n_accepted = 0
+        self.n_rejected = 0
+        self.n_reinitialised = 0
+        self.n_landmark_accepted = 0
+        self.n_landmark_rejected = 0
+
+    # -- state access ----------------------------------------------------------------
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._ekf.x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._ekf.P
+
+    def target_velocity(self) -> tuple[float, float]:
+        x = self._ekf.x
+        if self.ctrv:
+            return x[6] * math.cos(x[5]), x[6] * math.sin(x[5])
+        return x[5], x[6]
+
+    def target_truth_vector(self, target: Pose2D, speed_mps: float,
+                            turn_rate_radps: float) -> np.ndarray:
+        """The true target state laid out as this filter's target block."""
+        if self.ctrv:
+            return np.array([target.x_m, target.y_m, target.theta_rad, speed_mps,
+                             turn_rate_radps])
+        return np.array([target.x_m, target.y_m, speed_mps * math.cos(target.theta_rad),
+                         speed_mps * math.sin(target.theta_rad)])
+
+    def errors(self, robot: Pose2D, target_truth: np.ndarray) -> np.ndarray:
+        """True minus estimated state, angles wrapped, (n,)."""
+        x = self._ekf.x
+        e = np.empty(self.dim_x)
+        e[0], e[1] = robot.x_m - x[0], robot.y_m - x[1]
+        e[2] = wrap_angle(robot.theta_rad - x[2])
+        e[3:] = target_truth - x[3:]
+        if self.ctrv:
+            e[5] = wrap_angle(e[5])
+        return e
+
+    # -- predict ------------------------------------------------------------------
+
+    def _step(self, x: np.ndarray, u) -> np.ndarray:
+        d_left, d_right = u
+        if self.ctrv:
+            out = np.empty_like(x)
+            out[:3] = odometry.step_pose(x[:3], d_left, d_right, self._b)
+            out[3:] = ctrv_step(x[3:], self._dt)
+            return out
+        # CV: odometry.step_pose's midpoint update written out in scalars (the same
+        # floating-point operations, so the same bits) with the CV target step; the hot path.
+        ds = 0.5 * (d_right + d_left)
+        dth = (d_right - d_left) / self._b
+        th = x[2]
+        thm = th + 0.5 * dth
+        dt = self._dt
+        vx, vy = x[5], x[6]
+        return np.array([x[0] + ds * math.cos(thm), x[1] + ds * math.sin(thm),
+                         wrap_angle(th + dth), x[3] + dt * vx, x[4] + dt * vy, vx, vy])
+
+    def predict(self, d_left_m: float, d_right_m: float,
+                k_scale: float = 1.0) -> None:
+        """Propagate with one step of wheel travel; ``k_scale`` inflates the wheel noise."""
+        x = self._ekf.x
+        theta = float(x[2])
+        self._F[:3, :3] = odometry.pose_jacobian(theta, d_left_m, d_right_m, self._b)
+        self._Q[:3, :3] = odometry.wheel_travel_noise(
+            theta, d_left_m, d_right_m, wheelbase_m=self._b,
+            k_left_m=self._k[0] * k_scale, k_right_m=self._k[1] * k_scale)
+        if self.ctrv:
+            self._F[3:, 3:] = ctrv_jacobian(x[3:], self._dt)
+            self._Q[3:, 3:] = ctrv_process_noise(x[3:], self._dt, self._accel, self._yaw_accel)
+        self._ekf.F = self._F
+        self._ekf.Q = self._Q
+        self._ekf.predict(u=(d_left_m, d_right_m))
+
+    # -- update -------------------------------------------------------------------
+
+    def _update(self, z: np.ndarray, point_xy) -> tuple[bool, float]:
+        ekf = self._ekf
+        hx, jac = range_bearing(ekf.x, point_xy, self._robot_frame)
+        y = _residual(z, hx)
+        s = np.dot(np.dot(jac, ekf.P), jac.T) + self._R
+        nis = float(y @ np.linalg.solve(s, y))
+        if nis > self.gate:
+            return False, nis
+        ekf.update(z, HJacobian=lambda _x: jac, Hx=lambda _x: hx, R=self._R,
+                   residual=_residual)
+        ekf.x[2] = wrap_angle(ekf.x[2])
+        if self.ctrv:
+            ekf.x[5] = wrap_angle(ekf.x[5])
+        return True, nis
+
+    def reinitialise_target(self, z: np.ndarray) -> None:
+        """Restart a lost target track from one range/bearing observation.
+
+        After ``reinit_after_rejections`` observations in a row fall outside the gate
+        the track is lost (e.g. after a close pass, where the bearing swings faster
+        than the filter can follow). The target position becomes the robot estimate
+        plus the observation, with the covariance of that transformation and its
+        cross-covariance with the robot; the velocity is reset to the prior
+        (zero mean, ``init_target_vel_sigma_mps``), uncorrelated with the rest.
+        """
+        ekf = self._ekf
+        x, p = ekf.x, ekf.P
+        r, b = float(z[0]), float(z[1])
+        phi = x[2] + b if self._robot_frame else b
+        c, s = math.cos(phi), math.sin(phi)
+        j_robot = np.array([[1.0, 0.0, -r * s if self._robot_frame else 0.0],
+                            [0.0, 1.0, r * c if self._robot_frame else 0.0]])
+        j_z = np.array([[c, -r * s], [s, r * c]])
+        p_rr = p[:3, :3]
+        n = self.dim_x
+        new_p = np.zeros((n, n))
+        new_p[:3, :3] = p_rr
+        new_p[3:5, 3:5] = j_robot @ p_rr @ j_robot.T + j_z @ self._R @ j_z.T
+        new_p[3:5, :3] = j_robot @ p_rr
+        new_p[:3, 3:5] = new_p[3:5, :3].T
+        sv = self._init_vel_sigma
+        x = x.copy()
+        x[3], x[4] = x[0] + r * c, x[1] + r * s
+        if self.ctrv:
+            # Heading unknown: aim it along the line of sight, with a wide prior.
+            x[5], x[6], x[7] = wrap_angle(phi), 0.0, 0.0
+            new_p[5, 5], new_p[6, 6], new_p[7, 7] = (math.pi / 2) ** 2, sv**2, 0.3**2
+        else:
+            x[5] = x[6] = 0.0
+            new_p[5, 5] = new_p[6, 6] = sv**2
+        ekf.x = x
+        ekf.P = new_p
+        self._consecutive_rejections = 0
+        self.n_reinitialised += 1
+
+    def update(self, obs: Observation) -> tuple[bool, float]:
+        """Gate and apply one observation; returns (accepted, NIS before the update)."""
+        z = np.array([obs.range_m, obs.bearing_rad])
+        if obs.landmark is None:
+            ok, nis = self._update(z, None)
+            if ok:
+                self.n_accepted += 1
+                self._consecutive_rejections = 0
+            else:
+                self.n_rejected += 1
+                self._consecutive_rejections += 1
+                if 0 < self._reinit_after <= self._consecutive_rejections:
+                    self.reinitialise_target(z)
+        else:
+            ok, nis = self._update(z, self._landmarks[obs.landmark])
+            if ok:
+                self.n_landmark_accepted += 1
+            else:
+                self.n_landmark_rejected += 1
+        return ok, nis
