@@ -450,10 +450,11 @@ def test_a_lost_target_track_is_restarted_from_the_observation():
 def test_fast_filter_gives_the_frozen_filters_estimates(model, frame):
     # The same wheel travels and observations (target and two landmarks, some gated out,
     # lost tracks restarted) through today's filter and the frozen pre-issue-12 copy,
-    # whose update was filterpy's: every estimate to 1e-12, every covariance to 1e-12 of
-    # its largest entry. CV over 1500 steps (30 s); CTRV over the 230 steps up to its
-    # second restart, after which its weakly observed turn rate amplifies the rounding
-    # differences of two correct implementations (1e-7 by step 1500).
+    # whose update was filterpy's: with the CV target (the default) every estimate to
+    # 1e-12 and every covariance to 1e-12 of its largest entry over 1500 steps (30 s).
+    # CTRV's Jacobian depends on the estimate and its turn rate is weakly observed, so
+    # the rounding differences of two correct implementations grow (1e-12 by step 100,
+    # 1e-7 by step 1500): there 1e-10 over the 230 steps to its second restart.
     import frozen_ekf
 
     sc = scenario.from_dict({
@@ -467,7 +468,7 @@ def test_fast_filter_gives_the_frozen_filters_estimates(model, frame):
     rng = np.random.default_rng(4)
     robot, target = np.array([0.0, 0.0, 0.3]), np.array([6.0, 4.0])
     updates, worst_x, worst_p = 0, 0.0, 0.0
-    n_steps = 1500 if model == "cv" else 230
+    n_steps, tol = (1500, 1e-12) if model == "cv" else (230, 1e-10)
     for k in range(n_steps):
         d_left, d_right = 0.02 + 0.004 * rng.standard_normal(2)
         scale = 1.0 if k % 7 else 3.0
@@ -493,7 +494,7 @@ def test_fast_filter_gives_the_frozen_filters_estimates(model, frame):
                 updates += got[0]
         worst_x = max(worst_x, float(np.abs(fast.x - frozen.x).max()))
         worst_p = max(worst_p, float(np.abs(fast.P - frozen.P).max() / np.abs(frozen.P).max()))
-    assert worst_x < 1e-12 and worst_p < 1e-12
+    assert worst_x < tol and worst_p < tol
     assert updates > n_steps / 3 and fast.n_rejected > 5 and fast.n_reinitialised >= 1
     assert (fast.n_accepted, fast.n_rejected, fast.n_reinitialised) == (
         frozen.n_accepted, frozen.n_rejected, frozen.n_reinitialised)

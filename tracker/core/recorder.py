@@ -3,8 +3,10 @@
 The loop (:mod:`tracker.core.runner`) hands the recorder what it has — the backend's
 report, dead reckoning, the filter, the command, an observation — and the recorder
 writes it into preallocated columns (:data:`tracker.core.run_data.COLUMNS` plus the
-backend's ``extra_columns``). NEES is solved for all rows at once at the end: a batched
-solve gives the same bits as one solve per row, at a fraction of the per-call cost.
+backend's ``extra_columns``). The filter's state and covariance are kept whole, one
+row each (two array writes a step); the estimate columns, the errors against the truth
+and NEES are computed for all rows at once at the end, by the filter's own
+``estimate_rows`` (the same numbers as row by row, at a fraction of the per-call cost).
 """
 
 from __future__ import annotations
@@ -39,13 +41,10 @@ class Recorder:
         self._extra_values = operator.attrgetter(*self._extra) if self._extra else None
         self._est = estimator
         if estimator is not None:
-            from tracker.estimation.consistency import relative_cov_elements
-
-            self._rel_cov = relative_cov_elements
             d = estimator.dim_x
-            self._err = np.empty((n_rows, d))
-            self._p_robot = np.empty((n_rows, 3, 3))
-            self._p_target = np.empty((n_rows, d - 3, d - 3))
+            self._x = np.empty((n_rows, d))
+            self._p = np.empty((n_rows, d, d))
+            self._target_twist = np.empty((n_rows, 2))
 
     def line_of_sight(self, i: int) -> tuple[float, float]:
         """Range (m) and line-of-sight angle (rad) of row i (truth)."""
@@ -106,22 +105,9 @@ class Recorder:
                 c[name][i] = v
         est = self._est
         if est is not None:
-            x, p = est.x, est.P
-            c["est_robot_x_m"][i], c["est_robot_y_m"][i], c["est_robot_theta_rad"][i] = (
-                x[0], x[1], x[2])
-            c["est_target_x_m"][i], c["est_target_y_m"][i] = x[3], x[4]
-            vx, vy = est.target_velocity()
-            c["est_target_vx_mps"][i], c["est_target_vy_mps"][i] = vx, vy
-            c["est_robot_cov_xx_m2"][i], c["est_robot_cov_xy_m2"][i] = p[0, 0], p[0, 1]
-            c["est_robot_cov_yy_m2"][i], c["est_robot_cov_thth_rad2"][i] = p[1, 1], p[2, 2]
-            c["est_target_cov_xx_m2"][i], c["est_target_cov_xy_m2"][i] = p[3, 3], p[3, 4]
-            c["est_target_cov_yy_m2"][i] = p[4, 4]
-            c["est_rel_cov_xx_m2"][i], c["est_rel_cov_xy_m2"][i], c["est_rel_cov_yy_m2"][i] = (
-                self._rel_cov(p))
-            truth = est.target_truth_vector(g, target_twist.v_mps, target_twist.omega_radps)
-            self._err[i] = est.errors(r, truth)
-            self._p_robot[i] = p[:3, :3]
-            self._p_target[i] = p[3:, 3:]
+            self._x[i] = est.x
+            self._p[i] = est.P
+            self._target_twist[i] = (target_twist.v_mps, target_twist.omega_radps)
         else:
             c["est_robot_x_m"][i], c["est_robot_y_m"][i], c["est_robot_theta_rad"][i] = odo_pose
             c["est_robot_cov_xx_m2"][i], c["est_robot_cov_xy_m2"][i] = odo_cov[0, 0], odo_cov[0, 1]
@@ -133,6 +119,22 @@ class Recorder:
         """The finished table: NEES filled in, every column trimmed to the rows written."""
         n = self.n
         if self._est is not None:
-            self.cols["nees_robot"][:n] = batched_nees(self._err[:n, :3], self._p_robot[:n])
-            self.cols["nees_target"][:n] = batched_nees(self._err[:n, 3:], self._p_target[:n])
+            c = self.cols
+            robot = np.column_stack([c["robot_x_m"][:n], c["robot_y_m"][:n],
+                                     c["robot_theta_rad"][:n]])
+            target = np.column_stack([c["target_x_m"][:n], c["target_y_m"][:n],
+                                      c["target_theta_rad"][:n]])
+            columns, errors = self._est.estimate_rows(
+                self._x[:n], self._p[:n], robot, target, self._target_twist[:n, 0],
+                self._target_twist[:n, 1])
+            for name, values in columns.items():
+                c[name][:n] = values
+            p = self._p[:n]
+            # P_TT + P_RR - P_TR - P_RT over the position blocks
+            # (tracker.estimation.consistency.relative_cov_elements, all rows at once)
+            c["est_rel_cov_xx_m2"][:n] = p[:, 3, 3] + p[:, 0, 0] - 2.0 * p[:, 3, 0]
+            c["est_rel_cov_xy_m2"][:n] = p[:, 3, 4] + p[:, 0, 1] - p[:, 3, 1] - p[:, 0, 4]
+            c["est_rel_cov_yy_m2"][:n] = p[:, 4, 4] + p[:, 1, 1] - 2.0 * p[:, 4, 1]
+            c["nees_robot"][:n] = batched_nees(errors[:, :3], p[:, :3, :3])
+            c["nees_target"][:n] = batched_nees(errors[:, 3:], p[:, 3:, 3:])
         return {c: v[:n].copy() for c, v in self.cols.items()}

@@ -41,7 +41,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from tracker.core.scenario import Scenario
-from tracker.core.state import Pose2D, wrap_angle
+from tracker.core.state import Pose2D, wrap_angle, wrap_angle_array
 from tracker.models import odometry
 from tracker.models.sensing import Observation
 
@@ -290,7 +290,7 @@ class JointEstimator:
         self._r_diag = (float(self._R[0, 0]), float(self._R[1, 1]))
         self._r_col = np.array(self._r_diag)
         self._identity = np.eye(n)
-        self._h_tail = [0.0] * (n - 5)
+        self._ht = np.zeros((n, 2))  # H^T of the observation being applied
         self._init_vel_sigma = ts
         self._reinit_after = est.reinit_after_rejections
         self._consecutive_rejections = 0
@@ -324,6 +324,48 @@ class JointEstimator:
                              turn_rate_radps])
         return np.array([target.x_m, target.y_m, speed_mps * math.cos(target.theta_rad),
                          speed_mps * math.sin(target.theta_rad)])
+
+    def estimate_rows(self, x_rows: np.ndarray, p_rows: np.ndarray, robot: np.ndarray,
+                      target: np.ndarray, speed_mps: np.ndarray, turn_rate_radps: np.ndarray
+                      ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """A run's estimate columns and errors, from its states and covariances, all rows
+        at once (what :meth:`target_velocity`, :meth:`target_truth_vector` and
+        :meth:`errors` give row by row).
+
+        Args:
+          x_rows: (n, dim_x) the filter's state at each row.
+          p_rows: (n, dim_x, dim_x) its covariance.
+          robot, target: (n, 3) true poses [x_m, y_m, theta_rad].
+          speed_mps, turn_rate_radps: (n,) the target's true speed and turn rate.
+
+        Returns:
+          (columns, errors): the trajectory's ``est_*`` columns by name, and the true
+          minus estimated state (n, dim_x), angles wrapped, for NEES against ``p_rows``.
+        """
+        x, p = x_rows, p_rows
+        if self.ctrv:
+            vx, vy = x[:, 6] * np.cos(x[:, 5]), x[:, 6] * np.sin(x[:, 5])
+            truth = np.column_stack([target[:, :3], speed_mps, turn_rate_radps])
+        else:
+            vx, vy = x[:, 5], x[:, 6]
+            truth = np.column_stack([target[:, :2], speed_mps * np.cos(target[:, 2]),
+                                     speed_mps * np.sin(target[:, 2])])
+        errors = np.empty_like(x)
+        errors[:, :3] = robot - x[:, :3]
+        errors[:, 2] = wrap_angle_array(errors[:, 2])
+        errors[:, 3:] = truth - x[:, 3:]
+        if self.ctrv:
+            errors[:, 5] = wrap_angle_array(errors[:, 5])
+        columns = {
+            "est_robot_x_m": x[:, 0], "est_robot_y_m": x[:, 1], "est_robot_theta_rad": x[:, 2],
+            "est_target_x_m": x[:, 3], "est_target_y_m": x[:, 4],
+            "est_target_vx_mps": vx, "est_target_vy_mps": vy,
+            "est_robot_cov_xx_m2": p[:, 0, 0], "est_robot_cov_xy_m2": p[:, 0, 1],
+            "est_robot_cov_yy_m2": p[:, 1, 1], "est_robot_cov_thth_rad2": p[:, 2, 2],
+            "est_target_cov_xx_m2": p[:, 3, 3], "est_target_cov_xy_m2": p[:, 3, 4],
+            "est_target_cov_yy_m2": p[:, 4, 4],
+        }
+        return columns, errors
 
     def errors(self, robot: Pose2D, target_truth: np.ndarray) -> np.ndarray:
         """True minus estimated state, angles wrapped, (n,)."""
@@ -367,20 +409,29 @@ class JointEstimator:
         ekf = self._ekf
         x = ekf.x
         b = self._b
-        theta = x.item(2)
         ds = 0.5 * (d_right_m + d_left_m)
-        thm = theta + 0.5 * (d_right_m - d_left_m) / b
-        c, s = math.cos(thm), math.sin(thm)
+        dth = (d_right_m - d_left_m) / b
         f, q = self._F, self._Q
+        if self.ctrv:
+            theta = x.item(2)
+            f[3:, 3:] = ctrv_jacobian(x[3:], self._dt)
+            q[3:, 3:] = ctrv_process_noise(x[3:], self._dt, self._accel, self._yaw_accel)
+            x_new = self._step(x, (d_left_m, d_right_m))
+        else:
+            # The CV step of :meth:`_step` on floats (the same operations, the same bits).
+            px, py, theta, tx, ty, vx, vy = x.tolist()
+            dt = self._dt
+        thm = theta + 0.5 * dth
+        c, s = math.cos(thm), math.sin(thm)
+        if not self.ctrv:
+            x_new = np.array((px + ds * c, py + ds * s, wrap_angle(theta + dth),
+                              tx + dt * vx, ty + dt * vy, vx, vy))
         f[0, 2] = -ds * s
         f[1, 2] = ds * c
         xx, xy, xt, yy, yt, tt = odometry._wheel_noise_terms(
             c, s, ds, d_left_m, d_right_m, b, self._k[0] * k_scale, self._k[1] * k_scale)
         q[:3, :3] = ((xx, xy, xt), (xy, yy, yt), (xt, yt, tt))
-        if self.ctrv:
-            f[3:, 3:] = ctrv_jacobian(x[3:], self._dt)
-            q[3:, 3:] = ctrv_process_noise(x[3:], self._dt, self._accel, self._yaw_accel)
-        ekf.x = ekf.x_prior = self._step(x, (d_left_m, d_right_m))
+        ekf.x = ekf.x_prior = x_new
         ekf.P = ekf.P_prior = np.dot(np.dot(f, ekf.P), f.T) + q
 
     # -- update -------------------------------------------------------------------
@@ -389,15 +440,18 @@ class JointEstimator:
         """Gate and apply one range/bearing observation (to the target or a fixed point).
 
         h and H on floats (H is non-zero in the robot and target-position columns
-        only), M = P H^T, S = H M + R and S^-1 as 2 x 2 scalars; NIS = y^T S^-1 y gates;
-        K = M S^-1, x += K y (angles wrapped), and Joseph's
-        P = (I - K H) P (I - K H)^T + K R K^T with R diagonal as a column scale of K.
+        only); M = P H^T in one product; S = H M + R and its Cholesky factor L as 2 x 2
+        scalars; NIS = |L^-1 y|^2 gates; then with W = M L^-T (7 x 2, one product):
+        x += W L^-1 y (angles wrapped) and P -= W W^T. That is K = M S^-1 and
+        P - K S K^T, the Joseph form's matrix for this (optimal) gain, exactly
+        symmetric and in three products where the Joseph form takes seven.
         """
         ekf = self._ekf
-        x = ekf.x
-        rx, ry, rth, tx, ty = x[:5].tolist()
+        p = ekf.P
+        xs = ekf.x.tolist()
+        rx, ry, rth = xs[0], xs[1], xs[2]
         if point_xy is None:
-            dx, dy = tx - rx, ty - ry
+            dx, dy = xs[3] - rx, xs[4] - ry
         else:
             dx, dy = point_xy[0] - rx, point_xy[1] - ry
         r2 = dx * dx + dy * dy
@@ -406,34 +460,46 @@ class JointEstimator:
         robot_frame = self._robot_frame
         y0 = range_m - r
         y1 = wrap_angle(bearing_rad - (wrap_angle(psi - rth) if robot_frame else psi))
-        a, bb, cr, cb = -dx / r, -dy / r, dy / r2, -dx / r2
-        h_theta = -1.0 if robot_frame else 0.0
-        if point_xy is None:
-            h = np.array(((a, bb, 0.0, -a, -bb, *self._h_tail),
-                          (cr, cb, h_theta, -cr, -cb, *self._h_tail)))
+        a, b, c, d = -dx / r, -dy / r, dy / r2, -dx / r2
+        e = -1.0 if robot_frame else 0.0
+        # H^T, (n, 2): the robot's columns, and the target position's (minus the robot's).
+        target = point_xy is None
+        ht = self._ht
+        ht[0, 0], ht[0, 1], ht[1, 0], ht[1, 1], ht[2, 1] = a, c, b, d, e
+        if target:
+            ht[3, 0], ht[3, 1], ht[4, 0], ht[4, 1] = -a, -c, -b, -d
         else:
-            h = np.array(((a, bb, 0.0, 0.0, 0.0, *self._h_tail),
-                          (cr, cb, h_theta, 0.0, 0.0, *self._h_tail)))
-        m = np.dot(ekf.P, h.T)
-        (s00, s01), (s10, s11) = np.dot(h, m).tolist()
+            ht[3, 0] = ht[3, 1] = ht[4, 0] = ht[4, 1] = 0.0
+        m = np.dot(p, ht)
+        rows = m.tolist()
+        (m00, m01), (m10, m11), (_, m21), (m30, m31), (m40, m41) = rows[:5]
+        if target:
+            s00 = a * (m00 - m30) + b * (m10 - m40)
+            s01 = a * (m01 - m31) + b * (m11 - m41)
+            s11 = c * (m01 - m31) + d * (m11 - m41) + e * m21
+        else:
+            s00 = a * m00 + b * m10
+            s01 = a * m01 + b * m11
+            s11 = c * m01 + d * m11 + e * m21
         r0, r1 = self._r_diag
-        s00 += r0
-        s11 += r1
-        s01 = 0.5 * (s01 + s10)
-        det = s00 * s11 - s01 * s01
-        i00, i01, i11 = s11 / det, -s01 / det, s00 / det
-        nis = y0 * (i00 * y0 + i01 * y1) + y1 * (i01 * y0 + i11 * y1)
+        l00 = math.sqrt(s00 + r0)
+        l10 = s01 / l00
+        l11 = math.sqrt(s11 + r1 - l10 * l10)
+        z0 = y0 / l00
+        z1 = (y1 - l10 * z0) / l11
+        nis = z0 * z0 + z1 * z1
         if nis > self.gate:
             return False, nis
-        k = np.dot(m, ((i00, i01), (i01, i11)))
-        x = x + np.dot(k, (y0, y1))
+        # W = M L^-T: w0 = m0 / l00, w1 = (m1 - l10 w0) / l11 (columns).
+        u = 1.0 / l00
+        v = -l10 * u / l11
+        w = np.dot(m, ((u, v), (0.0, 1.0 / l11)))
+        x = ekf.x + np.dot(w, (z0, z1))
         x[2] = wrap_angle(x.item(2))
         if self.ctrv:
             x[5] = wrap_angle(x.item(5))
-        a_mat = self._identity - np.dot(k, h)
-        kr = k * self._r_col
-        ekf.P = np.dot(np.dot(a_mat, ekf.P), a_mat.T) + np.dot(kr, k.T)
-        ekf.x, ekf.K, ekf.S = x, k, ((s00, s01), (s01, s11))
+        ekf.P = p - np.dot(w, w.T)
+        ekf.x = x
         return True, nis
 
     def reinitialise_target(self, z: np.ndarray) -> None:
