@@ -451,7 +451,8 @@ def test_fast_filter_gives_the_frozen_filters_estimates(model, frame):
     # The same wheel travels and observations (target and two landmarks, some gated out,
     # lost tracks restarted) through today's filter and the frozen pre-issue-12 copy,
     # whose update was filterpy's: with the CV target (the default) every estimate to
-    # 1e-12 and every covariance to 1e-12 of its largest entry over 1500 steps (30 s).
+    # 1e-12 and every covariance to 1e-12 of its largest entry over 1500 steps (30 s),
+    # the covariances between observations as the lazy propagation forms them at the end.
     # CTRV's Jacobian depends on the estimate and its turn rate is weakly observed, so
     # the rounding differences of two correct implementations grow (1e-12 by step 100,
     # 1e-7 by step 1500): there 1e-10 over the 230 steps to its second restart.
@@ -467,7 +468,7 @@ def test_fast_filter_gives_the_frozen_filters_estimates(model, frame):
     frozen = frozen_ekf.JointEstimator(*args, np.random.default_rng(3))
     rng = np.random.default_rng(4)
     robot, target = np.array([0.0, 0.0, 0.3]), np.array([6.0, 4.0])
-    updates, worst_x, worst_p = 0, 0.0, 0.0
+    updates, worst_x, worst_p, frozen_p = 0, 0.0, 0.0, []
     n_steps, tol = (1500, 1e-12) if model == "cv" else (230, 1e-10)
     for k in range(n_steps):
         d_left, d_right = 0.02 + 0.004 * rng.standard_normal(2)
@@ -493,7 +494,12 @@ def test_fast_filter_gives_the_frozen_filters_estimates(model, frame):
                 assert got[1] == pytest.approx(want[1], rel=1e-12, abs=1e-12)
                 updates += got[0]
         worst_x = max(worst_x, float(np.abs(fast.x - frozen.x).max()))
-        worst_p = max(worst_p, float(np.abs(fast.P - frozen.P).max() / np.abs(frozen.P).max()))
+        fast.keep_covariance_row()  # (lazy: P is formed at observations and at the end)
+        frozen_p.append(frozen.P.copy())
+    kept = fast.covariance_rows()
+    assert kept.shape == (n_steps, fast.dim_x, fast.dim_x)
+    for got_p, want_p in zip(kept, frozen_p, strict=True):
+        worst_p = max(worst_p, float(np.abs(got_p - want_p).max() / np.abs(want_p).max()))
     assert worst_x < tol and worst_p < tol
     assert updates > n_steps / 3 and fast.n_rejected > 5 and fast.n_reinitialised >= 1
     assert (fast.n_accepted, fast.n_rejected, fast.n_reinitialised) == (

@@ -3,10 +3,12 @@
 The loop (:mod:`tracker.core.runner`) hands the recorder what it has — the backend's
 report, dead reckoning, the filter, the command, an observation — and the recorder
 writes it into preallocated columns (:data:`tracker.core.run_data.COLUMNS` plus the
-backend's ``extra_columns``). The filter's state and covariance are kept whole, one
-row each (two array writes a step); the estimate columns, the errors against the truth
-and NEES are computed for all rows at once at the end, by the filter's own
-``estimate_rows`` (the same numbers as row by row, at a fraction of the per-call cost).
+backend's ``extra_columns``). The filter's state is kept whole, one row each, and the
+filter keeps its covariance of each row (``keep_covariance_row``, ``covariance_rows``:
+the plain EKF propagates it at the sensor rate and forms the rows in between at the
+end); the estimate columns, the errors against the truth and NEES are computed for all
+rows at once at the end, by the filter's own ``estimate_rows`` (the same numbers as row
+by row, at a fraction of the per-call cost).
 """
 
 from __future__ import annotations
@@ -43,7 +45,6 @@ class Recorder:
         if estimator is not None:
             d = estimator.dim_x
             self._x = np.empty((n_rows, d))
-            self._p = np.empty((n_rows, d, d))
             self._target_twist = np.empty((n_rows, 2))
 
     def line_of_sight(self, i: int) -> tuple[float, float]:
@@ -106,7 +107,7 @@ class Recorder:
         est = self._est
         if est is not None:
             self._x[i] = est.x
-            self._p[i] = est.P
+            est.keep_covariance_row()
             self._target_twist[i] = (target_twist.v_mps, target_twist.omega_radps)
         else:
             c["est_robot_x_m"][i], c["est_robot_y_m"][i], c["est_robot_theta_rad"][i] = odo_pose
@@ -124,12 +125,12 @@ class Recorder:
                                      c["robot_theta_rad"][:n]])
             target = np.column_stack([c["target_x_m"][:n], c["target_y_m"][:n],
                                       c["target_theta_rad"][:n]])
+            p = self._est.covariance_rows()
             columns, errors = self._est.estimate_rows(
-                self._x[:n], self._p[:n], robot, target, self._target_twist[:n, 0],
+                self._x[:n], p, robot, target, self._target_twist[:n, 0],
                 self._target_twist[:n, 1])
             for name, values in columns.items():
                 c[name][:n] = values
-            p = self._p[:n]
             # P_TT + P_RR - P_TR - P_RT over the position blocks
             # (tracker.estimation.consistency.relative_cov_elements, all rows at once)
             c["est_rel_cov_xx_m2"][:n] = p[:, 3, 3] + p[:, 0, 0] - 2.0 * p[:, 3, 0]

@@ -116,7 +116,7 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
             scale = 1.0 if hook is None else hook.k_scale(step, (d_right - d_left) / base / dt)
             rec.k_scale(i, scale)
             estimator.predict(d_left, d_right, scale)
-            if not np.isfinite(estimator.P).all():
+            if not estimator.covariance_finite():
                 failure = f"t = {i * dt:.3f} s: the filter's covariance is no longer finite"
         _observe(i, step, sensor, landmarks, estimator, rec, hook)
         rec.state(i, step, odo, target_twist)

@@ -287,6 +287,19 @@ class JointEstimator:
         self._ekf.x = x0
         self._ekf.P = np.diag(sig**2)
         self._ekf.F, self._ekf.Q, self._ekf.R = self._F, self._Q, self._R
+        # CV: the covariance is propagated lazily (see :meth:`predict`): ekf.P is the
+        # last materialised one (the anchor), and since then ``_pending`` steps with
+        # sum(Fp[0, 2]) = _sum_a, sum(Fp[1, 2]) = _sum_b and accumulated robot noise
+        # _noise = (xx, xy, xt, yy, yt, tt).
+        self._lazy = not self.ctrv
+        self._pending, self._sum_a, self._sum_b = 0, 0.0, 0.0
+        self._noise = (0.0,) * 6
+        self._phi = np.eye(n)
+        self._q_acc = np.zeros((n, n))
+        self._cv_noise: dict[int, np.ndarray] = {}
+        self._anchors: list[np.ndarray] = []  # covariances the kept rows refer to
+        self._checked: tuple[np.ndarray | None, bool] = (None, True)  # (last checked P, finite)
+        self._kept: list[tuple] = []  # per kept row: (anchor, steps, sum_a, sum_b, *noise)
         self._r_diag = (float(self._R[0, 0]), float(self._R[1, 1]))
         self._r_col = np.array(self._r_diag)
         self._identity = np.eye(n)
@@ -308,7 +321,78 @@ class JointEstimator:
 
     @property
     def P(self) -> np.ndarray:
+        """The covariance now, (dim_x, dim_x) (materialised if propagation is pending)."""
+        self._materialise()
         return self._ekf.P
+
+    def covariance_finite(self) -> bool:
+        """Whether the covariance is finite, without materialising it (the last formed
+        covariance is checked once, the pending propagation on floats)."""
+        p = self._ekf.P
+        if self._checked[0] is not p:
+            self._checked = (p, bool(np.isfinite(p).all()))
+        return self._checked[1] and math.isfinite(self._sum_a + self._sum_b + sum(self._noise))
+
+    def keep_covariance_row(self) -> None:
+        """Keep the covariance of this instant for :meth:`covariance_rows` (cheap: a
+        reference to the last materialised covariance and the pending propagation)."""
+        p = self._ekf.P
+        if not self._anchors or self._anchors[-1] is not p:
+            self._anchors.append(p)
+        self._kept.append((len(self._anchors) - 1, self._pending, self._sum_a, self._sum_b,
+                           *self._noise))
+
+    def covariance_rows(self) -> np.ndarray:
+        """The covariances of every kept row, (n, dim_x, dim_x), all rows at once:
+        P = Phi P_anchor Phi^T + blockdiag(noise, Q_cv(steps dt)) (see :meth:`predict`)."""
+        if not self._kept:
+            return np.empty((0, self.dim_x, self.dim_x))
+        rows = np.array(self._kept)
+        anchors = np.array(self._anchors)[rows[:, 0].astype(int)]
+        n = rows.shape[0]
+        phi = np.broadcast_to(np.eye(self.dim_x), (n, self.dim_x, self.dim_x)).copy()
+        t = rows[:, 1] * self._dt
+        phi[:, 0, 2], phi[:, 1, 2] = rows[:, 2], rows[:, 3]
+        if self._lazy:
+            phi[:, 3, 5] = phi[:, 4, 6] = t
+        p = phi @ anchors @ phi.transpose(0, 2, 1)
+        xx, xy, xt, yy, yt, tt = rows[:, 4:10].T
+        p[:, 0, 0] += xx
+        p[:, 1, 1] += yy
+        p[:, 2, 2] += tt
+        p[:, 0, 1] += xy
+        p[:, 1, 0] += xy
+        p[:, 0, 2] += xt
+        p[:, 2, 0] += xt
+        p[:, 1, 2] += yt
+        p[:, 2, 1] += yt
+        if self._lazy:
+            q = self._accel**2
+            a, b = q * t**3 / 3.0, q * t**2 / 2.0
+            for i in (3, 4):
+                p[:, i, i] += a
+                p[:, i, i + 2] += b
+                p[:, i + 2, i] += b
+                p[:, i + 2, i + 2] += q * t
+        return p
+
+    def _materialise(self) -> None:
+        """Apply the pending propagation: P = Phi P Phi^T + blockdiag(noise, Q_cv)."""
+        k = self._pending
+        if k == 0:
+            return
+        ekf, phi, q = self._ekf, self._phi, self._q_acc
+        phi[0, 2], phi[1, 2] = self._sum_a, self._sum_b
+        phi[3, 5] = phi[4, 6] = k * self._dt
+        xx, xy, xt, yy, yt, tt = self._noise
+        q[:3, :3] = ((xx, xy, xt), (xy, yy, yt), (xt, yt, tt))
+        target = self._cv_noise.get(k)
+        if target is None:
+            target = self._cv_noise[k] = cv_process_noise(k * self._dt, self._accel)
+        q[3:, 3:] = target
+        ekf.P = ekf.P_prior = np.dot(np.dot(phi, ekf.P), phi.T) + q
+        self._pending, self._sum_a, self._sum_b = 0, 0.0, 0.0
+        self._noise = (0.0,) * 6
 
     def target_velocity(self) -> tuple[float, float]:
         x = self._ekf.x
@@ -405,6 +489,14 @@ class JointEstimator:
         x = f(x, u) and P = F P F^T + Q, F = blockdiag(Fp, F_target) where the
         odometry Jacobian Fp differs from I in (0, 2) and (1, 2) only, and Q =
         blockdiag(Fd diag(kR|dsR|, kL|dsL|) Fd^T, Q_target) (see module docstring).
+
+        With the CV target the covariance is propagated lazily, at the sensor rate:
+        such F compose as Phi = blockdiag(I + (sum Fp[0, 2]) e0 e2^T + (sum Fp[1, 2])
+        e1 e2^T, F_cv(k dt)) (products of the odometry parts only add their two
+        entries), and the noise as blockdiag(N, Q_cv(k dt)) with N <- Fp N Fp^T + Q_robot
+        per step (3 x 3, on floats) and Q_cv exact for white acceleration; so after k
+        steps P = Phi P0 Phi^T + blockdiag(N, Q_cv(k dt)), the same matrix as k
+        products F P F^T + Q, formed when it is needed (an observation, or ``P``).
         """
         ekf = self._ekf
         x = ekf.x
@@ -423,13 +515,23 @@ class JointEstimator:
             dt = self._dt
         thm = theta + 0.5 * dth
         c, s = math.cos(thm), math.sin(thm)
-        if not self.ctrv:
-            x_new = np.array((px + ds * c, py + ds * s, wrap_angle(theta + dth),
-                              tx + dt * vx, ty + dt * vy, vx, vy))
-        f[0, 2] = -ds * s
-        f[1, 2] = ds * c
+        fa, fb = -ds * s, ds * c
         xx, xy, xt, yy, yt, tt = odometry._wheel_noise_terms(
             c, s, ds, d_left_m, d_right_m, b, self._k[0] * k_scale, self._k[1] * k_scale)
+        if self._lazy:
+            ekf.x = ekf.x_prior = np.array((px + ds * c, py + ds * s, wrap_angle(theta + dth),
+                                            tx + dt * vx, ty + dt * vy, vx, vy))
+            # N <- Fp N Fp^T + Q_robot (Fp = I + fa e0 e2^T + fb e1 e2^T), as odometry does.
+            nxx, nxy, nxt, nyy, nyt, ntt = self._noise
+            r0x, r0y, r0t = nxx + fa * nxt, nxy + fa * nyt, nxt + fa * ntt
+            r1y, r1t = nyy + fb * nyt, nyt + fb * ntt
+            self._noise = (r0x + fa * r0t + xx, r0y + fb * r0t + xy, r0t + xt,
+                           r1y + fb * r1t + yy, r1t + yt, ntt + tt)
+            self._sum_a += fa
+            self._sum_b += fb
+            self._pending += 1
+            return
+        f[0, 2], f[1, 2] = fa, fb
         q[:3, :3] = ((xx, xy, xt), (xy, yy, yt), (xt, yt, tt))
         ekf.x = ekf.x_prior = x_new
         ekf.P = ekf.P_prior = np.dot(np.dot(f, ekf.P), f.T) + q
@@ -446,6 +548,7 @@ class JointEstimator:
         P - K S K^T, the Joseph form's matrix for this (optimal) gain, exactly
         symmetric and in three products where the Joseph form takes seven.
         """
+        self._materialise()
         ekf = self._ekf
         p = ekf.P
         xs = ekf.x.tolist()
@@ -490,16 +593,19 @@ class JointEstimator:
         nis = z0 * z0 + z1 * z1
         if nis > self.gate:
             return False, nis
-        # W = M L^-T: w0 = m0 / l00, w1 = (m1 - l10 w0) / l11 (columns).
-        u = 1.0 / l00
-        v = -l10 * u / l11
-        w = np.dot(m, ((u, v), (0.0, 1.0 / l11)))
-        x = ekf.x + np.dot(w, (z0, z1))
-        x[2] = wrap_angle(x.item(2))
+        # W = M L^-T: w0 = m0 / l00, w1 = (m1 - l10 w0) / l11 (columns); x += W z.
+        w_rows, x_new = [], []
+        for (mi0, mi1), xi in zip(rows, xs, strict=True):
+            w0 = mi0 / l00
+            w1 = (mi1 - l10 * w0) / l11
+            w_rows.append((w0, w1))
+            x_new.append(xi + w0 * z0 + w1 * z1)
+        x_new[2] = wrap_angle(x_new[2])
         if self.ctrv:
-            x[5] = wrap_angle(x.item(5))
+            x_new[5] = wrap_angle(x_new[5])
+        w = np.array(w_rows)
         ekf.P = p - np.dot(w, w.T)
-        ekf.x = x
+        ekf.x = np.array(x_new)
         return True, nis
 
     def reinitialise_target(self, z: np.ndarray) -> None:
@@ -512,6 +618,7 @@ class JointEstimator:
         cross-covariance with the robot; the velocity is reset to the prior
         (zero mean, ``init_target_vel_sigma_mps``), uncorrelated with the rest.
         """
+        self._materialise()
         ekf = self._ekf
         x, p = ekf.x, ekf.P
         r, b = float(z[0]), float(z[1])
