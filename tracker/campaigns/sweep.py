@@ -414,20 +414,51 @@ class ResultStore:
         self._last_flush = time.monotonic()
         self._flush_cost_s = 0.0
 
-    def load(self) -> int:
-        """Read results.parquet and any journal left by an interrupted run; rows found."""
+    def load(self, warn: Callable[[str], None] | None = None) -> int:
+        """Read results.parquet and any journal left by an interrupted run; rows found.
+
+        A results file that cannot be read, or journal lines that are not well-formed
+        rows (a bad value, a type that does not match its column), are quarantined:
+        the file is kept beside as ``NAME.damaged-TIME`` and ``warn`` says so; every
+        readable row is recovered, and the trials lost run again.
+        """
+        warn = warn or (lambda text: None)
         if self.path.exists():
-            for r in read_results(self.path):
+            try:
+                rows = read_results(self.path)
+                bad = sum(not _row_ok(r) for r in rows)
+                if bad:
+                    raise ValueError(f"{bad} malformed rows")
+            except Exception as exc:  # noqa: BLE001 - pyarrow raises many kinds
+                kept = _quarantine(self.path)
+                warn(f"{self.path}: unreadable ({type(exc).__name__}: {str(exc)[:200]}); kept "
+                     f"as {kept.name}; its trials will run again")
+                rows = []
+                self._dirty = True
+            for r in rows:
                 self.rows[r["trial_id"]] = r
         if self.journal.exists():
-            with open(self.journal, encoding="utf-8") as fh:
-                for line in fh:
-                    try:
-                        r = _decode_row(line)
-                    except ValueError:  # a torn line from a hard kill: that trial reruns
-                        continue
-                    self.rows[r["trial_id"]] = r
-                    self._dirty = True
+            lines = self.journal.read_bytes().decode("utf-8", "replace").splitlines()
+            good, bad = [], 0
+            for i, line in enumerate(lines):
+                try:
+                    r = _decode_row(line)
+                    if not _row_ok(r):
+                        raise ValueError("malformed row")
+                    good.append(r)
+                except ValueError:
+                    if i < len(lines) - 1 or line.endswith("}"):  # not just a torn last line
+                        bad += 1
+            kinds = _column_kinds(list(self.rows.values()) + good)
+            clean = [r for r in good if _kinds_match(r, kinds)]
+            bad += len(good) - len(clean)
+            if bad:
+                kept = _quarantine(self.journal, copy=True)
+                warn(f"{self.journal}: {bad} damaged row(s) skipped (kept as {kept.name}); "
+                     f"{len(clean)} finished trials recovered from it")
+            for r in clean:
+                self.rows[r["trial_id"]] = r
+                self._dirty = True
         return len(self.rows)
 
     def add(self, row: dict) -> None:
@@ -464,6 +495,71 @@ class ResultStore:
         if self._fh is not None:
             self._fh.close()
             self._fh = None
+
+
+def _quarantine(path: Path, *, copy: bool = False) -> Path:
+    """Keep a damaged file beside itself as ``NAME.damaged-YYYYmmddTHHMMSS[-n]``."""
+    stamp = time.strftime("%Y%m%dT%H%M%S")
+    for n in itertools.count():
+        kept = path.with_name(f"{path.name}.damaged-{stamp}" + (f"-{n}" if n else ""))
+        if not kept.exists():
+            break
+    if copy:
+        import shutil
+
+        shutil.copyfile(path, kept)
+    else:
+        os.rename(path, kept)
+    return kept
+
+
+def _kind(v: Any) -> str | None:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return None
+    if isinstance(v, bool | np.bool_):
+        return "bool"
+    if isinstance(v, int | float | np.integer | np.floating):
+        return "number"
+    if isinstance(v, str):
+        return "str"
+    if isinstance(v, np.ndarray | list):
+        return "array"
+    return type(v).__name__
+
+
+def _row_ok(r: Any) -> bool:
+    """A row's identity is whole and consistent, and every value is a plain value."""
+    if not isinstance(r, dict):
+        return False
+    tid, cell, backend, trial, seed = (r.get(k) for k in ID_COLUMNS)
+    if not (isinstance(tid, str) and isinstance(cell, str) and backend in ("ideal", "physics")
+            and isinstance(trial, int) and not isinstance(trial, bool) and trial >= 0
+            and isinstance(seed, int) and not isinstance(seed, bool)):
+        return False
+    if tid != trial_id(cell, backend, trial):
+        return False
+    for n in SERIES_COLUMNS:
+        v = r.get(n)
+        if v is not None and not (isinstance(v, np.ndarray) and v.ndim == 1):
+            return False
+    return all(_kind(v) in (None, "bool", "number", "str", "array") for v in r.values())
+
+
+def _column_kinds(rows: Sequence[dict]) -> dict[str, str]:
+    """Each column's kind: the one most rows have (parquet rows agree by construction)."""
+    from collections import Counter
+
+    counts: dict[str, Counter] = {}
+    for r in rows:
+        for k, v in r.items():
+            kind = _kind(v)
+            if kind is not None:
+                counts.setdefault(k, Counter())[kind] += 1
+    return {k: c.most_common(1)[0][0] for k, c in counts.items()}
+
+
+def _kinds_match(row: dict, kinds: dict[str, str]) -> bool:
+    return all(_kind(v) in (None, kinds.get(k, _kind(v))) for k, v in row.items())
 
 
 def _encode_row(row: dict) -> str:
@@ -522,6 +618,7 @@ def _run_pool(todo: Sequence[Trial], workers: int, on_row: Callable[[dict], None
     pending = iter(todo)
     in_flight: set[cf.Future] = set()
     pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+    killed = False
     try:
         for t in itertools.islice(pending, 2 * workers):
             in_flight.add(pool.submit(run_trial, t))
@@ -535,13 +632,27 @@ def _run_pool(todo: Sequence[Trial], workers: int, on_row: Callable[[dict], None
     except KeyboardInterrupt:
         for f in in_flight:
             f.cancel()
-        pool.shutdown(wait=True)  # the trials already running finish: keep them
-        for f in in_flight:
-            if f.done() and not f.cancelled() and f.exception() is None:
-                on_row(f.result())
+        try:
+            cf.wait(in_flight)  # the trials already running finish: keep them
+        except KeyboardInterrupt:  # a second Ctrl-C: stop them now, never wait
+            killed = True
+            _kill_workers(pool)
+        else:
+            for f in in_flight:
+                if f.done() and not f.cancelled() and f.exception() is None:
+                    on_row(f.result())
         raise
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        pool.shutdown(wait=not killed, cancel_futures=True)
+
+
+def _kill_workers(pool: cf.ProcessPoolExecutor) -> None:
+    """SIGKILL the pool's worker processes (their trials are lost and run again later)."""
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        try:
+            proc.kill()
+        except (OSError, AttributeError):
+            pass
 
 
 def check_scheduler(address: str) -> None:
@@ -622,6 +733,29 @@ class SweepOutcome:
         return self.n_run / self.wall_time_s if self.wall_time_s > 0 else math.nan
 
 
+def grid_difference(old: dict, new: dict) -> str:
+    """Why campaign record ``new`` does not cover ``old`` (same keys, every old value,
+    backend and trial), in words; "" when it does (its results then stay honest)."""
+    old_vary, new_vary = old.get("vary") or {}, new.get("vary") or {}
+    if not isinstance(old_vary, dict) or sorted(old_vary) != sorted(new_vary):
+        return (f"it varies {', '.join(sorted(old_vary)) or 'nothing'}, this one "
+                f"{', '.join(sorted(new_vary)) or 'nothing'}")
+    for key in sorted(old_vary):
+        def spelt(vs):
+            return {json.dumps(v, sort_keys=True) for v in vs}
+
+        missing = spelt(old_vary[key]) - spelt(new_vary[key])
+        if missing:
+            return (f"{key} there has {', '.join(sorted(missing))}, which this --vary {key} "
+                    "leaves out")
+    missing_b = set(old.get("backends") or ()) - set(new.get("backends") or ())
+    if missing_b:
+        return f"it ran backend {', '.join(sorted(missing_b))}, this one does not"
+    if int(old.get("trials") or 0) > int(new.get("trials") or 0):
+        return f"it has --trials {old.get('trials')}, this one {new.get('trials')}"
+    return ""
+
+
 def check_out_dir(out_dir: Path, campaign: Campaign) -> None:
     """Refuse a directory that holds a sweep of another base scenario (nothing written)."""
     if out_dir.exists() and not out_dir.is_dir():
@@ -632,14 +766,49 @@ def check_out_dir(out_dir: Path, campaign: Campaign) -> None:
             old = json.loads(record.read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
             raise SweepInputError(f"{record}: unreadable ({exc}); use another --out") from None
+        if not isinstance(old, dict):
+            raise SweepInputError(f"{record}: not a campaign record; use another --out")
         if old.get("scenario_sha256") != scenario_hash(campaign.base):
             raise SweepInputError(
                 f"--out {out_dir}: holds a sweep of another scenario "
                 f"({old.get('scenario_name')!r}, or the same name with other values); "
                 "use another --out, or delete the directory")
+        why = grid_difference(old, campaign.to_json())
+        if why:
+            raise SweepInputError(
+                f"--out {out_dir}: holds another campaign ({why}); a campaign there may only "
+                "grow (more values per key, more trials, both backends): use another --out")
     elif (out_dir / RESULTS_FILE).exists():
         raise SweepInputError(f"--out {out_dir}: has {RESULTS_FILE} but no {CAMPAIGN_FILE}; "
                               "use another --out")
+
+
+LOCK_FILE = "sweep.lock"
+
+
+def _take_lock(out_dir: Path):
+    """An exclusive lock on ``out_dir/sweep.lock`` (held until the file is closed; the OS
+    drops it if the process dies). Raises SweepInputError if another sweep holds it."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        return None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0)
+                 | getattr(os, "O_CLOEXEC", 0), 0o666)
+    fh = os.fdopen(fd, "r+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = fh.read().strip() or "unknown"
+        fh.close()
+        raise SweepInputError(f"--out {out_dir}: another sweep (pid {holder}) is running there; "
+                              "wait for it to finish or use another --out") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(str(os.getpid()))
+    fh.flush()
+    return fh
 
 
 def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None = None,
@@ -662,15 +831,27 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None
 
     Raises:
       ScenarioError: a cell that is not a valid scenario (nothing written).
-      SweepInputError: a directory holding another campaign (nothing written).
+      SweepInputError: a directory holding another campaign, or one another sweep is
+        running in (its lock, ``sweep.lock``, is held); nothing written.
     """
     out_dir = Path(out_dir)
     stream = stream if stream is not None else sys.stderr
     plan = campaign.plan()
     check_out_dir(out_dir, campaign)
+    lock = _take_lock(out_dir)
+    try:
+        return _run_locked(campaign, plan, out_dir, workers=workers, scheduler=scheduler,
+                           client=client, progress=progress, report=report, stream=stream)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def _run_locked(campaign: Campaign, plan: list[Trial], out_dir: Path, *, workers, scheduler,
+                client, progress, report, stream) -> SweepOutcome:
     order = {t.trial_id: t.order for t in plan}
     store = ResultStore(out_dir)
-    n_before = store.load()
+    n_before = store.load(warn=lambda text: print(f"warning: {text}", file=stream))
     todo = [t for t in plan if t.trial_id not in store.rows]
     n_done_before = len(plan) - len(todo)
 
