@@ -83,11 +83,25 @@ def test_plots_for_every_figure_and_a_self_contained_report(out, numbers):
     for p in pngs:
         data = p.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, p.name
+    assert (out / "plots" / "fig10b_navlaw_obstacle_vary_c.png").exists()
     text = (out / "report.html").read_text()
-    assert text.count('src="data:image/png;base64,') == 9
+    assert text.count('src="data:image/png;base64,') == 10  # figs 6-14 and the obstacle one
     assert 'src="plots/' not in text and "http://" not in text and "https://" not in text
     for phrase in ("squares the variances", "adds", "state transition"):
         assert phrase in text, phrase
+
+
+def test_the_seeds_obstacle_claim_built(numbers):
+    # The seed's law and geometry around a 2 m pillar: c = -0.3 and 0 rad drive into it,
+    # avoiding by the deviation constant every c is caught and keeps the 0.3 m margin.
+    plain, avoiding = numbers["obstacle_c"]["plain"], numbers["obstacle_c"]["avoiding"]
+    assert [plain[c]["outcome"] for c in ("-0.6", "-0.3", "0", "0.3", "0.6")] == [
+        "captured", "collided", "collided", "captured", "captured"]
+    assert all(v["outcome"] == "captured" for v in avoiding.values())
+    assert min(v["min_clearance_m"] for v in avoiding.values()) > 0.29
+    assert all(v["max_switch_jump_rad"] < 0.05 for v in avoiding.values())
+    # c values whose path never comes near are untouched by the avoidance
+    assert avoiding["0.6"]["capture_time_s"] == plain["0.6"]["capture_time_s"]
 
 
 # ---- figs 9-10: the navigation law --------------------------------------------------

@@ -34,6 +34,17 @@ def _fmt(v) -> str:
     return str(v)
 
 
+def _label(key: str, value) -> str:
+    """A panel's line for one varied key: short where the key is one of the study's."""
+    if key == "guidance.law+guidance.reference":
+        law, ref = str(value).split("+")
+        return {"linear": f"linear law, reference {ref}", "rate": "rate PN",
+                "pursuit": "pure pursuit"}.get(law, str(value))
+    if key.startswith("obstacles[") and key.endswith("].enabled"):
+        return f"{key[:-len('.enabled')]} {'on' if value else 'off'}"
+    return f"{key} = {_fmt(value)}"
+
+
 def _wedge(values: list[float]) -> float:
     """Angular width of one bearing's wedge: the smallest spacing on the circle."""
     if len(values) < 2:
@@ -65,7 +76,7 @@ def plot_polar_maps(summary: dict, plots: Path) -> list[Path]:
         n = len(facets)
         cols = min(n, 4)
         nrows = math.ceil(n / cols)
-        fig = plt.figure(figsize=(3.9 * cols + 0.8, 4.1 * nrows))
+        fig = plt.figure(figsize=(3.9 * cols + 0.8, 4.4 * nrows))
         values = []
         cells = {}
         for f, (backend, combo) in enumerate(facets):
@@ -111,17 +122,19 @@ def plot_polar_maps(summary: dict, plots: Path) -> list[Path]:
                                 arrowprops=dict(arrowstyle="-|>", color="#222222", lw=0.8))
             ax.set_ylim(0, len(rings) + 0.5)
             ax.set_yticks([ring + 1.0 for ring in range(len(rings))],
-                          [f"{math.degrees(v):.0f}°" if v is not None else "" for v in rings],
-                          fontsize=7)
-            ax.set_rlabel_position(100)
+                          [f"heading {math.degrees(v):.0f}°" if v is not None else ""
+                           for v in rings], fontsize=6.5, color="#222222",
+                          bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.7))
+            ax.set_rlabel_position(112)
             ax.set_xticks(np.radians(np.arange(0, 360, 45)),
                           [f"{d}°" for d in range(0, 360, 45)], fontsize=7)
             ax.plot([0, 0], [0, 0.45], color="#1f3a93", lw=2.5)  # the robot, heading east
             ax.grid(alpha=0.3)
-            extra = ", ".join(f"{keys[i]}={_fmt(v)}" for i, v in zip(others, combo, strict=True))
-            ax.set_title(f"[{backend}] {extra}", fontsize=8.5, pad=12)
+            extra = "\n".join(_label(keys[i], v) for i, v in zip(others, combo, strict=True))
+            ax.set_title(f"[{backend}]\n{extra}", fontsize=8.5, pad=14)
+        fig.subplots_adjust(left=0.03, right=0.86, wspace=0.5, hspace=0.55, top=0.8)
         sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
-        fig.colorbar(sm, ax=fig.axes, shrink=0.7, label=what, pad=0.04)
+        fig.colorbar(sm, cax=fig.add_axes((0.9, 0.15, 0.015, 0.6)), label=what)
         rings_said = (f"rings: target heading ({HEADING_KEY}, inner to outer; arrows point it)"
                       if ir is not None else "")
         fig.suptitle(f"{what} over the initial bearing of the target ({BEARING_KEY}, robot "

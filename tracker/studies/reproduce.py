@@ -833,6 +833,15 @@ def _fmt(x: Any, digits: int = 4) -> str:
     return html.escape(str(x))
 
 
+def _said(m: dict) -> str:
+    """A run's outcome in words, for the obstacle table."""
+    if m["outcome"] == "captured":
+        return f"caught at {m['capture_time_s']:.2f} s"
+    if m["outcome"] == "collided":
+        return f"hits the pillar at {m['collision_time_s']:.2f} s"
+    return str(m["outcome"])
+
+
 def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any]) -> Path:
     mp = numbers["measurement_pdf"]
     nav = numbers["navlaw"]
@@ -935,6 +944,33 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
         "instantly, explicit Euler; ψ unwrapped before multiplying by N. Its own scenarios "
         "default to an exact unicycle integrator, a saturated turn rate and a stop at "
         "capture.</div>")
+
+    obst = numbers.get("obstacle_c")
+    if obst is not None:
+        add("<h2>Beyond the seed: its ch. 6 obstacle claim, built</h2>")
+        add("<div class='seed'>Seed, ch. 6: the formulation \"allows an easy integration "
+            "between the navigation-tracking and obstacle avoidance modes ... by tuning the "
+            "control variables of the proportional navigation law\" — never built.</div>")
+        add(_img(plots["fig10_obstacle"]))
+        add("<table><tr><th>c (rad)</th><th>plain law</th><th>avoiding</th>"
+            "<th>closest approach, avoiding (m)</th><th>mode switches</th>"
+            "<th>largest heading step at a switch (rad)</th></tr>")
+        for c, plain in obst["plain"].items():
+            av = obst["avoiding"][c]
+            add(f"<tr><td>{c}</td><td>{_said(plain)}</td><td>{_said(av)}</td>"
+                f"<td>{_fmt(av['min_clearance_m'], 3)}</td><td>{av['guidance_mode_switches']}"
+                f"</td><td>{_fmt(av['max_switch_jump_rad'], 3)}</td></tr>")
+        add("</table>")
+        add("<div class='ours'>The seed's geometry and law (θ = 3ψ + c in the world frame, "
+            "4 m/s against 2 m/s) with a 2 m pillar in the way, through the project's loop "
+            "(exact integrator, dt = 0.05 s, bundled scenario <code>navlaw_obstacle</code>). "
+            "With <code>guidance.avoid_obstacles</code> the guidance switches to avoidance "
+            "while its course points into the pillar's collision cone (pillar grown by the "
+            "footprint's 0.2 m bounding radius and a 0.3 m margin): c is retuned so the "
+            "heading is the cone's edge, and given back once the course leaves the cone "
+            "through that edge, so the heading command is continuous at both switches "
+            "(<code>tracker.models.guidance</code>). Closest approach with avoidance is the "
+            "margin.</div>")
 
     # fig 11
     add("<h2>Figure 11: the linear Kalman filter and its error ellipses</h2>")
@@ -1042,8 +1078,9 @@ def reproduce(out_dir: Path, *, progress: bool = True, n_samples: int = 1_000_00
 
     Writes ``navlaw_N{N}_c{c}.csv`` (five runs), ``kf_ellipses.csv``,
     ``kf_path_literal_robot.csv``, ``kf_path_literal_target.csv`` (x, y, w per step),
-    ``reproduce.json``, ``plots/fig06_*.png`` ... ``plots/fig14_*.png`` and a
-    self-contained ``report.html``.
+    ``reproduce.json``, ``plots/fig06_*.png`` ... ``plots/fig14_*.png``,
+    ``plots/fig10b_navlaw_obstacle_vary_c.png`` (the seed's ch. 6 obstacle claim, built:
+    :mod:`tracker.studies.obstacle_paths`) and a self-contained ``report.html``.
 
     Args:
       out_dir: created if missing.
@@ -1088,6 +1125,14 @@ def reproduce(out_dir: Path, *, progress: bool = True, n_samples: int = 1_000_00
     plot_navlaw(tables, ((3, 10), (3, -25)), "Fig. 10: linear navigation law, N = 3",
                 plots["fig10"])
 
+    _log(progress, "beyond the seed: ch. 6's obstacle claim, paths for several c")
+    from tracker.studies import obstacle_paths
+
+    obst_base, obst_runs = obstacle_paths.c_study()
+    plots["fig10_obstacle"] = plot_dir / "fig10b_navlaw_obstacle_vary_c.png"
+    obstacle_paths.plot(obst_base, obst_runs, plots["fig10_obstacle"])
+    obstacle_c = obstacle_paths.summary(obst_runs)
+
     _log(progress, "fig 11: the appendix's linear Kalman filter and its ellipses")
     cols, kf = kf_ellipses()
     _write_csv(out_dir / "kf_ellipses.csv", cols)
@@ -1115,6 +1160,7 @@ def reproduce(out_dir: Path, *, progress: bool = True, n_samples: int = 1_000_00
         "seed": seed,
         "measurement_pdf": mp,
         "navlaw": nav,
+        "obstacle_c": obstacle_c,
         "linear_kf": kfs,
         "kf_path": kps,
         "ekf_redo_settings": {"step_sigma_m": EKF_STEP_SIGMA_M,
