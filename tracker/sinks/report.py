@@ -189,6 +189,8 @@ def _status_text(result: RunResult) -> str:
     m = result.metrics
     if result.failure:
         return "FAILED"
+    if m.get("outcome") == "collided":
+        return f"collided with an obstacle at {m['collision_time_s']:.2f} s"
     if m.get("captured"):
         return f"captured at {m['capture_time_s']:.2f} s"
     return "not captured"
@@ -975,11 +977,15 @@ def html_page(title: str, sections: Sequence[tuple[str, str]], *, subtitle: str 
 
 
 def status_banner(result: RunResult) -> str:
-    """Green (captured), amber (not captured) or red (failed, with the message)."""
+    """Green (captured), amber (not captured) or red (failed, with the message; collided)."""
     m = result.metrics
     if result.failure:
         return ('<div class="banner bad">The run failed. Its files hold every step up to the '
                 f"failure.<pre>{esc(result.failure)}</pre></div>")
+    if m.get("outcome") == "collided":
+        return (f'<div class="banner bad">Collided with an obstacle at t = '
+                f'{m["collision_time_s"]:.2f} s (closest approach to the target '
+                f'{m.get("min_range_m", float("nan")):.2f} m).</div>')
     if m.get("captured"):
         return (f'<div class="banner ok">Captured at t = {m["capture_time_s"]:.2f} s '
                 f"(range ≤ {result.scenario.sim.capture_radius_m:g} m).</div>")
@@ -999,8 +1005,8 @@ class MetricInfo:
     kind: str = "float"  # float | bool | int | share | rad | factor | text
 
 
-GROUPS = ("Outcome", "Estimation quality", "Consistency", "Gate counts", "Slip and skid",
-          "Slip-aware odometry", "Performance", "Other")
+GROUPS = ("Outcome", "Obstacles", "Estimation quality", "Consistency", "Gate counts",
+          "Slip and skid", "Slip-aware odometry", "Performance", "Other")
 
 METRICS = (
     MetricInfo("captured", "Outcome", "Captured", "", "the robot came within the capture radius",
@@ -1014,6 +1020,26 @@ METRICS = (
     MetricInfo("backend", "Outcome", "World", "", "ideal kinematics or MuJoCo physics", "text"),
     MetricInfo("failed", "Outcome", "Failed", "", "the world or the filter broke", "bool"),
     MetricInfo("failure", "Outcome", "Failure", "", "why the run stopped early", "text"),
+    MetricInfo("outcome", "Outcome", "Outcome", "",
+               "captured, collided (touched an obstacle first), timeout or failed", "text"),
+    MetricInfo("collision_time_s", "Obstacles", "Collision time", "s",
+               "end of the first step after which the robot touched an obstacle"),
+    MetricInfo("min_clearance_m", "Obstacles", "Closest approach to an obstacle", "m",
+               "smallest signed distance of the robot's footprint to any obstacle (< 0: overlap)"),
+    MetricInfo("target_min_clearance_m", "Obstacles", "Target's closest approach to an obstacle",
+               "m", "the same for the target's footprint"),
+    MetricInfo("target_collision_time_s", "Obstacles", "Target collision time", "s",
+               "when the target first touched an obstacle"),
+    MetricInfo("guidance_mode_switches", "Obstacles", "Guidance mode switches", "",
+               "tracking to avoiding and back", "int"),
+    MetricInfo("time_avoiding_s", "Obstacles", "Time avoiding", "s",
+               "time the guidance steered along a collision cone's edge"),
+    MetricInfo("max_switch_jump_rad", "Obstacles", "Largest heading step at a switch", "rad",
+               "change of the commanded heading across a mode switch (continuity)", "rad"),
+    MetricInfo("occluded_time_s", "Obstacles", "Target hidden", "s",
+               "time an obstacle blocked the line of sight"),
+    MetricInfo("n_occluded_observations", "Obstacles", "Observations lost to occlusion", "",
+               "due target observations the sensor could not make", "int"),
     MetricInfo("robot_pos_rmse_m", "Estimation quality", "Robot position RMSE", "m",
                "root mean square of |estimated − true robot position| over all steps"),
     MetricInfo("robot_heading_rmse_rad", "Estimation quality", "Robot heading RMSE", "rad",
