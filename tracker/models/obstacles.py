@@ -41,8 +41,6 @@ import numpy as np
 
 from tracker.core.state import wrap_angle
 
-ROBOT_XML = Path(__file__).resolve().parents[2] / "models" / "robot.xml"
-
 #: The visual tyre's half-width (m); models/robot.xml's chassis keeps clear of it.
 TYRE_HALF_WIDTH_M = 0.0125
 #: Clearance between the chassis box side and the tyre (m), as the physics world builds it.
@@ -123,19 +121,24 @@ def _floats(text: str | None, n: int) -> list[float]:
 
 @functools.lru_cache(maxsize=64)
 def footprint(wheel_radius_m: float, wheelbase_m: float,
-              robot_xml: str | Path = ROBOT_XML) -> Footprint:
+              robot_xml: str | Path | None = None) -> Footprint:
     """The colliding parts of models/robot.xml, sized as the physics world sizes them.
 
     Args:
       wheel_radius_m: wheel (contact sphere) radius, m.
       wheelbase_m: distance between the wheel contact points, m.
-      robot_xml: the robot model (MJCF) to read the chassis box and casters from.
+      robot_xml: the robot model (MJCF) to read the chassis box and casters from; the
+        bundled models/robot.xml by default.
 
     Returns:
       The footprint: the chassis box (half-sizes and x offset from the MJCF, the
       half-width by :func:`chassis_half_width_m`), wheel discs of ``wheel_radius_m`` at
       (0, +/- wheelbase/2) and caster discs at their MJCF x positions.
     """
+    if robot_xml is None:
+        from tracker import assets
+
+        robot_xml = assets.models_dir() / "robot.xml"
     root = ET.parse(robot_xml).getroot()
     geoms = {g.get("name"): g for g in root.iter("geom")}
     box = geoms["chassis_box"]

@@ -26,10 +26,10 @@ def c_study(c_values: tuple[float, ...] = C_VALUES_RAD) -> tuple[Any, dict[str, 
     Returns:
       (scenario, {"plain": {c: RunResult}, "avoiding": {c: RunResult}}).
     """
-    from tracker.cli import SCENARIO_DIR
+    from tracker import assets
     from tracker.core import runner, scenario
 
-    base = scenario.load(SCENARIO_DIR / f"{SCENARIO}.toml")
+    base = scenario.load(assets.scenarios_dir() / f"{SCENARIO}.toml")
     runs: dict[str, Any] = {"plain": {}, "avoiding": {}}
     for mode, avoid in (("plain", False), ("avoiding", True)):
         for c in c_values:
