@@ -377,3 +377,36 @@ def test_campaign_without_a_filter_has_no_nees_but_a_report(base, tmp_path):
         assert cell["nees"] == {"robot": None, "target": None}
         assert cell["capture"]["n"] == 2
     assert "Answers" in (tmp_path / "report.html").read_text()
+
+
+def test_capture_region_sweep_linked_law_axis_outcomes_and_polar_maps(tmp_path):
+    """The bundled capture-region base, cut short: a linked law axis, the obstacle switch by
+    index, outcome counts per cell and the polar maps in the report."""
+    base = scenario_mod.load(cli.SCENARIO_DIR / "sweep_capture_region.toml")
+    base = scenario_mod.with_overrides(base, {"duration_s": 4.0, "target.range_m": 3.0,
+                                              "obstacles[0].x_m": 1.4,
+                                              "obstacles[0].radius_m": 0.3})
+    axes = sweep.parse_vary(["target.bearing_rad=0,3.141592653589793",
+                             "guidance.law+guidance.reference=linear+world,rate+initial",
+                             "obstacles[0].enabled=false,true"], base)
+    assert axes[1].values == ("linear+world", "rate+initial")
+    plan = sweep.Campaign(base=base, axes=axes, trials=1, backends=("ideal",)).plan()
+    rate_on = next(t for t in plan if t.values["guidance.law+guidance.reference"] ==
+                   "rate+initial" and t.values["obstacles[0].enabled"])
+    assert rate_on.scenario.guidance.law == "rate"
+    assert rate_on.scenario.guidance.reference == "initial"
+    assert rate_on.scenario.obstacles[0].enabled
+    got = sweep.run_campaign(sweep.Campaign(base=base, axes=axes, trials=1, backends=("ideal",)),
+                             tmp_path, workers=1, progress=False, report=True)
+    for cell in got.summary["cells"]:
+        assert sum(cell["outcomes"].values()) == cell["n_trials"] == 1
+        with_pillar = cell["values"]["obstacles[0].enabled"]
+        assert (cell["min_clearance_m"] is not None) == with_pillar
+    # dead ahead behind the pillar, the target is caught in both laws (avoidance on)
+    ahead = [c for c in got.summary["cells"] if c["values"]["target.bearing_rad"] == 0.0]
+    assert all(c["outcomes"]["captured"] == 1 for c in ahead)
+    for name in ("capture_region_probability.png", "capture_region_time.png"):
+        assert (tmp_path / "plots" / name).stat().st_size > 10_000
+    assert "capture_region_probability" in (tmp_path / "report.html").read_text()
+    with pytest.raises(ScenarioError, match="one value per key"):
+        sweep.parse_vary(["guidance.law+guidance.reference=linear"], base)
