@@ -297,6 +297,35 @@ def test_overlays_write_the_paths_into_the_ribbons_and_a_few_geoms(k):
     assert np.all(scene.skinnormal == 0.0)  # unlit: emission and ambient only
 
 
+def test_overlays_draw_the_relative_ellipse_and_the_dead_reckoning_region():
+    """The relative ellipse's outline and dead reckoning's curved se2 region (no GL needed)."""
+    sc = scenario.with_overrides(_short(), {"odometry.uncertainty": "se2"}, source="test")
+    result = runner.run(sc)
+    model = render.render_model(result.scenario)
+    panel = render._Panel(result, model, render.VideoConfig(fps=10.0), np.arange(21) / 10.0,
+                          "ideal")
+    i = int(panel.rows[15])
+    lines, _ = panel.frame_overlays(i, panel.pixels_per_metre(15))
+    a, b, _w = lines["relative"]
+    rim = np.vstack([a[:, :2], b[-1:, :2]])
+    want = render.overlay.ellipse_outlines(panel.ellipses["relative"][i:i + 1], len(rim))[0]
+    np.testing.assert_allclose(rim, want, atol=1e-9)
+    # the odometry ribbon carries the path and the region computed at the latest region row
+    j = int(panel.region_rows[np.searchsorted(panel.region_rows, i, side="right") - 1])
+    region = panel.regions[j]
+    a, b, _w = lines["odometry"]
+    ring = a[np.isclose(a[:, 2], render._Z_ELLIPSE_M)]
+    assert len(ring) >= render.ELLIPSE_MIN_SEGMENTS
+    want = render._resample_closed(region, panel.pixels_per_metre(15))[:-1]
+    np.testing.assert_allclose(ring, want, atol=1e-12)
+    # resampled along the outline itself: every point is on one of its segments
+    p0, p1 = region[:-1, None, :], region[1:, None, :]
+    s = np.clip(np.sum((ring[None, :, :2] - p0) * (p1 - p0), -1)
+                / np.maximum(np.sum((p1 - p0) ** 2, -1), 1e-300), 0, 1)
+    d = np.linalg.norm(p0 + s[..., None] * (p1 - p0) - ring[None, :, :2], axis=-1).min(axis=0)
+    assert np.max(d) < 1e-9
+
+
 def test_h264_writer_refuses_a_wrong_frame_and_reports_ffmpeg_failures(tmp_path):
     cfg = render.VideoConfig(**SMALL)
     w = render.H264Writer(tmp_path / "ok.mp4", 160, 120, cfg)

@@ -24,7 +24,7 @@ from tracker.worlds.backend import IdealBackend, SimulationError
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-BASE_PLOTS = ("trajectory", "range", "errors", "consistency", "drift")
+BASE_PLOTS = ("trajectory", "range", "errors", "consistency", "relative", "drift")
 
 
 def _scenario(**over) -> scenario.Scenario:
@@ -166,7 +166,7 @@ def test_trajectory_plot_draws_95_percent_ellipses_every_few_steps(captured_run)
     rows = report.ellipse_rows(t["t_s"].size)
     assert rows[0] == 0 and rows[-1] == t["t_s"].size - 1
     assert 10 <= rows.size <= report.N_ELLIPSES + 1 < t["t_s"].size / 10
-    assert len(ellipses) == 2 * rows.size  # robot and target at the same rows
+    assert len(ellipses) == 3 * rows.size  # robot, target and relative at the same rows
     # the last robot ellipse: centred on the estimate, axes from error_ellipse at 95 %
     i = rows[-1]
     cov = np.array([[t["est_robot_cov_xx_m2"][i], t["est_robot_cov_xy_m2"][i]],
@@ -179,7 +179,8 @@ def test_trajectory_plot_draws_95_percent_ellipses_every_few_steps(captured_run)
     assert robot[0].angle == pytest.approx(math.degrees(ang))
     labels = ax.get_legend_handles_labels()[1]
     for want in ("robot truth", "robot estimate", "robot dead reckoning", "target truth",
-                 "target estimate", "robot 95 % ellipse", "target 95 % ellipse", "capture"):
+                 "target estimate", "robot 95 % ellipse", "target 95 % ellipse", "capture",
+                 "relative 95 % ellipse (true robot + estimated offset)"):
         assert want in labels, want
 
 

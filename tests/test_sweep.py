@@ -157,8 +157,15 @@ def test_local_run_writes_rows_summary_and_report(reference, base):
         cap = c["capture"]
         assert cap["n"] == 3 and cap["wilson95"][0] <= cap["probability"] <= cap["wilson95"][1]
         assert c["nees"]["robot"]["dof"] == 3 and c["nees"]["target"]["dof"] == 4
+        # the trials' single-run verdicts, as shares of the cell's trials
+        v = c["verdicts"]["robot"]
+        assert v["n"] == 3
+        assert v["honest"] + v["optimistic"] + v["pessimistic"] == pytest.approx(1.0)
+        calls = [r["consistency_robot"] for r in rows if r["cell"] == c["cell"]]
+        assert v["honest"] == pytest.approx(calls.count("honest") / 3)
     page = (out / "report.html").read_text()
     assert "Answers" in page and "data:image/png;base64," in page
+    assert "single-run verdicts, robot" in page and "not that the values are chi-square" in page
     assert 'src="http' not in page and (out / "plots" / "capture_probability_map.png").exists()
 
 

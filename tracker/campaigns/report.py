@@ -24,6 +24,7 @@ from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter  # noqa: 
 
 from tracker.campaigns.polar import plot_polar_maps  # noqa: E402
 from tracker.core import safe_io  # noqa: E402
+from tracker.estimation.consistency import ASSUMPTION  # noqa: E402
 
 MAX_FACETS = 8
 MAX_NEES_PANELS = 12
@@ -247,6 +248,13 @@ def _nees_cell(d: dict | None) -> str:
             f"mean {d['time_mean']:.2f}/{d['dof']}")
 
 
+def _verdict_cell(d: dict | None) -> str:
+    if not d:
+        return "—"
+    return (f"{d['honest']:.0%} / {d['optimistic']:.0%} / {d['pessimistic']:.0%} "
+            f"of {d['n']}")
+
+
 def _num(v, fmt=".3f") -> str:
     return "—" if v is None else format(v, fmt)
 
@@ -292,6 +300,13 @@ def answers(summary: dict) -> list[str]:
                                and len(honest) < len(ds) else "")
                             + f"; median share of steps inside "
                             f"{np.median([d['share_inside'] for d in ds]):.0%}.")
+        shares = [c["verdicts"]["robot"] for c in cs if c.get("verdicts", {}).get("robot")]
+        if shares:
+            n = sum(d["n"] for d in shares)
+            honest = sum(d["honest"] * d["n"] for d in shares) / n
+            opt = sum(d["optimistic"] * d["n"] for d in shares) / n
+            line.append(f"Single-run verdicts of the robot filter: {honest:.0%} of {n} trials "
+                        f"honest, {opt:.0%} optimistic (about 95 % honest when the filter is).")
         cov = [c["mean_ellipse95_coverage_robot"] for c in cs
                if c.get("mean_ellipse95_coverage_robot") is not None]
         if cov:
@@ -328,7 +343,9 @@ def cells_table(summary: dict) -> str:
         "<th>backend</th><th>n</th><th>failed</th><th>outcomes</th>"
         "<th>P(capture) [Wilson 95 %]</th>"
         "<th>capture time s, median [IQR]</th><th>miss distance m, median [IQR]</th>"
-        "<th>robot NEES</th><th>target NEES</th><th>ellipse95 robot</th>"
+        "<th>robot NEES</th><th>target NEES</th>"
+        "<th>single-run verdicts, robot (honest / optimistic / pessimistic)</th>"
+        "<th>ellipse95 robot</th>"
         "<th>ellipse95 target</th><th>robot RMSE m</th><th>target RMSE m</th>")
     body = []
     for c in summary["cells"]:
@@ -338,6 +355,7 @@ def cells_table(summary: dict) -> str:
         cells = "".join(f"<td>{html.escape(t)}</td>" for t in tds)
         cells += f"<td>{_nees_cell(c['nees'].get('robot'))}</td>"
         cells += f"<td>{_nees_cell(c['nees'].get('target'))}</td>"
+        cells += f"<td>{_verdict_cell(c.get('verdicts', {}).get('robot'))}</td>"
         cells += "".join(f"<td>{_num(c.get(k))}</td>" for k in (
             "mean_ellipse95_coverage_robot", "mean_ellipse95_coverage_target",
             "mean_robot_pos_rmse_m", "mean_target_pos_rmse_m"))
@@ -380,7 +398,12 @@ def write_sweep_report(summary: dict, out_dir: str | Path) -> Path:
         "<h2>Filter consistency (Bar-Shalom averaged NEES)</h2>"
         "<p>Averaged over the trials still running at each step, against the two-sided 95 % "
         "χ² band for that many trials. Above the band: the filter claims more certainty than "
-        "it has (optimistic); below: pessimistic.</p>"
+        "it has (optimistic); below: pessimistic. The band assumes independent trials with "
+        "Gaussian errors (each NEES χ²-distributed); where errors are skewed (dead reckoning "
+        "with no absolute reference) it is too narrow.</p>"
+        f"<p>The cells table also gives, per cell, how the trials' single-run verdicts fell "
+        f"(the test the run report and <code>compare</code> print). "
+        f"{html.escape(ASSUMPTION)}</p>"
         + img(f"<p>{embed_png(p)}</p>" for p in nees) +
         "<h2>Definitions</h2><table>" +
         "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>"

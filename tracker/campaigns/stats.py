@@ -27,7 +27,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.stats import norm
 
-from tracker.estimation.consistency import nees_bounds
+from tracker.estimation.consistency import ASSUMPTION, VERDICTS, nees_bounds
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
 OUTCOMES = ("captured", "collided", "timeout", "failed")
@@ -170,6 +170,24 @@ def cell_summary(rows: Sequence[dict], values: dict, backend: str) -> dict:
             dof = int(ok[0][f"nees_{who}_dof"])
             nees[who] = averaged_nees([r.get(f"nees_{who}_series") for r in ok], dof, dt)
     out["nees"] = nees
+    out["verdicts"] = verdict_shares(ok)
+    return out
+
+
+def verdict_shares(rows: Sequence[dict]) -> dict:
+    """Per filter block, how the trials' single-run verdicts fell.
+
+    ``consistency_robot``, ``consistency_target`` and ``consistency_nis`` of each trial
+    (tracker.estimation.consistency.mean_test): {"robot": {"n", "honest", "optimistic",
+    "pessimistic"} (shares of the n trials with a verdict), ...}; a block without any
+    verdict is left out. Over honest trials about 0.95 are called honest.
+    """
+    out = {}
+    for who in ("robot", "target", "nis"):
+        calls = [r.get(f"consistency_{who}") for r in rows]
+        calls = [c for c in calls if c in VERDICTS]
+        if calls:
+            out[who] = {"n": len(calls), **{v: calls.count(v) / len(calls) for v in VERDICTS}}
     return out
 
 
@@ -200,8 +218,11 @@ def summarize(rows: Sequence[dict], campaign, *, complete: bool) -> dict:
                         "capture); timeout; failed",
             "min_clearance_m": "closest approach of the robot's footprint to any obstacle, "
                                "per trial (negative: overlapping)",
+            "verdicts": "share of trials whose single-run verdict was honest, optimistic or "
+                        "pessimistic (robot NEES, target NEES, NIS). " + ASSUMPTION,
             "nees": "Bar-Shalom averaged NEES per time step over the trials running then; "
-                    "band = chi2.ppf([0.025, 0.975], N*dof)/N; verdict 'honest' when at least "
+                    "band = chi2.ppf([0.025, 0.975], N*dof)/N, which assumes independent "
+                    "trials with Gaussian errors (NEES chi-square); verdict 'honest' when at least "
                     f"{HONEST_SHARE:.0%} of steps are inside, else optimistic (mostly above: "
                     "covariance too small) or pessimistic (mostly below)",
             "mean_ellipse95_coverage_*": "share of steps whose true position is inside the 95 % "

@@ -110,6 +110,13 @@ def chi2_interval(dof: float, probability: float = PROBABILITY) -> tuple[float, 
     return float(chi2.ppf(tail, dof)), float(chi2.ppf(1.0 - tail, dof))
 
 
+def chi2_quantile(probability: float, dof: float) -> float:
+    """The ``probability`` quantile of chi-square(``dof``): the squared Mahalanobis radius
+    of a ``dof``-dimensional ``probability`` region (5.991 for 0.95 and 2 dof)."""
+    _check_probability(probability)
+    return float(chi2.ppf(probability, dof))
+
+
 def nees_bounds(dof: int, n: int | np.ndarray = 1, probability: float = PROBABILITY):
     """Bounds of the mean of ``n`` independent NEES (or NIS) values of dimension ``dof``.
 
@@ -285,8 +292,7 @@ def coverage(d2: np.ndarray, dof: int, probability: float = PROBABILITY) -> floa
     d2 = d2[np.isfinite(d2)]
     if d2.size == 0:
         return None
-    _check_probability(probability)
-    return float(np.mean(d2 <= chi2.ppf(probability, dof)))
+    return float(np.mean(d2 <= chi2_quantile(probability, dof)))
 
 
 def relative_covariance(p: np.ndarray, robot=slice(0, 2), target=slice(3, 5)) -> np.ndarray:

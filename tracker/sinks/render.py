@@ -7,13 +7,15 @@ placing the robot and target free joints at the ideal poses (wheels turned by th
 distance they rolled) — no stepping, ``mj_kinematics`` only. So both halves of a
 comparison look alike. Overlays are drawn into the scene (``mjvScene`` user geoms
 after ``update_scene``): the paths so far (truth, estimates, dead reckoning), the
-95 % error ellipses of the robot and target estimates, the line of sight and the
-latest measurement. A caption (time, range, scenario, world) is drawn into the
-frame from a glyph atlas made once with matplotlib's FreeType wrapper (well under a
-millisecond a frame).
+95 % error ellipses of the robot and target estimates, the relative robot-target
+ellipse (p_T - p_R, about the true robot plus the estimated offset), dead reckoning's
+3-dof 95 % region (an ellipse, or with ``odometry.uncertainty = "se2"`` the curved
+outline of the exponential map), the line of sight and the latest measurement. A
+caption (time, range, scenario, world) is drawn into the frame from a glyph atlas
+made once with matplotlib's FreeType wrapper (well under a millisecond a frame).
 
 Software GL (Mesa llvmpipe) pays per draw call and per lit vertex, so the overlays
-are a handful of geoms: every line is a flat ribbon in one of six skins (one per
+are a handful of geoms: every line is a flat ribbon in one of seven skins (one per
 colour, vertices rewritten each frame), and two flat meshes are placed by a linear
 map (a unit disc becomes an ellipse fill, a unit diamond a marker).
 
@@ -64,6 +66,9 @@ PATH_TOLERANCE_PX = {"robot": 0.6, "target": 0.6, "odometry": 0.6,
 #: (the chord then strays under a pixel from the curve), between these bounds.
 ELLIPSE_SEGMENTS = 20
 ELLIPSE_MIN_SEGMENTS = 8
+#: Segments of the dead-reckoning region's outline (an ellipse, or the curved band of
+#: odometry.uncertainty = "se2"), likewise about one per 8 pixels.
+REGION_SEGMENTS = 64
 #: How long (s) the latest measurement stays drawn.
 MEASUREMENT_PERSIST_S = 0.4
 #: Half-diagonals (m) of the flat diamond markers: estimate centres, measurements.
@@ -75,6 +80,7 @@ _RGBA = {k: np.array(v, np.float32) for k, v in {
     "robot_estimate": (0.35, 0.65, 1.0, 1.0),
     "target_estimate": (1.0, 0.62, 0.35, 1.0),
     "odometry": (0.35, 0.35, 0.35, 1.0),
+    "relative": (0.48, 0.2, 0.58, 1.0),
     "line_of_sight": (0.12, 0.63, 0.24, 1.0),
     "line_of_sight_hidden": (0.45, 0.45, 0.45, 1.0),  # an obstacle hides the target
     "accepted": (0.12, 0.63, 0.24, 1.0),
@@ -214,8 +220,8 @@ def parse_size(text: str) -> tuple[int, int]:
 #: their width in pixels as the camera zooms). RIBBON_QUADS is each skin's capacity:
 #: a path's vertices, its tail, an ellipse outline.
 RIBBONS = ("robot", "target", "odometry", "robot_estimate", "target_estimate",
-           "line_of_sight", "line_of_sight_hidden")
-RIBBON_QUADS = PATH_MAX_POINTS + ELLIPSE_SEGMENTS + 4
+           "line_of_sight", "line_of_sight_hidden", "relative")
+RIBBON_QUADS = PATH_MAX_POINTS + max(ELLIPSE_SEGMENTS, REGION_SEGMENTS) + 4
 _RIBBON_GROUP = 5  # a skin group update_scene does not draw (mjvOption hides 3-5)
 
 #: Flat unit meshes the overlays draw with, added to the rendered model (no bodies,
@@ -258,6 +264,21 @@ def render_model(scenario) -> mujoco.MjModel:
         skin.group = _RIBBON_GROUP
         skin.rgba = [float(c) for c in _RGBA[name]]
     return spec.compile()
+
+
+def _resample_closed(points_xy: np.ndarray, px_per_m: float) -> np.ndarray:
+    """A polyline resampled evenly by length to about one segment per 8 pixels
+    (ELLIPSE_MIN_SEGMENTS to REGION_SEGMENTS), at the ellipse height: (k + 1, 3)."""
+    p = np.asarray(points_xy, dtype=float)
+    seg = np.hypot(*np.diff(p, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    n_seg = min(max(round(s[-1] * min(px_per_m, 1e6) / 8.0), ELLIPSE_MIN_SEGMENTS),
+                REGION_SEGMENTS)
+    at = np.linspace(0.0, s[-1], n_seg + 1)
+    out = np.empty((n_seg + 1, 3))
+    out[:, 0], out[:, 1] = np.interp(at, s, p[:, 0]), np.interp(at, s, p[:, 1])
+    out[:, 2] = _Z_ELLIPSE_M
+    return out
 
 
 def _ribbon_quads(a: np.ndarray, b: np.ndarray, half_width_m: np.ndarray) -> np.ndarray:
@@ -490,7 +511,10 @@ class _Panel:
         # overlay geometry, precomputed for the whole run
         self.paths = {b: _fill_gaps(np.stack([t[cx], t[cy], np.full(n, _Z_PATH_M)], axis=-1))
                       for b, (cx, cy) in _PATH_BODIES.items()}
-        self.ellipses = {b: overlay.ellipse_axes(t, b) for b in ("robot", "target")}
+        self.ellipses = {b: overlay.ellipse_axes(t, b) for b in ("robot", "target", "relative")}
+        self.regions = overlay.dead_reckoning_outlines(
+            t, result.scenario.odometry.uncertainty, overlay.region_rows(t))
+        self.region_rows = np.array(sorted(self.regions), dtype=int)
         self.meas = overlay.measured_points(t, result.scenario.sensor.bearing_frame)
         self.meas_rows = np.flatnonzero(np.all(np.isfinite(self.meas), axis=1))
         self.meas_persist = max(1, round(MEASUREMENT_PERSIST_S / dt))
@@ -699,6 +723,21 @@ class _Panel:
             discs.append(((cx, cy, _Z_FILL_M), stretch, _FILL_RGBA[body]))
             r_ = DIAMOND_RADIUS_M["estimate"]
             diamonds.append(((cx, cy, _Z_ELLIPSE_M), np.diag([r_, r_, 1.0]), rgba))
+        # the relative ellipse (p_T - p_R, about the true robot + estimated offset): outline
+        cx, cy, sa, sb, _ang = self.ellipses["relative"][i]
+        if math.isfinite(cx):
+            perimeter_px = math.pi * (sa + sb) * min(px_per_m, 1e6)
+            n_seg = min(max(round(perimeter_px / 8.0), ELLIPSE_MIN_SEGMENTS), ELLIPSE_SEGMENTS)
+            rim = np.empty((n_seg + 1, 3))
+            rim[:, :2] = overlay.ellipse_outlines(self.ellipses["relative"][i:i + 1],
+                                                  n_seg + 1)[0]
+            rim[:, 2] = _Z_ELLIPSE_M
+            add("relative", rim[:-1], rim[1:], 2.0)
+        # dead reckoning's 3-dof region, as computed at the latest region row
+        j = np.searchsorted(self.region_rows, i, side="right") - 1
+        if j >= 0:
+            rim = _resample_closed(self.regions[int(self.region_rows[j])], px_per_m)
+            add("odometry", rim[:-1], rim[1:], 1.5)
         j = np.searchsorted(self.meas_rows, i, side="right") - 1
         if j >= 0 and i - self.meas_rows[j] < self.meas_persist:
             r = self.meas_rows[j]

@@ -42,12 +42,14 @@ from tracker.core.state import wrap_angle_array
 from tracker.estimation import consistency
 from tracker.estimation.consistency import chi2_interval, nees_bounds  # noqa: F401  (re-exported)
 from tracker.estimation.ekf import error_ellipse
-from tracker.sinks import obstacle_art, plotting
+from tracker.sinks import obstacle_art, overlay, plotting
 
 #: Probability of every bound, band and ellipse in the report.
 PROBABILITY = 0.95
 #: About this many error ellipses per track on the trajectory plot.
 N_ELLIPSES = 18
+#: About this many dead-reckoning regions on the trajectory plot.
+N_REGIONS = 6
 #: Length of the moving window of the NEES/NIS averages, seconds.
 WINDOW_S = 2.0
 DPI = plotting.DPI
@@ -148,11 +150,13 @@ class Palette:
     target: str = "#d0342c"
     odometry: str = "#7a7a7a"
     measured: str = "#e08a00"
+    relative: str = "#7b3294"
 
 
 DEFAULT_PALETTE = Palette()
 #: A second palette for overlaying another run (e.g. physics over ideal).
-ALT_PALETTE = Palette(robot="#2a9d5c", target="#8e44ad", odometry="#b08d57", measured="#c2185b")
+ALT_PALETTE = Palette(robot="#2a9d5c", target="#8e44ad", odometry="#b08d57", measured="#c2185b",
+                      relative="#b8860b")
 
 _style_axes = plotting.style_axes
 _log_y = plotting.log_y
@@ -242,8 +246,16 @@ def add_error_ellipses(ax, x: np.ndarray, y: np.ndarray, cxx: np.ndarray, cxy: n
 
 def plot_trajectories(ax, result: RunResult, *, label_prefix: str = "",
                       palette: Palette = DEFAULT_PALETTE, n_ellipses: int = N_ELLIPSES,
-                      probability: float = PROBABILITY, decorations: bool = True) -> None:
+                      probability: float = PROBABILITY, decorations: bool = True,
+                      n_regions: int = N_REGIONS) -> None:
     """Truth, estimate, dead reckoning and error ellipses of one run on ``ax``.
+
+    Besides the robot and target ellipses: the relative robot-target ellipse
+    (covariance of p_T - p_R from the joint covariance, drawn about the true robot plus
+    the estimated relative vector, so it holds the true target when the relative
+    estimate is honest) and dead reckoning's 3-dof region (its shadow on the plane: an
+    ellipse for ``chong_kleeman``, the curved outline of the exponential map for
+    ``se2``).
 
     Args:
       ax: a matplotlib Axes (its aspect is set equal).
@@ -253,6 +265,7 @@ def plot_trajectories(ax, result: RunResult, *, label_prefix: str = "",
       probability: of the ellipses.
       decorations: draw landmarks, friction patches and start markers (set False for
         the second run on shared axes).
+      n_regions: about this many dead-reckoning regions (0: none).
     """
     t = result.table
     p, pre = palette, label_prefix
@@ -286,6 +299,16 @@ def plot_trajectories(ax, result: RunResult, *, label_prefix: str = "",
                            t["est_target_cov_xx_m2"], t["est_target_cov_xy_m2"],
                            t["est_target_cov_yy_m2"], rows, color=p.target,
                            probability=probability, label=f"{pre}target {pct} ellipse")
+        if "est_rel_cov_xx_m2" in t:
+            rx, ry = overlay.relative_centre(t)
+            for e in add_error_ellipses(ax, rx, ry, t["est_rel_cov_xx_m2"],
+                                        t["est_rel_cov_xy_m2"], t["est_rel_cov_yy_m2"], rows,
+                                        color=p.relative, probability=probability,
+                                        label=f"{pre}relative {pct} ellipse (true robot + "
+                                              "estimated offset)"):
+                e.set_linestyle((0, (4, 1.5, 1, 1.5)))
+    plot_dead_reckoning_regions(ax, result, n_regions, color=p.odometry, label_prefix=pre,
+                                probability=probability)
     if decorations:
         ax.plot(t["robot_x_m"][0], t["robot_y_m"][0], "o", color=p.robot, ms=7, mfc="white",
                 mew=1.8, zorder=6, label="start")
@@ -298,6 +321,33 @@ def plot_trajectories(ax, result: RunResult, *, label_prefix: str = "",
     ax.set_ylabel("y (m, north)")
     ax.set_aspect("equal", adjustable="datalim")
     _style_axes(ax)
+
+
+def plot_dead_reckoning_regions(ax, result: RunResult, n_regions: int = N_REGIONS, *,
+                                color: str = "#7a7a7a", label_prefix: str = "",
+                                probability: float = PROBABILITY) -> list:
+    """Dead reckoning's 3-dof ``probability`` region at ``n_regions`` rows, as outlines.
+
+    The region of the model ``odometry.uncertainty`` names, seen from above: for
+    ``chong_kleeman`` the ellipse of its Cartesian x, y covariance scaled to the 3-dof
+    probability, for ``se2`` the outline of {X_hat exp(xi) : xi^T Sigma^-1 xi <=
+    chi2_3(p)} (:func:`tracker.sinks.overlay.dead_reckoning_outline`): the curved band.
+
+    Returns:
+      The Line2D objects drawn.
+    """
+    t = result.table
+    kind = result.scenario.odometry.uncertainty
+    if n_regions <= 0 or "odo_cov_xx_m2" not in t:
+        return []
+    name = "curved, exp. coordinates" if kind == "se2" else "Chong–Kleeman"
+    label = f"{label_prefix}dead-reckoning {100 * probability:.0f} % region ({name})"
+    drawn = []
+    for i in ellipse_rows(t["t_s"].size, n_regions)[1:]:
+        for line in overlay.dead_reckoning_outline(t, int(i), kind, probability):
+            drawn += ax.plot(line[:, 0], line[:, 1], color=color, lw=0.9, ls="-", alpha=0.9,
+                             zorder=3.5, label=label if not drawn else None)
+    return drawn
 
 
 def _track_bounds(t: Mapping[str, np.ndarray]) -> tuple[float, float, float, float]:
@@ -801,6 +851,60 @@ def figure_consistency(result: RunResult) -> Figure:
     return fig
 
 
+#: Window of the moving ellipse coverage on the relative-ellipse plot, seconds.
+COVERAGE_WINDOW_S = 4.0
+
+
+def figure_relative(result: RunResult) -> Figure:
+    """Moving 95 % ellipse coverage of the robot, the target and the relative vector.
+
+    The absolute ellipses can drift (the robot's pose is unobservable from measurements
+    relative to a moving target, and a plain EKF grows overconfident about it) while the
+    relative one, from the joint covariance with its cross terms, stays honest: that is
+    what interception depends on.
+    """
+    t = result.table
+    fig, (ax,) = new_figure(9.5, 3.8, top_in=0.35)
+    _style_axes(ax)
+    w = max(5, round(COVERAGE_WINDOW_S / result.scenario.sim.control_dt_s))
+    q = consistency.chi2_quantile(PROBABILITY, 2)
+    rel = consistency.relative_d2(t)
+    series = [
+        ("robot", consistency.mahalanobis2_2d(t["robot_x_m"] - t["est_robot_x_m"],
+                                              t["robot_y_m"] - t["est_robot_y_m"],
+                                              t["est_robot_cov_xx_m2"], t["est_robot_cov_xy_m2"],
+                                              t["est_robot_cov_yy_m2"]), DEFAULT_PALETTE.robot),
+        ("target", consistency.mahalanobis2_2d(t["target_x_m"] - t["est_target_x_m"],
+                                               t["target_y_m"] - t["est_target_y_m"],
+                                               t["est_target_cov_xx_m2"],
+                                               t["est_target_cov_xy_m2"],
+                                               t["est_target_cov_yy_m2"]), DEFAULT_PALETTE.target),
+    ]
+    if rel is not None:
+        series.append(("relative p_T − p_R", rel, DEFAULT_PALETTE.relative))
+    drawn = False
+    for name, d2, color in series:
+        inside = np.where(np.isfinite(d2), (d2 <= q).astype(float), np.nan)
+        tw, share = moving_mean(t["t_s"], inside, w)
+        total = consistency.coverage(d2, 2)
+        if share.size and total is not None:
+            ax.plot(tw, share, color=color, lw=1.6 if name.startswith("relative") else 1.1,
+                    label=f"{name}: {100 * total:.1f} % of the run")
+            drawn = True
+    if not drawn:
+        _empty_note(ax, "no estimate in this run")
+        return fig
+    ax.axhline(PROBABILITY, color="#555555", lw=0.8, ls="--", label="95 % (honest)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel(f"inside the 95 % ellipse\n(moving share, {COVERAGE_WINDOW_S:g} s)",
+                  fontsize=8.5)
+    ax.set_title("Absolute and relative 95 % ellipses: how often they hold the truth",
+                 fontsize=10, loc="left")
+    ax.legend(fontsize=8, loc="lower left", framealpha=0.9)
+    return fig
+
+
 def figure_drift(result: RunResult) -> Figure:
     fig, axes = new_figure(9.5, 6.6, 3, top_in=0.45, gap_in=0.12)
     plot_drift_panels(axes, result)
@@ -849,6 +953,13 @@ PLOTS = (
              "(a reference for Gaussian errors). Right-hand title: the run's mean and its "
              "single-run verdict. " + consistency.ASSUMPTION,
              figure_consistency),
+    PlotSpec("relative", "Relative robot–target ellipse",
+             "Share of the last 4 s in which the true position lies inside its 95 % ellipse: "
+             "the robot's, the target's, and the relative vector p_T − p_R's, whose "
+             "covariance P_TT + P_RR − P_TR − P_RT keeps the joint covariance's cross terms "
+             "(seed ch. 8, two-point ellipses). With measurements relative to a moving "
+             "target the absolute ellipses can drift while the relative one stays near "
+             "95 %: interception needs only the relative one.", figure_relative),
     PlotSpec("drift", "Dead-reckoning drift",
              "What odometry alone would believe: its error against truth and the ±2σ its "
              "Chong–Kleeman covariance predicts. Bottom: the position error of dead reckoning "
@@ -863,8 +974,10 @@ PLOTS = (
 
 
 def plots_for(result: RunResult) -> list[PlotSpec]:
-    """The plots that apply to this run (the wheel plot only for physics runs)."""
-    return [p for p in PLOTS if p.name != "wheels" or has_physics_columns(result)]
+    """The plots that apply to this run (the wheel plot only for physics runs, the
+    relative-ellipse plot only with a filter)."""
+    return [p for p in PLOTS if (p.name != "wheels" or has_physics_columns(result))
+            and (p.name != "relative" or _has_estimate(result))]
 
 
 def write_plots(result: RunResult, out_dir: Path) -> dict[str, Path]:

@@ -17,6 +17,11 @@ into one recording)::
     ROOT/world/odometry                dead reckoning alone (point)
     ROOT/world/paths/<body>            paths so far (line strips), body as above
     ROOT/world/ellipses/robot|target   95 % error ellipses of the estimates (line strips)
+    ROOT/world/ellipses/relative       95 % ellipse of p_T - p_R (joint covariance with its
+                                       cross terms), about the true robot + estimated offset
+    ROOT/world/regions/odometry        dead reckoning's 3-dof 95 % region seen from above:
+                                       an ellipse, or the curved outline of the exponential
+                                       map with odometry.uncertainty = "se2"
     ROOT/world/line_of_sight           robot -> target (line strip; grey while an
                                        obstacle hides the target)
     ROOT/world/obstacles               [[obstacles]]: cylinders and boxes, static
@@ -79,6 +84,7 @@ COLORS = {
     "robot_estimate": (120, 170, 255),
     "target_estimate": (255, 165, 120),
     "odometry": (120, 120, 120),
+    "relative": (123, 50, 148),
     "line_of_sight": (30, 160, 60),
     "line_of_sight_hidden": (115, 115, 115),
     "obstacle": (140, 133, 122),
@@ -92,7 +98,8 @@ COLORS = {
 WORLD_ENTITIES = (
     "robot", "target", "robot_estimate", "target_estimate", "odometry",
     "paths/robot", "paths/target", "paths/robot_estimate", "paths/target_estimate",
-    "paths/odometry", "ellipses/robot", "ellipses/target", "line_of_sight", "measurements",
+    "paths/odometry", "ellipses/robot", "ellipses/target", "ellipses/relative",
+    "regions/odometry", "line_of_sight", "measurements",
 )
 #: Logged only when the scenario has obstacles.
 OBSTACLE_ENTITIES = ("obstacles", "collisions")
@@ -337,7 +344,13 @@ class _Logger:
                     radii=np.full(k, 0.015)))
 
     def log_ellipses(self) -> None:
-        for body in ("robot", "target"):
+        """95 % ellipses of the robot and target estimates and of the relative vector
+        (about the true robot plus the estimated offset), every row; dead reckoning's
+        3-dof region (ellipse, or the curved outline for ``se2``) every
+        ``overlay.REGION_EVERY_S``."""
+        colors = {"robot": COLORS["robot_estimate"], "target": COLORS["target_estimate"],
+                  "relative": COLORS["relative"]}
+        for body, color in colors.items():
             axes = overlay.ellipse_axes(self.t, body)
             ok = np.all(np.isfinite(axes), axis=1)
             if not np.any(ok):
@@ -346,8 +359,15 @@ class _Logger:
             xyz = np.concatenate([xy, np.full(xy.shape[:2] + (1,), 0.6 * self.z_m)], axis=-1)
             k = int(ok.sum())
             self.send(f"world/ellipses/{body}", np.arange(self.n)[ok], rr.LineStrips3D.columns(
-                strips=list(xyz), colors=np.tile(COLORS[f"{body}_estimate"], (k, 1)),
-                radii=np.full(k, 0.01)))
+                strips=list(xyz), colors=np.tile(color, (k, 1)), radii=np.full(k, 0.01)))
+        regions = overlay.dead_reckoning_outlines(
+            self.t, self.result.scenario.odometry.uncertainty, overlay.region_rows(self.t))
+        if regions:
+            rows = np.array(sorted(regions))
+            strips = [_xyz(regions[r][:, 0], regions[r][:, 1], 0.55 * self.z_m) for r in rows]
+            self.send("world/regions/odometry", rows, rr.LineStrips3D.columns(
+                strips=strips, colors=np.tile(COLORS["odometry"], (len(rows), 1)),
+                radii=np.full(len(rows), 0.01)))
 
     # -- signals -----------------------------------------------------------------------
 
