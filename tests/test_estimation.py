@@ -305,7 +305,7 @@ HONEST = {
     "target": {"x_m": 50.0, "y_m": 30.0, "theta_rad": math.pi / 2, "speed_mps": 0.9},
     "odometry": {"k_left_m": 1e-8, "k_right_m": 1e-8, "ticks_per_rev": 1 << 20},
     "sensor": {"bearing_frame": "world", "rate_hz": 10.0},
-    "estimation": {"target_accel_sigma_mps2": 1e-3},
+    "estimation": {"target_accel_sigma_mps2": 1e-3, "filter": "ekf"},
 }
 
 
@@ -389,7 +389,7 @@ def test_robot_frame_joint_ekf_robot_nees_grows_on_long_runs_known_ekf_slam_issu
     data = {**HONEST, "duration_s": 150.0,
             "odometry": {"k_left_m": 1e-6, "k_right_m": 1e-6},
             "sensor": {**HONEST["sensor"], "bearing_frame": "robot"},
-            "estimation": {"target_accel_sigma_mps2": 0.3}}
+            "estimation": {"target_accel_sigma_mps2": 0.3, "filter": "ekf"}}
     robot = monte_carlo(M, data, first_seed=100)["nees_robot"]
     world = monte_carlo(M, {**data, "sensor": {**data["sensor"], "bearing_frame": "world"}},
                         first_seed=100)["nees_robot"]
@@ -409,7 +409,7 @@ def test_landmarks_bound_the_drift():
     # two known beacons keep the robot estimate within decimetres, seed after seed.
     data = {**HONEST, "odometry": {"k_left_m": 1e-4, "k_right_m": 1e-4},
             "sensor": {**HONEST["sensor"], "bearing_frame": "robot"},
-            "estimation": {"target_accel_sigma_mps2": 0.3}}
+            "estimation": {"target_accel_sigma_mps2": 0.3, "filter": "ekf"}}
     with_lm = {**data, "estimation": {**data["estimation"], "landmarks": [
         {"x_m": 20.0, "y_m": 0.0}, {"x_m": 10.0, "y_m": 25.0}]}}
     M = 6

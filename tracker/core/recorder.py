@@ -131,11 +131,12 @@ class Recorder:
                 self._target_twist[:n, 1])
             for name, values in columns.items():
                 c[name][:n] = values
-            # P_TT + P_RR - P_TR - P_RT over the position blocks
-            # (tracker.estimation.consistency.relative_cov_elements, all rows at once)
-            c["est_rel_cov_xx_m2"][:n] = p[:, 3, 3] + p[:, 0, 0] - 2.0 * p[:, 3, 0]
-            c["est_rel_cov_xy_m2"][:n] = p[:, 3, 4] + p[:, 0, 1] - p[:, 3, 1] - p[:, 0, 4]
-            c["est_rel_cov_yy_m2"][:n] = p[:, 4, 4] + p[:, 1, 1] - 2.0 * p[:, 4, 1]
+            if "est_rel_cov_xx_m2" not in columns:  # (a filter in its own coordinates gives them)
+                # P_TT + P_RR - P_TR - P_RT over the position blocks
+                # (tracker.estimation.consistency.relative_cov_elements, all rows at once)
+                c["est_rel_cov_xx_m2"][:n] = p[:, 3, 3] + p[:, 0, 0] - 2.0 * p[:, 3, 0]
+                c["est_rel_cov_xy_m2"][:n] = p[:, 3, 4] + p[:, 0, 1] - p[:, 3, 1] - p[:, 0, 4]
+                c["est_rel_cov_yy_m2"][:n] = p[:, 4, 4] + p[:, 1, 1] - 2.0 * p[:, 4, 1]
             c["nees_robot"][:n] = batched_nees(errors[:, :3], p[:, :3, :3])
             c["nees_target"][:n] = batched_nees(errors[:, 3:], p[:, 3:, 3:])
         return {c: v[:n].copy() for c, v in self.cols.items()}

@@ -206,6 +206,13 @@ def compute_metrics(scenario: Scenario, table: dict[str, np.ndarray], *,
         m["nees_target_mean"] = _nanmean_or_none(table["nees_target"])
         m["nis_mean"] = _nanmean_or_none(table["nis"])
         m["ellipse95_coverage_target"] = _ellipse_coverage(table, "target", tx, ty, chi2_95)
+        # The filter's own 95 % regions, in its error coordinates (nees_* are): the robot
+        # pose (3 dof) and the whole target state (4 dof cv, 5 ctrv).
+        for key, col, dof in (("pose95_coverage_robot", "nees_robot", 3),
+                              ("state95_coverage_target", "nees_target",
+                               scenario.estimation.target_state_dim)):
+            v = table[col][np.isfinite(table[col])]
+            m[key] = float(np.mean(v <= chi2.ppf(0.95, dof))) if v.size else None
         m["n_observations"] = int(np.sum(np.isfinite(table["meas_range_m"])))
         # verdicts, per-component NEES, the relative ellipse (imported here: the estimation
         # package brings filterpy, which an ideal run without a filter never needs)

@@ -80,7 +80,8 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
     s0 = world.reset()
     estimator = _make_estimator(scenario, s0, streams["estimator"])
     odo = DeadReckoning(estimator.x[:3] if estimator else s0.robot.as_array(),
-                        estimator.P[:3, :3] if estimator else np.zeros((3, 3)), wheelbase_m=base,
+                        _cartesian_cov(estimator)[:3, :3] if estimator else np.zeros((3, 3)),
+                        wheelbase_m=base,
                         k_left_m=scenario.odometry.k_left_m, k_right_m=scenario.odometry.k_right_m,
                         uncertainty=scenario.odometry.uncertainty)
     rec = Recorder(n_steps + 1, dt, world.extra_columns, estimator)
@@ -157,9 +158,20 @@ def _default_hook(scenario: Scenario, wheel_radius_m: float, wheelbase_m: float)
 def _make_estimator(scenario: Scenario, s0: BackendStep, rng: np.random.Generator):
     if not scenario.estimation.enabled:
         return None
-    from tracker.estimation.ekf import JointEstimator  # filterpy: only when filtering
+    # filterpy: only when filtering
+    if scenario.estimation.filter == "ekf":
+        from tracker.estimation.ekf import JointEstimator as estimator_class
+    else:
+        from tracker.estimation.invariant import InvariantEstimator as estimator_class
+    return estimator_class(scenario, s0.robot, s0.target, scenario.target.speed_mps, rng)
 
-    return JointEstimator(scenario, s0.robot, s0.target, scenario.target.speed_mps, rng)
+
+def _cartesian_cov(estimator) -> np.ndarray:
+    """The filter's covariance in Cartesian coordinates [x, y, theta, target...]: P itself
+    for the plain EKF, the first-order map of its own error coordinates' for the
+    invariant one."""
+    to_cartesian = getattr(estimator, "cartesian_cov", None)
+    return estimator.P if to_cartesian is None else to_cartesian()
 
 
 def _guide(scenario: Scenario, guidance: Guidance, estimator, step: BackendStep, target_twist,
@@ -170,7 +182,7 @@ def _guide(scenario: Scenario, guidance: Guidance, estimator, step: BackendStep,
         robot = Pose2D(float(x[0]), float(x[1]), float(x[2]))
         rng_m, psi = kinematics.line_of_sight(robot, Pose2D(float(x[3]), float(x[4]), 0.0))
         target_vel = estimator.target_velocity()
-        p = estimator.P
+        p = _cartesian_cov(estimator)
         pos_cov = (float(p[0, 0]), float(p[0, 1]), float(p[1, 1]))  # avoidance grows by it
     else:
         robot, target, pos_cov = step.robot, step.target, None

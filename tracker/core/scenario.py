@@ -278,6 +278,11 @@ class EstimationConfig:
                                           le=SPEED_MPS)
     landmarks: tuple[LandmarkConfig, ...] = _f((), "known beacons the robot ranges to",
                                                 max_items=100)
+    filter: str = _f(
+        "invariant_ekf",
+        "'invariant_ekf': right-invariant EKF with second-order odometry propagation "
+        "(consistent: tracker.estimation.invariant); 'ekf': the plain joint EKF (the seed's "
+        "kind, kept for side-by-side studies)", choices=("invariant_ekf", "ekf"))
 
     #: State dimension of the robot block of the filter: x, y, theta.
     ROBOT_STATE_DIM = 3
