@@ -468,9 +468,9 @@ class InvariantEstimator:
 
     # -- update ---------------------------------------------------------------------
 
-    def _jacobian(self, point_xy) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """h (2,), H (2, n) with respect to xi, and the second-order term (2, 2), to the
-        target (None) or a landmark.
+    def _jacobian(self, point_xy) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """h (2,), H (2, n) with respect to xi, and the second-order terms of the mean
+        (2,) and of S (2, 2), to the target (None) or a landmark.
 
         The second-order term (Gelb's truncated second-order filter): with C the
         covariance of the line-of-sight vector d and Hr = (I - u u^T)/r, Hb the
@@ -515,12 +515,12 @@ class InvariantEstimator:
         hess = (np.array([[dy * dy, -dx * dy], [-dx * dy, dx * dx]]) / r3,
                 np.array([[2 * dx * dy, dy * dy - dx * dx], [dy * dy - dx * dx, -2 * dx * dy]]) / r4)
         hc = (hess[0] @ c, hess[1] @ c)
-        hx = hx + 0.5 * np.array([np.trace(hc[0]), np.trace(hc[1])])
+        mean = 0.5 * np.array([np.trace(hc[0]), np.trace(hc[1])])
         extra = np.empty((2, 2))
         for i in range(2):
             for j in range(2):
                 extra[i, j] = 0.5 * float(np.sum(hc[i] * hc[j].T))  # 1/2 tr(Hi C Hj C)
-        return hx, h, extra
+        return hx, h, mean, extra
 
     def reinitialise_target(self, z: np.ndarray) -> None:
         """Restart a lost target track from one range/bearing observation.
@@ -569,8 +569,8 @@ class InvariantEstimator:
         """Gate and apply one observation; returns (accepted, NIS before the update)."""
         z = np.array([obs.range_m, obs.bearing_rad])
         point = None if obs.landmark is None else self._landmarks[obs.landmark]
-        hx, h, extra = self._jacobian(point)
-        ok, nis = self._f.update_invariant(z, hx, h, self._R + extra, self.gate)
+        hx, h, mean, extra = self._jacobian(point)
+        ok, nis = self._f.update_invariant(z, hx + mean, h, self._R + extra, self.gate)
         if obs.landmark is None:
             if ok:
                 self.n_accepted += 1

@@ -47,6 +47,7 @@ times the along-track noise and vice versa, and they widen the band as it curls.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -171,6 +172,25 @@ def twist_noise(d_left_m: float, d_right_m: float, *, wheelbase_m: float, k_left
     return (g * w) @ g.T
 
 
+@functools.lru_cache(maxsize=16)
+def _structure(n: int, rotation: int, vectors: tuple[int, ...]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """JJ = diag(J, ..., J) on the vector pairs (0 elsewhere) as a signed permutation:
+    (JJ X JJ^T)[a, b] = sign[a] sign[b] X[perm[a], perm[b]]; and the 0/1 mask of the
+    vector rows (n, 1)."""
+    perm = np.arange(n)
+    sign = np.zeros(n)
+    for i in range(0, len(vectors), 2):
+        ix, iy = vectors[i], vectors[i + 1]
+        perm[ix], perm[iy] = iy, ix          # (J x)_x = -x_y, (J x)_y = x_x
+        sign[ix], sign[iy] = -1.0, 1.0
+    mask = (sign != 0.0).astype(float)[:, None]
+    signs = sign[:, None] * sign[None, :]
+    for arr in (perm, signs, mask):
+        arr.setflags(write=False)
+    return perm, signs, mask
+
+
 def second_order_noise(s: np.ndarray, q: np.ndarray, *, rotation: int,
                        vectors: tuple[int, ...]) -> np.ndarray:
     """E[J(a) Q J(a)^T] to second order in a, J(a) = I + 1/2 ad_a + 1/12 ad_a^2.
@@ -194,20 +214,14 @@ def second_order_noise(s: np.ndarray, q: np.ndarray, *, rotation: int,
     Returns:
       (n, n): Q plus the second-order terms (symmetric).
     """
-    v = list(vectors)
     r = rotation
-    s_rr, q_rr = s[r, r], q[r, r]
-    s_vr, q_vr = s[v, r], q[v, r]
-    s_vv, q_vv = s[np.ix_(v, v)], q[np.ix_(v, v)]
-    inner = s_rr * q_vv + q_rr * s_vv - np.outer(q_vr, s_vr) - np.outer(s_vr, q_vr)
-    # JJ X JJ^T for a block matrix of 2x2 blocks: each block B -> J B J^T.
-    jj = np.kron(np.eye(len(v) // 2), J2)
-    out = q.copy()
-    out[np.ix_(v, v)] += 0.25 * (jj @ inner @ jj.T)
-    e2q = np.zeros_like(q)
-    e2q[v, :] = -s_rr * q[v, :] + np.outer(s_vr, q[r, :])
-    out += (e2q + e2q.T) / 12.0
-    return out
+    perm, signs, mask = _structure(s.shape[0], r, tuple(vectors))
+    s_r, q_r = s[:, r, None], q[:, r, None]
+    # JJ zeroes every row and column outside V, so the full matrices can be used.
+    qs = q_r * s_r.T
+    inner = s[r, r] * q + q[r, r] * s - qs - qs.T
+    e2q = mask * (s_r * q_r.T - s[r, r] * q)
+    return q + 0.25 * signs * inner[perm][:, perm] + (e2q + e2q.T) / 12.0
 
 
 def propagate(pose, cov, d_left_m: float, d_right_m: float, *, wheelbase_m: float,

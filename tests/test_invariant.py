@@ -1,0 +1,217 @@
+"""The right-invariant EKF (tracker.estimation.invariant): Jacobians against finite
+differences of its own retraction, the invariance that gives it its name, a seeded
+consistency check beside the plain EKF's, and both filters through the runner in both
+worlds."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from tracker.core import runner, scenario
+from tracker.core.state import Pose2D, wrap_angle
+from tracker.estimation.ekf import JointEstimator
+from tracker.estimation.invariant import InvariantEstimator
+from tracker.models.sensing import Observation
+
+LANDMARK = (3.0, -4.0)
+
+
+def _estimator(model: str, frame: str, **est) -> InvariantEstimator:
+    sc = scenario.from_dict({"sensor": {"bearing_frame": frame},
+                             "estimation": {"target_model": model,
+                                            "landmarks": [{"x_m": 3.0, "y_m": -4.0}], **est}})
+    return InvariantEstimator(sc, Pose2D(1.0, 2.0, 0.5), Pose2D(8.0, 5.0, 1.0), 0.7,
+                              np.random.default_rng(0))
+
+
+CASES = [pytest.param(m, f, id=f"{m}-{f}") for m in ("cv", "ctrv") for f in ("robot", "world")]
+
+
+@pytest.mark.parametrize(("model", "frame"), CASES)
+@pytest.mark.parametrize("point", [None, LANDMARK], ids=["target", "landmark"])
+def test_measurement_jacobian_against_finite_differences_of_the_retraction(model, frame, point):
+    """H = d h(exp(xi) X_hat) / d xi at xi = 0, by central differences (h = 1e-6)."""
+    est = _estimator(model, frame)
+    f = est._f
+    x0 = f.x.copy()
+    _, jac, _, _ = est._jacobian(point)
+    num = np.empty_like(jac)
+    eps = 1e-6
+    for j in range(est.dim_x):
+        out = []
+        for sgn in (1.0, -1.0):
+            f.x = x0.copy()
+            d = np.zeros(est.dim_x)
+            d[j] = sgn * eps
+            f.retract(d)
+            hx = est._jacobian(point)[0]  # h itself (the second-order mean term apart)
+            out.append(hx)
+        diff = out[0] - out[1]
+        diff[1] = wrap_angle(diff[1])
+        num[:, j] = diff / (2 * eps)
+    f.x = x0
+    np.testing.assert_allclose(jac, num, rtol=0, atol=1e-6 * max(1.0, np.abs(num).max()))
+    if point is None:
+        # the translation direction (xi_p = xi_T) is unobservable at any estimate; the
+        # rotation too with robot-frame bearings
+        shift = np.zeros(est.dim_x)
+        shift[[0, 3]] = 1.0
+        assert np.allclose(jac @ shift, 0.0, atol=1e-15)
+        rot = np.zeros(est.dim_x)
+        rot[2] = 1.0
+        assert np.allclose(jac @ rot, [0.0, 0.0 if frame == "robot" else 1.0], atol=1e-15)
+
+
+@pytest.mark.parametrize(("model", "frame"), CASES)
+def test_errors_invert_the_retraction_and_the_cartesian_map(model, frame):
+    est = _estimator(model, frame)
+    f = est._f
+    x0 = f.x.copy()
+    delta = np.random.default_rng(1).normal(size=est.dim_x) * 0.4
+    f.retract(delta)
+    truth = f.x.copy()
+    f.x = x0.copy()
+    err = est.errors(Pose2D(*truth[:3]), truth[3:])
+    np.testing.assert_allclose(err, delta, atol=1e-12)
+    # cartesian_cov uses T^-1 = d(retract)/d(xi) at 0: check it by differences
+    t_inv = np.empty((est.dim_x, est.dim_x))
+    for j in range(est.dim_x):
+        cols = []
+        for sgn in (1.0, -1.0):
+            f.x = x0.copy()
+            d = np.zeros(est.dim_x)
+            d[j] = sgn * 1e-6
+            f.retract(d)
+            cols.append(f.x.copy())
+        t_inv[:, j] = (cols[0] - cols[1]) / 2e-6
+    f.x = x0
+    f.P = np.eye(est.dim_x)
+    np.testing.assert_allclose(est.cartesian_cov(), t_inv @ t_inv.T, atol=1e-8)
+
+
+def _propagate_pair(cls, model: str, steps: int = 200):
+    """Two filters with the same P and inputs but different estimates (no process noise)."""
+    sc = scenario.from_dict({"odometry": {"k_left_m": 0.0, "k_right_m": 0.0},
+                             "estimation": {"target_model": model,
+                                            "target_accel_sigma_mps2": 0.0,
+                                            "target_turn_accel_sigma_radps2": 0.0}})
+    a = cls(sc, Pose2D(0.0, 0.0, 0.0), Pose2D(5.0, 5.0, 0.0), 0.5, np.random.default_rng(0))
+    b = cls(sc, Pose2D(40.0, -7.0, 2.5), Pose2D(-3.0, 9.0, -1.0), 1.5, np.random.default_rng(1))
+    (b._f if cls is InvariantEstimator else b._ekf).P = a.P.copy()
+    rng = np.random.default_rng(2)
+    for _ in range(steps):
+        dl, dr = 0.02 + 0.01 * rng.standard_normal(2)
+        a.predict(dl, dr)
+        b.predict(dl, dr)
+    return a, b
+
+
+def test_the_propagated_error_covariance_does_not_depend_on_the_estimate():
+    """The invariant filter's name: along a trajectory, F (and so P without process
+    noise) is the same whatever the estimate; the plain EKF's is not."""
+    a, b = _propagate_pair(InvariantEstimator, "cv")
+    np.testing.assert_allclose(a.P, b.P, rtol=1e-12, atol=0)
+    ea, eb = _propagate_pair(JointEstimator, "cv")
+    assert np.abs(ea.P - eb.P)[:3, :3].max() > 0.3 * np.abs(ea.P[:3, :3]).max()
+
+
+@pytest.mark.parametrize("model", ["cv", "ctrv"])
+def test_the_error_itself_is_invariant_under_odometry_and_cv_motion(model):
+    """Truth and estimate driven by the same (noise-free) wheel travel: the robot part of
+    xi = log(X X_hat^-1) does not move at all, however large it is, and the CV target's
+    obeys xi_T' = xi_T + dt xi_v exactly (the dynamics are group-affine)."""
+    est = _estimator(model, "robot")
+    f = est._f
+    x_hat = f.x.copy()
+    delta = np.array([3.0, -2.0, 1.2, 1.0, -0.5, 0.3, -0.2, 0.1][: est.dim_x])
+    f.retract(delta)
+    truth = InvariantEstimator.__new__(InvariantEstimator)
+    truth.__dict__.update(est.__dict__)  # same configuration; its own filter state
+    from tracker.estimation.invariant import RightInvariantEKF
+
+    truth._f = RightInvariantEKF(est.dim_x, est._vectors, est._f.ctrv_heading)
+    truth._f.x = f.x.copy()
+    truth._f.P = np.eye(est.dim_x)
+    f.x = x_hat
+    rng = np.random.default_rng(5)
+    dt = est._dt
+    for _ in range(150):
+        dl, dr = 0.02 + 0.01 * rng.standard_normal(2)
+        est.predict(dl, dr)
+        truth.predict(dl, dr)
+        tx = truth._f.x
+        err = est.errors(Pose2D(*tx[:3]), tx[3:])
+        np.testing.assert_allclose(err[:3], delta[:3], atol=1e-9)
+        if model == "cv":
+            delta[3:5] += dt * delta[5:7]
+            np.testing.assert_allclose(err, delta, atol=1e-9)
+
+
+@pytest.mark.parametrize("model", ["cv", "ctrv"])
+def test_reinitialised_track_is_psd_and_consistent_with_the_robot(model):
+    est = _estimator(model, "robot", reinit_after_rejections=3)
+    obs = Observation(range_m=8.0, bearing_rad=math.pi / 2 - est.x[2])
+    # far from the predicted target: gated out three times, then the track restarts
+    for _ in range(3):
+        assert not est.update(obs)[0]
+    assert est.n_reinitialised == 1
+    phi = est.x[2] + obs.bearing_rad
+    assert est.x[3:5] == pytest.approx([est.x[0] + 8 * math.cos(phi),
+                                        est.x[1] + 8 * math.sin(phi)], abs=1e-12)
+    p = est.P
+    assert np.allclose(p, p.T) and np.linalg.eigvalsh(p).min() > 0
+    # robot-frame bearings: the new target error is xi_p + J_z dz, so its cross-covariance
+    # with the robot is the robot's position rows
+    np.testing.assert_allclose(p[3:5, :3], p[0:2, :3], atol=1e-15)
+    assert est.update(obs)[0]
+
+
+def test_consistent_where_the_plain_ekf_is_not():
+    """The setup of test_estimation's EKF-SLAM test (robot-frame bearings, no landmarks,
+    150 s, seeds 100-109), where the plain EKF's 10-run robot NEES ends above twice its
+    99 % chi-square band: the invariant filter's stays inside the band at the start and
+    over the last 10 s, and its 95 % pose region holds the truth at least 0.90 of the
+    steps over all runs (measured 0.992: a little pessimistic here)."""
+    from test_estimation import HONEST, anees_bounds, monte_carlo
+
+    M = 10
+    data = {**HONEST, "duration_s": 150.0,
+            "odometry": {"k_left_m": 1e-6, "k_right_m": 1e-6},
+            "sensor": {**HONEST["sensor"], "bearing_frame": "robot"},
+            "estimation": {"target_accel_sigma_mps2": 0.3, "filter": "invariant_ekf"}}
+    robot = monte_carlo(M, data, first_seed=100)["nees_robot"]
+    lo, hi = anees_bounds(M, 3, 0.99)
+    avg = robot.mean(axis=0)
+    assert lo < avg[:300].mean() < hi
+    assert lo < avg[-100:].mean() < hi, avg[-100:].mean()
+    assert np.mean(robot <= chi2.ppf(0.95, 3)) >= 0.90
+
+
+FILTER_CASES = [pytest.param(f, m, id=f"{f}-{m}") for f in ("ekf", "invariant_ekf")
+                for m in ("cv", "ctrv")]
+
+
+@pytest.mark.parametrize("backend", ["ideal", "physics"])
+@pytest.mark.parametrize(("filt", "model"), FILTER_CASES)
+def test_both_filters_through_the_runner_in_both_worlds(backend, filt, model):
+    """4 s of PN on the estimate with a landmark, gating, slip-aware odometry: both
+    filters run in both worlds, deterministically, and track the truth."""
+    data = {"duration_s": 4.0, "seed": 3, "sim": {"stop_on_capture": False},
+            "target": {"x_m": 6.0, "y_m": 3.0, "theta_rad": 1.0, "maneuver": "circle"},
+            "odometry": {"slip_aware": True, "uncertainty": "se2"},
+            "estimation": {"filter": filt, "target_model": model, "guidance_uses_estimate": True,
+                           "landmarks": [{"x_m": 5.0, "y_m": -3.0}]}}
+    sc = scenario.from_dict(data)
+    a, b = runner.run(sc, backend), runner.run(sc, backend)
+    assert a.ok, a.failure
+    for col in ("est_robot_x_m", "est_target_x_m", "nees_robot", "est_robot_cov_xx_m2"):
+        np.testing.assert_array_equal(a.table[col], b.table[col])
+    m = a.metrics
+    assert m["n_landmark_accepted"] > 0 and m["n_target_accepted"] > 0
+    assert m["robot_pos_rmse_m"] < 0.1 and m["target_pos_rmse_m"] < 1.5
+    for key in ("nees_robot_mean", "nees_target_mean", "pose95_coverage_robot",
+                "dead_reckoning_coverage95"):
+        assert m[key] is not None and math.isfinite(m[key]), key
+    assert np.all(a.table["est_robot_cov_xx_m2"] > 0)
