@@ -25,7 +25,7 @@ SHORT = {
 
 def test_compare_end_to_end(tmp_path):
     # One compare for every end-to-end check: a module-scoped fixture would run once
-    # per xdist worker, and the compare (5 runs, 2 run reports, 6 figures) is the
+    # per xdist worker, and the compare (7 runs, 2 run reports, 6 figures) is the
     # costly part.
     out = tmp_path / "out"
     path = tmp_path / "short.toml"
@@ -34,7 +34,22 @@ def test_compare_end_to_end(tmp_path):
     _check_files_and_divergence(out)
     _check_attribution_chain(out)
     _check_slip_aware_and_slip(out)
+    _check_filters(out)
     _check_report(out)
+
+
+def _check_filters(out):
+    """The filter variant: the same seed through the plain EKF beside the default."""
+    data = json.loads((out / "comparison.json").read_text())
+    for world in ("ideal", "physics"):
+        assert (out / "variants" / f"{world}_ekf" / "metrics.json").is_file()
+        pair = data["filters"][world]
+        assert set(pair) == {"invariant_ekf", "ekf"}
+        assert pair["ekf"]["filter"] == "ekf" and pair["invariant_ekf"]["filter"] == "invariant_ekf"
+        variant = json.loads((out / "variants" / f"{world}_ekf" / "metrics.json").read_text())
+        assert pair["ekf"]["nees_robot_mean"] == pytest.approx(variant["nees_robot_mean"])
+    html = (out / "report.html").read_text()
+    assert "The filter: plain EKF and its remedy" in html
 
 
 def _check_files_and_divergence(out):

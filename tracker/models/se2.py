@@ -321,14 +321,41 @@ def region_points(pose, cov, probability: float = 0.95, *, n_theta: int = 24,
     return compose(np.asarray(pose, dtype=float), exp(xi))
 
 
-def footprint_area_m2(pose, cov, probability: float = 0.95, *, cell_m: float | None = None,
-                      n_samples: int = 200_000, seed: int = 0) -> float:
-    """Area (m^2) of the (x, y) footprint of the ``probability`` region (all headings).
+class Footprint:
+    """The (x, y) footprint of a pose region, rasterised (see :func:`footprint`).
+
+    Attributes:
+      origin: (2,) lower-left corner of the raster (m).
+      cell_m: cell side (m).
+      grid: (nx, ny) bool, True where the region reaches.
+    """
+
+    def __init__(self, origin: np.ndarray, cell_m: float, grid: np.ndarray):
+        self.origin, self.cell_m, self.grid = origin, cell_m, grid
+
+    @property
+    def area_m2(self) -> float:
+        return float(self.grid.sum()) * self.cell_m**2
+
+    def contains(self, xy) -> np.ndarray:
+        """(n,) bool: which of the (n, 2) points fall in a reached cell."""
+        idx = np.floor((np.asarray(xy, dtype=float) - self.origin) / self.cell_m).astype(np.int64)
+        nx, ny = self.grid.shape
+        inside = (idx[:, 0] >= 0) & (idx[:, 0] < nx) & (idx[:, 1] >= 0) & (idx[:, 1] < ny)
+        out = np.zeros(idx.shape[0], dtype=bool)
+        out[inside] = self.grid[idx[inside, 0], idx[inside, 1]]
+        return out
+
+
+def footprint(pose, cov, probability: float = 0.95, *, cell_m: float | None = None,
+              n_samples: int = 200_000, seed: int = 0) -> Footprint:
+    """The (x, y) footprint of the ``probability`` region (all headings), rasterised.
 
     The region's solid ellipsoid in xi is sampled uniformly (``n_samples`` points,
     seeded), mapped through exp, and the plane cells of side ``cell_m`` (default: 1/200
-    of the footprint's larger extent) that receive a point are counted: a raster of
-    the curved footprint, accurate to about a cell along its outline.
+    of the footprint's larger extent) that receive a point are marked: the curved
+    footprint, accurate to about a cell along its outline (a little under, where the
+    ellipsoid is thin).
     """
     from scipy.stats import chi2
 
@@ -342,5 +369,12 @@ def footprint_area_m2(pose, cov, probability: float = 0.95, *, cell_m: float | N
     xy = compose(np.asarray(pose, dtype=float), exp(xi))[:, :2]
     lo, hi = xy.min(axis=0), xy.max(axis=0)
     cell = cell_m or float(max(hi - lo)) / 200.0
-    cells = np.unique(np.floor((xy - lo) / cell).astype(np.int64), axis=0)
-    return float(cells.shape[0] * cell * cell)
+    idx = np.floor((xy - lo) / cell).astype(np.int64)
+    grid = np.zeros(tuple(idx.max(axis=0) + 1), dtype=bool)
+    grid[idx[:, 0], idx[:, 1]] = True
+    return Footprint(lo, cell, grid)
+
+
+def footprint_area_m2(pose, cov, probability: float = 0.95, **kwargs) -> float:
+    """Area (m^2) of :func:`footprint` (same arguments)."""
+    return footprint(pose, cov, probability, **kwargs).area_m2

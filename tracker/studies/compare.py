@@ -94,6 +94,14 @@ class Comparison:
 # ---- running ------------------------------------------------------------------------
 
 
+FILTERS = ("invariant_ekf", "ekf")
+
+
+def other_filter(scenario: Scenario) -> str:
+    """The filter the comparison's filter variant runs: the one the scenario does not."""
+    return "ekf" if scenario.estimation.filter != "ekf" else "invariant_ekf"
+
+
 def flipped_slip_name(scenario: Scenario) -> str:
     """Suffix of the runs with slip-aware odometry flipped relative to the scenario."""
     return "nominal_odometry" if scenario.odometry.slip_aware else "slip_aware"
@@ -138,6 +146,13 @@ def variant_scenarios(scenario: Scenario) -> dict[str, tuple[Scenario, str, str]
     out[f"ideal_{suffix}"] = (flipped, "ideal", how)
     out[f"physics_{suffix}"] = (flipped, "physics", how)
     est = scenario.estimation
+    if est.enabled:
+        other = other_filter(scenario)
+        flt = scenario_mod.with_overrides(scenario, {"estimation.filter": other},
+                                          source="compare")
+        how_f = f"estimation.filter = {other!r} (the other filter, same seed)"
+        out[f"ideal_{other}"] = (flt, "ideal", how_f)
+        out[f"physics_{other}"] = (flt, "physics", how_f)
     if est.enabled and est.guidance_uses_estimate:
         out["physics_truth_guided"] = (
             scenario_mod.with_overrides(scenario, {"estimation.guidance_uses_estimate": False},
@@ -256,6 +271,10 @@ def consistency_summary(result: RunResult) -> dict:
            "consistency_robot_n_eff": m.get("consistency_robot_n_eff"),
            "ellipse95_coverage_relative": m.get("ellipse95_coverage_relative"),
            "n_target_rejected": m.get("n_target_rejected"),
+           "filter": result.scenario.estimation.filter,
+           "pose95_coverage_robot": m.get("pose95_coverage_robot"),
+           "nees_target_mean": m.get("nees_target_mean"),
+           "state95_coverage_target": m.get("state95_coverage_target"),
            "slip_aware": result.scenario.odometry.slip_aware,
            "slip_aware_gyro_steps": m.get("slip_aware_gyro_steps"),
            "slip_aware_innovation_steps": m.get("slip_aware_innovation_steps")}
@@ -296,6 +315,12 @@ def comparison_data(comp: Comparison, how: dict[str, str]) -> dict:
         base, alt = runs[world], runs[f"{world}_{suffix}"]
         pair = {"off": alt, "on": base} if sc.odometry.slip_aware else {"off": base, "on": alt}
         on_off[world] = {k: consistency_summary(r) for k, r in pair.items()}
+    filters = {}
+    if sc.estimation.enabled:
+        other = other_filter(sc)
+        for world in ("ideal", "physics"):
+            filters[world] = {sc.estimation.filter: consistency_summary(runs[world]),
+                              other: consistency_summary(runs[f"{world}_{other}"])}
     data = {
         "scenario": sc.name,
         "seed": sc.seed,
@@ -304,6 +329,7 @@ def comparison_data(comp: Comparison, how: dict[str, str]) -> dict:
         "divergence": divergence(ideal, phys),
         "attribution": attribution(runs),
         "slip_aware_odometry": on_off,
+        "filters": filters,
         "slip": {k: slip_summary(r) for k, r in runs.items() if slip_summary(r) is not None},
         "variants": {k: {"what": how.get(k, ""), "metrics": r.metrics}
                      for k, r in runs.items() if k not in ("ideal", "physics")},
@@ -805,6 +831,27 @@ def slip_aware_table(data: dict) -> str:
     return "<table class='metrics'>" + "".join(rows) + "</table>"
 
 
+def filter_table(data: dict) -> str:
+    """Both filters, both worlds: robot and target consistency side by side."""
+    rows = ["<tr><th>world</th><th>filter</th><th>robot NEES mean (3)</th><th>95 % pose "
+            "region holds the truth</th><th>95 % ellipse coverage</th><th>target NEES mean"
+            "</th><th>95 % target region</th><th>robot RMSE</th></tr>"]
+    for world, pair in data.get("filters", {}).items():
+        for name in FILTERS:
+            if name not in pair:
+                continue
+            s = pair[name]
+            rows.append(
+                f"<tr><td>{world}</td><td>{name}</td>"
+                f"<td class='val'>{_cell(s['nees_robot_mean'])}</td>"
+                f"<td class='val'>{_pct(s.get('pose95_coverage_robot'))}</td>"
+                f"<td class='val'>{_pct(s['ellipse95_coverage_robot'])}</td>"
+                f"<td class='val'>{_cell(s.get('nees_target_mean'))}</td>"
+                f"<td class='val'>{_pct(s.get('state95_coverage_target'))}</td>"
+                f"<td class='val'>{_cell(s['robot_pos_rmse_m'], 'm')}</td></tr>")
+    return "<table class='metrics'>" + "".join(rows) + "</table>"
+
+
 def controller_table(design) -> str:
     from tracker.sinks.report import esc
 
@@ -911,6 +958,19 @@ def report_html(comp: Comparison, plots: dict[str, Path | str]) -> str:
         "(the gyro cannot see both wheels spinning alike on a straight line). It never reads "
         "the truth.</p>" + slip_aware_table(data)
         + f"<p class='sub'>{esc(consistency.ASSUMPTION)}</p>" + fig("nees")))
+    if data.get("filters"):
+        sections.append((
+            "The filter: plain EKF and its remedy",
+            "<p>The same seed through both filters (<code>[estimation] filter</code>). The "
+            "plain EKF linearises the bearing at estimates that move, and so gains "
+            "information along directions no measurement observes (the scene's rotation "
+            "and translation): its robot NEES grows past the state dimension and its "
+            "regions stop holding the truth. The right-invariant EKF "
+            "(<code>invariant_ekf</code>) uses error coordinates in which those "
+            "directions do not depend on the estimate, and propagates the odometry to "
+            "second order. Its NEES and regions are in its own error coordinates; "
+            "the ellipse column is the plotted Cartesian 95 % ellipse. One run is one "
+            "sample: the Monte Carlo figures are in the README.</p>" + filter_table(data)))
     if comp.design is not None:
         sections.append(("Wheel-speed controller",
                          "<p>The discrete PI per wheel that the physics world runs every "
