@@ -20,7 +20,7 @@ PACKAGE = Path(tracker.__file__).resolve().parent
 ALIASES = {"tracker.scenario", "tracker.odometry", "tracker.world"}
 LOOP = "tracker.core.runner"
 CORNERS = {
-    "filterpy": {"tracker.estimation.ekf"},
+    "filterpy": {"tracker.estimation.ekf", "tracker.estimation.invariant"},
     "rerun": {"tracker.sinks.rerun_sink"},
     "mujoco": {"tracker.worlds.physics", "tracker.sinks.render", "tracker.sinks.gl"},
 }

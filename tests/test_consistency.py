@@ -175,9 +175,10 @@ def test_mean_test_result_fields_and_edge_cases():
 
 def inconsistent_case(seed: int) -> scenario.Scenario:
     """Issue 14's inconsistent case: robot-frame bearings, no landmarks, a randomly
-    turning target, PN on the estimate, k = 2e-4 / 3e-4 m^2/m, 40 s."""
+    turning target, PN on the estimate, k = 2e-4 / 3e-4 m^2/m, 40 s, the plain EKF."""
     sc = short_scenario(40.0, seed, name="sweep_pn_random_target")
     return scenario.with_overrides(sc, {"sim.stop_on_capture": False,
+                                        "estimation.filter": "ekf",
                                         "odometry.k_left_m": 2e-4,
                                         "odometry.k_right_m": 3e-4}, source="test")
 
