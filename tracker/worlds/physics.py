@@ -452,6 +452,12 @@ class MujocoBackend:
         self._scenario = scenario
         self.model, self.pi_design = _compile(scenario)
         self.data = mujoco.MjData(self.model)
+        d = self.data
+        # Views of the state, kept: each attribute access of MjData builds a new array
+        # view (~1 us), and a control step reads these a dozen times.
+        self._qpos, self._qvel, self._act, self._ctrl = d.qpos, d.qvel, d.act, d.ctrl
+        self._sensordata, self._force = d.sensordata, d.actuator_force
+        self._warnings = d.warning.number
         m, phys = self.model, scenario.physics
         self._robot = _ids(m, ROBOT_PREFIX)
         self._target = _ids(m, TARGET_PREFIX)
@@ -514,19 +520,19 @@ class MujocoBackend:
         self._reference = [0.0] * 4
         self._integral = [0.0] * 4
         self._control_steps = 0
-        return self._report(0, 0, 0, self.data.sensordata.tolist())
+        return self._report(0, 0, 0, self._sensordata.tolist())
 
     def step(self, command: WheelCommand) -> BackendStep:
         m, d = self.model, self.data
         c = (command.robot.left_radps, command.robot.right_radps,
              command.target.left_radps, command.target.right_radps)
         reference = [c[k] for k in self._command_slot]
-        d.act[:] = self._carry_integrals(reference)
-        d.ctrl[:] = reference
+        self._act[:] = self._carry_integrals(reference)
+        self._ctrl[:] = reference
         mujoco.mj_step(m, d, self._n_sub)
         self._control_steps += 1
         self._check()
-        sensors = d.sensordata.tolist()
+        sensors = self._sensordata.tolist()
         ids = self._robot
         angle = (sensors[ids.encoders[0]], sensors[ids.encoders[1]])
         r = self.wheel_radius_m
@@ -560,8 +566,7 @@ class MujocoBackend:
         Returns:
           The four activations (rad) to write into ``data.act``.
         """
-        d = self.data
-        q, v, act = d.qpos.tolist(), d.qvel.tolist(), d.act.tolist()
+        q, v, act = self._qpos.tolist(), self._qvel.tolist(), self._act.tolist()
         kp, ki, lim = self._kp, self._ki, self._limit
         ratio = kp / ki
         old, integral, period = self._reference, self._integral, self._period
@@ -587,7 +592,7 @@ class MujocoBackend:
         are bad, warns and resets the state: so any warning means the run diverged.
         """
         d = self.data
-        if d.warning.number.any():
+        if any(self._warnings.tolist()):
             raised = [f"{mujoco.mjtWarning(i).name} x{n} (index {d.warning[i].lastinfo})"
                       for i, n in enumerate(d.warning.number) if n]
             t_end = self._control_steps * self._scenario.sim.control_dt_s
@@ -604,9 +609,9 @@ class MujocoBackend:
     def _report(self, left_ticks: int, right_ticks: int, n_steps: int,
                 sensors: list[float]) -> BackendStep:
         # Plain lists: indexing numpy arrays one scalar at a time costs more than this.
-        d, ids = self.data, self._robot
-        qpos = d.qpos
-        q, v, force = qpos.tolist(), d.qvel.tolist(), d.actuator_force.tolist()
+        ids = self._robot
+        qpos = self._qpos
+        q, v, force = qpos.tolist(), self._qvel.tolist(), self._force.tolist()
         slips, skids, speeds = [], [], []
         roll_rate = sensors[ids.gyro]  # chassis x, rad/s (the hub sites share its frame)
         for k in range(2):
