@@ -57,6 +57,10 @@ STAGES = (
 
 def bench_scenario(scenario, n_steps: int, *, filter_on: bool = True):
     dt = 0.02
+    estimation = {"enabled": filter_on,
+                  "landmarks": [{"x_m": 5.0, "y_m": 0.0}, {"x_m": 0.0, "y_m": 8.0}]}
+    if "filter" in getattr(scenario.EstimationConfig, "__dataclass_fields__", {}):
+        estimation["filter"] = "ekf"  # the plain EKF, in trees that have another default
     return scenario.from_dict({
         "name": "bench_ideal",
         "duration_s": n_steps * dt,
@@ -67,17 +71,8 @@ def bench_scenario(scenario, n_steps: int, *, filter_on: bool = True):
         "target": {"maneuver": "weave", "x_m": 60.0, "y_m": 40.0, "speed_mps": 0.95,
                    "theta_rad": 0.588},  # moving away from the robot
         "sensor": {"enabled": filter_on},
-        "estimation": {"enabled": filter_on,
-                       "landmarks": [{"x_m": 5.0, "y_m": 0.0}, {"x_m": 0.0, "y_m": 8.0}]},
-    } | ({"estimation": {"enabled": True, "filter": "ekf", "landmarks": [
-        {"x_m": 5.0, "y_m": 0.0}, {"x_m": 0.0, "y_m": 8.0}]}} if filter_on and _has_filter_key(
-            scenario) else {}), "bench")
-
-
-def _has_filter_key(scenario) -> bool:
-    """Whether this tree's scenarios have ``[estimation] filter`` (the plain EKF is "ekf")."""
-    fields = getattr(scenario.EstimationConfig, "__dataclass_fields__", {})
-    return "filter" in fields
+        "estimation": estimation,
+    }, "bench")
 
 
 def split(stats: pstats.Stats) -> dict[str, float]:

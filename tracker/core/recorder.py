@@ -21,6 +21,8 @@ from tracker.core.run_data import COLUMNS, batched_nees
 from tracker.core.state import BackendStep
 from tracker.models import kinematics
 
+_BLOCK_ROWS = 8192  # rows of estimate columns formed at a time at the end of a run
+
 
 class Recorder:
     """Preallocated columns for ``n_rows`` rows; rows are written in place, trimmed at the end.
@@ -116,27 +118,35 @@ class Recorder:
             c["est_robot_cov_thth_rad2"][i] = odo_cov[2, 2]
         self.n = i + 1
 
+    def _estimate_block(self, lo: int, hi: int) -> None:
+        """Rows lo:hi of the estimate columns and NEES, from the kept states and covariances."""
+        c, rows = self.cols, slice(lo, hi)
+        robot = np.column_stack([c["robot_x_m"][rows], c["robot_y_m"][rows],
+                                 c["robot_theta_rad"][rows]])
+        target = np.column_stack([c["target_x_m"][rows], c["target_y_m"][rows],
+                                  c["target_theta_rad"][rows]])
+        p = self._est.covariance_rows(lo, hi)
+        columns, errors = self._est.estimate_rows(
+            self._x[rows], p, robot, target, self._target_twist[rows, 0],
+            self._target_twist[rows, 1])
+        for name, values in columns.items():
+            c[name][rows] = values
+        if "est_rel_cov_xx_m2" not in columns:  # (a filter in its own coordinates gives them)
+            # P_TT + P_RR - P_TR - P_RT over the position blocks
+            # (tracker.estimation.consistency.relative_cov_elements, all rows at once)
+            c["est_rel_cov_xx_m2"][rows] = p[:, 3, 3] + p[:, 0, 0] - 2.0 * p[:, 3, 0]
+            c["est_rel_cov_xy_m2"][rows] = p[:, 3, 4] + p[:, 0, 1] - p[:, 3, 1] - p[:, 0, 4]
+            c["est_rel_cov_yy_m2"][rows] = p[:, 4, 4] + p[:, 1, 1] - 2.0 * p[:, 4, 1]
+        c["nees_robot"][rows] = batched_nees(errors[:, :3], p[:, :3, :3])
+        c["nees_target"][rows] = batched_nees(errors[:, 3:], p[:, 3:, 3:])
+
     def table(self) -> dict[str, np.ndarray]:
         """The finished table: NEES filled in, every column trimmed to the rows written."""
         n = self.n
         if self._est is not None:
-            c = self.cols
-            robot = np.column_stack([c["robot_x_m"][:n], c["robot_y_m"][:n],
-                                     c["robot_theta_rad"][:n]])
-            target = np.column_stack([c["target_x_m"][:n], c["target_y_m"][:n],
-                                      c["target_theta_rad"][:n]])
-            p = self._est.covariance_rows()
-            columns, errors = self._est.estimate_rows(
-                self._x[:n], p, robot, target, self._target_twist[:n, 0],
-                self._target_twist[:n, 1])
-            for name, values in columns.items():
-                c[name][:n] = values
-            if "est_rel_cov_xx_m2" not in columns:  # (a filter in its own coordinates gives them)
-                # P_TT + P_RR - P_TR - P_RT over the position blocks
-                # (tracker.estimation.consistency.relative_cov_elements, all rows at once)
-                c["est_rel_cov_xx_m2"][:n] = p[:, 3, 3] + p[:, 0, 0] - 2.0 * p[:, 3, 0]
-                c["est_rel_cov_xy_m2"][:n] = p[:, 3, 4] + p[:, 0, 1] - p[:, 3, 1] - p[:, 0, 4]
-                c["est_rel_cov_yy_m2"][:n] = p[:, 4, 4] + p[:, 1, 1] - 2.0 * p[:, 4, 1]
-            c["nees_robot"][:n] = batched_nees(errors[:, :3], p[:, :3, :3])
-            c["nees_target"][:n] = batched_nees(errors[:, 3:], p[:, 3:, 3:])
-        return {c: v[:n].copy() for c, v in self.cols.items()}
+            # In blocks of rows, so that a long run's temporaries stay small.
+            for lo in range(0, n, _BLOCK_ROWS):
+                self._estimate_block(lo, min(n, lo + _BLOCK_ROWS))
+        # (a run that used every row hands its columns over; a shorter one copies them,
+        # so the unused rows are freed)
+        return {c: v if n == v.size else v[:n].copy() for c, v in self.cols.items()}

@@ -34,6 +34,7 @@ Only this module imports filterpy.
 
 from __future__ import annotations
 
+import array
 import math
 
 import numpy as np
@@ -299,7 +300,8 @@ class JointEstimator:
         self._cv_noise: dict[int, np.ndarray] = {}
         self._anchors: list[np.ndarray] = []  # covariances the kept rows refer to
         self._checked: tuple[np.ndarray | None, bool] = (None, True)  # (last checked P, finite)
-        self._kept: list[tuple] = []  # per kept row: (anchor, steps, sum_a, sum_b, *noise)
+        # per kept row: anchor, steps, sum_a, sum_b, noise (10 doubles, 80 bytes a row)
+        self._kept = array.array("d")
         self._r_diag = (float(self._R[0, 0]), float(self._R[1, 1]))
         self._r_col = np.array(self._r_diag)
         self._identity = np.eye(n)
@@ -339,16 +341,23 @@ class JointEstimator:
         p = self._ekf.P
         if not self._anchors or self._anchors[-1] is not p:
             self._anchors.append(p)
-        self._kept.append((len(self._anchors) - 1, self._pending, self._sum_a, self._sum_b,
+        self._kept.extend((len(self._anchors) - 1, self._pending, self._sum_a, self._sum_b,
                            *self._noise))
 
-    def covariance_rows(self) -> np.ndarray:
-        """The covariances of every kept row, (n, dim_x, dim_x), all rows at once:
+    @property
+    def n_kept_rows(self) -> int:
+        """How many rows :meth:`keep_covariance_row` has kept."""
+        return len(self._kept) // 10
+
+    def covariance_rows(self, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """The covariances of kept rows ``start:stop``, (n, dim_x, dim_x), all at once:
         P = Phi P_anchor Phi^T + blockdiag(noise, Q_cv(steps dt)) (see :meth:`predict`)."""
-        if not self._kept:
+        stop = self.n_kept_rows if stop is None else stop
+        rows = np.frombuffer(self._kept, dtype=float).reshape(-1, 10)[start:stop]
+        if rows.shape[0] == 0:
             return np.empty((0, self.dim_x, self.dim_x))
-        rows = np.array(self._kept)
-        anchors = np.array(self._anchors)[rows[:, 0].astype(int)]
+        first, last = int(rows[0, 0]), int(rows[-1, 0])
+        anchors = np.array(self._anchors[first:last + 1])[rows[:, 0].astype(int) - first]
         n = rows.shape[0]
         phi = np.broadcast_to(np.eye(self.dim_x), (n, self.dim_x, self.dim_x)).copy()
         t = rows[:, 1] * self._dt

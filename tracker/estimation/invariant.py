@@ -308,11 +308,13 @@ class InvariantEstimator:
         update and restart makes a new array)."""
         self._kept.append(self._f.P)
 
-    def covariance_rows(self) -> np.ndarray:
-        """The kept covariances (n, dim_x, dim_x), in the filter's error coordinates."""
-        if not self._kept:
+    def covariance_rows(self, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """The kept covariances of rows ``start:stop`` (n, dim_x, dim_x), in the filter's
+        error coordinates."""
+        kept = self._kept[start:stop]
+        if not kept:
             return np.empty((0, self.dim_x, self.dim_x))
-        return np.array(self._kept)
+        return np.array(kept)
 
     def estimate_rows(self, x_rows: np.ndarray, p_rows: np.ndarray, robot: np.ndarray,
                       target: np.ndarray, speed_mps: np.ndarray, turn_rate_radps: np.ndarray
