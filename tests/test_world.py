@@ -245,9 +245,26 @@ def test_wheel_speed_step_in_mujoco_matches_the_pi_design():
                        .wheel_speed_left_radps for _ in range(300)])
     overshoot_pct = 100.0 * (speeds.max() - 11.0)
     settled = next(i for i in range(len(speeds)) if np.all(np.abs(speeds[i:] - 11.0) < 0.02))
-    assert overshoot_pct == pytest.approx(design.overshoot_pct, abs=1.0)
+    # Within a few percent of python-control's figures (measured: 14.56 % against the
+    # design's 14.63 %, settling 0.172 s against 0.172 s).
+    assert overshoot_pct == pytest.approx(design.overshoot_pct, rel=0.03)
     # (sample i is the sensor reading of step i: the state i physics steps after the step)
-    assert 0.002 * settled == pytest.approx(design.settling_time_s, abs=0.01)
+    assert 0.002 * settled == pytest.approx(design.settling_time_s, rel=0.03)
+
+
+def test_native_wheel_pi_anti_windup_on_a_saturated_step():
+    # 0 -> 20 rad/s at a 0.3 N m limit: the torque saturates for ~0.2 s. The integral does
+    # not wind up: the speed barely overshoots (a PI without anti-windup overshoots by
+    # several percent here), and the torque never exceeds the limit.
+    b = _backend({"physics": {"motor_torque_limit_Nm": 0.3}})
+    b.reset()
+    steps = [b.step(WheelCommand(robot=WheelSpeeds(20.0, 20.0), target=STILL))
+             for _ in range(50)]
+    speeds = np.array([s.wheel_speed_left_radps for s in steps])
+    torques = np.array([s.torque_left_Nm for s in steps])
+    assert np.sum(np.abs(torques) >= 0.3 - 1e-9) >= 5  # saturated for a while
+    assert np.all(np.abs(torques) <= 0.3 + 1e-12)
+    assert speeds.max() < 20.0 * 1.01 and abs(speeds[-1] - 20.0) < 0.05
 
 
 def test_gyro_and_wheel_speeds_report_a_spin():

@@ -20,8 +20,9 @@ the backend moves the activation so that I carries over a change of w_ref (the
 kp w_ref term is carried in it, and the first step's error is integrated with the new
 target, as the sampled PI does) and applies the anti-windup: when the step ended
 saturated with the error pushing further into saturation, I keeps its value from the
-start of the step (conditional integration, sampled at the control rate; the Python
-:class:`tracker.models.wheel_control.WheelPI` does the same every physics step).
+start of the step and is held over the next one (conditional integration, decided at
+the control rate; the Python :class:`tracker.models.wheel_control.WheelPI` decides it
+every physics step).
 Why not once per control step in Python: a PI at 50 Hz would have to be slowed from
 30 to about 8 rad/s to stay stable on a slipping wheel, whose inertia is ~5x smaller
 than the rolling one (``design_wheel_pi`` reports ``free_wheel_stable``).
@@ -527,8 +528,7 @@ class MujocoBackend:
         c = (command.robot.left_radps, command.robot.right_radps,
              command.target.left_radps, command.target.right_radps)
         reference = [c[k] for k in self._command_slot]
-        self._act[:] = self._carry_integrals(reference)
-        self._ctrl[:] = reference
+        self._act[:], self._ctrl[:] = self._carry_integrals(reference)
         mujoco.mj_step(m, d, self._n_sub)
         self._control_steps += 1
         self._check()
@@ -548,42 +548,49 @@ class MujocoBackend:
 
     # -- internals ------------------------------------------------------------------
 
-    def _carry_integrals(self, reference: list[float]) -> list[float]:
-        """Activations for the next control step: I carried over, kp w_ref added.
+    def _carry_integrals(self, reference: list[float]) -> tuple[list[float], list[float]]:
+        """Activations and their rates for the next control step.
 
         The motor torque is ki (act - q) - kp w = kp (w_ref - w) + ki I with
-        I = act - q - (kp / ki) w_ref. At the end of a control step I is read back from
-        the state and the PI's update of the next physics step is applied under the
-        new reference: if that step would start saturated with the error pushing
-        further into saturation, I keeps its value from the start of the control step
-        that just ended (conditional integration, checked once per control step; with
-        one physics step per control step it is :class:`WheelPI` exactly). The
-        returned activations hold that I under the new reference.
+        I = act - q - (kp / ki) w_ref, and d act/dt = ctrl. At the end of a control step I
+        is read back from the state and the PI's update of the next physics step is
+        applied under the new reference: if that step would start saturated with the
+        error pushing further into saturation, I keeps its value from the start of the
+        control step that just ended and is held over the next one (ctrl = the wheel's
+        speed now, so act - q moves only by what the wheel's speed changes over the step),
+        otherwise it integrates (ctrl = w_ref): conditional integration, decided once per
+        control step (unsaturated, with one physics step per control step, it is
+        :class:`WheelPI` exactly; a saturated 0 -> 20 rad/s step overshoots 0.003 % with
+        10 physics steps per control step, 0.11 % with one, WheelPI's 0.15 %).
 
         Args:
           reference: the four wheel-speed targets (rad/s), in actuator order.
 
         Returns:
-          The four activations (rad) to write into ``data.act``.
+          The four activations (rad) for ``data.act`` and rates (rad/s) for ``data.ctrl``.
         """
         q, v, act = self._qpos.tolist(), self._qvel.tolist(), self._act.tolist()
         kp, ki, lim = self._kp, self._ki, self._limit
         ratio = kp / ki
         old, integral, period = self._reference, self._integral, self._period
-        out = []
+        out, rates = [], []
         for i in range(4):
             angle, target = q[self._qpos_adr[i]], reference[i]
-            e = target - v[self._dofs[i]]
+            speed = v[self._dofs[i]]
+            e = target - speed
             # The integral the state holds, with the last physics step's error
             # period * (old - w) taken under the new target, as the sampled PI
             # integrates the error of the step it computes.
             candidate = act[i] - angle - ratio * old[i] + period * (target - old[i])
             u = kp * e + ki * candidate
-            if not ((u > lim and e > 0.0) or (u < -lim and e < 0.0)):
+            if (u > lim and e > 0.0) or (u < -lim and e < 0.0):
+                rates.append(speed)
+            else:
                 integral[i] = candidate
+                rates.append(target)
             out.append(angle + integral[i] + ratio * target)
         self._reference = reference
-        return out
+        return out, rates
 
     def _check(self) -> None:
         """Raise if MuJoCo warned since reset.
