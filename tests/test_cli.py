@@ -184,3 +184,20 @@ def test_console_entry_point_exit_codes(tmp_path):
     assert "robot.wheelbase_m = -0.3: must be >= 0.01 (allowed: a finite number >= 0.01" \
         in proc.stderr
     assert "Traceback" not in proc.stderr and not (tmp_path / "o").exists()
+
+
+def test_diverged_physics_run_exits_1_with_the_tools_message_alone(tmp_path, capfd, monkeypatch):
+    # MuJoCo's own "WARNING: Nan, Inf or huge value ..." goes to the C stderr (capfd sees
+    # it); the tool's message names the warning, the time and the settings instead.
+    pytest.importorskip("tracker.worlds.physics")
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "wild.toml"
+    path.write_text('name = "wild"\nduration_s = 0.5\n[robot]\nspeed_mps = 1e9\n'
+                    "max_turn_rate_radps = 1e9\n[physics]\nmotor_torque_limit_Nm = 1e9\n")
+    code = cli.main(["run", str(path), "--backend", "physics", "--out", str(tmp_path / "out")])
+    out, err = capfd.readouterr()
+    assert code == 1
+    assert "physics diverged" in err and "mjWARN_BADQACC" in err
+    assert "WARNING" not in err and "WARNING" not in out
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    capfd.readouterr()

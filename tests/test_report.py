@@ -24,7 +24,8 @@ from tracker.worlds.backend import IdealBackend, SimulationError
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-BASE_PLOTS = ("trajectory", "range", "errors", "consistency", "relative", "drift")
+BASE_PLOTS = ("capture_geometry", "trajectory", "range", "errors", "consistency", "relative",
+              "drift")
 
 
 def _scenario(**over) -> scenario.Scenario:
@@ -324,7 +325,19 @@ def test_zoom_inset_only_when_robot_ellipses_are_too_small_to_see(captured_run):
     assert len(small.axes) == 1 and len(small.axes[0].child_axes) == 1
     inset = small.axes[0].child_axes[0]
     assert sum(type(p) is Ellipse for p in inset.patches) == 1
-    assert "zoom" in inset.get_title()
+    # the stated zoom is the real one: metres per pixel of the main axes over the inset's
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(small).draw()
+    main = small.axes[0]
+
+    def px_per_m(a):
+        (x0, _), (x1, _) = a.transData.transform([(0.0, 0.0), (1.0, 0.0)])
+        return x1 - x0
+
+    stated = float(inset.get_title().rsplit("×", 1)[1])
+    assert px_per_m(inset) / px_per_m(main) == pytest.approx(stated, rel=0.1)
+    assert stated >= report.MIN_ZOOM
     large = report.figure_trajectory(with_cov_scale(1.0e2))
     assert not large.axes[0].child_axes
 

@@ -239,6 +239,10 @@ def cmd_run(args) -> int:
         return stop.exit_code
     if not sinks_ok:
         return EXIT_FAILED
+    if video_cfg is not None or args.rrd:
+        from tracker.sinks import report
+
+        report.write_run_report(result, out, reuse_plots=True)  # now with the video and rrd
     if result.failure:
         print(f"error: run failed: {result.failure} (files keep every step up to it)",
               file=sys.stderr)

@@ -16,22 +16,19 @@ import math
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from tracker.sinks import html, plotting
 
 BEARING_KEY = "target.bearing_rad"
 HEADING_KEY = "target.theta_rad"
 MAX_PANELS = 16
 
 
-def _fmt(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        return f"{v:g}"
-    return str(v)
+_fmt = html.fmt_key_value  # a key's value as on --vary: 0.5, 3, true
 
 
 def _label(key: str, value) -> str:
@@ -76,7 +73,7 @@ def plot_polar_maps(summary: dict, plots: Path) -> list[Path]:
         n = len(facets)
         cols = min(n, 4)
         nrows = math.ceil(n / cols)
-        fig = plt.figure(figsize=(3.9 * cols + 0.8, 4.4 * nrows))
+        fig = Figure(figsize=(3.9 * cols + 0.8, 4.4 * nrows))
         values = []
         cells = {}
         for f, (backend, combo) in enumerate(facets):
@@ -101,10 +98,10 @@ def plot_polar_maps(summary: dict, plots: Path) -> list[Path]:
                     values.append(z)
         finite = [v for v in values if math.isfinite(v)]
         if what.startswith("capture probability"):
-            norm, cmap = plt.Normalize(0.0, 1.0), plt.get_cmap("viridis")
+            norm, cmap = Normalize(0.0, 1.0), matplotlib.colormaps["viridis"]
         else:
             lo, hi = (min(finite), max(finite)) if finite else (0.0, 1.0)
-            norm, cmap = plt.Normalize(lo, hi if hi > lo else lo + 1.0), plt.get_cmap("magma_r")
+            norm, cmap = Normalize(lo, hi if hi > lo else lo + 1.0), matplotlib.colormaps["magma_r"]
         for f, (backend, combo) in enumerate(facets):
             ax = fig.add_subplot(nrows, cols, f + 1, projection="polar")
             for ring, vr in enumerate(rings):
@@ -133,14 +130,11 @@ def plot_polar_maps(summary: dict, plots: Path) -> list[Path]:
             extra = "\n".join(_label(keys[i], v) for i, v in zip(others, combo, strict=True))
             ax.set_title(f"[{backend}]\n{extra}", fontsize=8.5, pad=14)
         fig.subplots_adjust(left=0.03, right=0.86, wspace=0.5, hspace=0.55, top=0.8)
-        sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
+        sm = ScalarMappable(norm=norm, cmap=cmap)
         fig.colorbar(sm, cax=fig.add_axes((0.9, 0.15, 0.015, 0.6)), label=what)
         rings_said = (f"rings: target heading ({HEADING_KEY}, inner to outer; arrows point it)"
                       if ir is not None else "")
         fig.suptitle(f"{what} over the initial bearing of the target ({BEARING_KEY}, robot "
                      f"at the centre heading 0°); {rings_said}; grey: no capture", fontsize=9.5)
-        path = plots / fname
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        out.append(path)
+        out.append(plotting.save_png(fig, plots / fname))
     return out

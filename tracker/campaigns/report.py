@@ -9,43 +9,24 @@ key varies; capture-time box plots; Bar-Shalom NEES band plots for robot and tar
 
 from __future__ import annotations
 
-import base64
-import html
 import itertools
 import math
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+from scipy.stats import t as student_t
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter  # noqa: E402
-
-from tracker.campaigns.polar import plot_polar_maps  # noqa: E402
-from tracker.core import safe_io  # noqa: E402
-from tracker.estimation.consistency import ASSUMPTION  # noqa: E402
+from tracker.campaigns.polar import plot_polar_maps
+from tracker.core import safe_io
+from tracker.estimation.consistency import ASSUMPTION
+from tracker.sinks import html, plotting
 
 MAX_FACETS = 8
 MAX_NEES_PANELS = 12
-PAGE_CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
-            "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 6px;"
-            "font-size:90%}th{background:#eee}code{background:#f3f3f3}")
-
-
-def embed_png(path: Path) -> str:
-    """An <img> with the PNG inline (the report is one self-contained file)."""
-    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
-    alt = html.escape(Path(path).stem)
-    return f'<img alt="{alt}" src="data:image/png;base64,{data}" style="max-width:100%">'
-
-
-def _fmt(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        return f"{v:g}"
-    return str(v)
+embed_png = html.embed_png
+_fmt = html.fmt_key_value  # a key's value as on --vary: 0.5, 3, true
 
 
 def _cell_label(values: dict) -> str:
@@ -54,10 +35,15 @@ def _cell_label(values: dict) -> str:
 
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
-    with safe_io.atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
-    plt.close(fig)
-    return path
+    return plotting.save_png(fig, path)
+
+
+def mean_interval(d: dict | None, probability: float = 0.95) -> tuple[float, float] | None:
+    """Student-t interval of the mean of a ``distribution`` (n, mean, std); None if n < 2."""
+    if not d or d.get("n", 0) < 2:
+        return None
+    half = float(student_t.ppf(0.5 + 0.5 * probability, d["n"] - 1)) * d["std"] / math.sqrt(d["n"])
+    return d["mean"] - half, d["mean"] + half
 
 
 def _index(summary: dict) -> dict:
@@ -89,7 +75,7 @@ def plot_maps(summary: dict, plots: Path) -> list[Path]:
         n = len(facets)
         cols = min(n, 2)
         rows = math.ceil(n / cols)
-        fig, grid = plt.subplots(rows, cols, figsize=(6.2 * cols, 4.6 * rows), squeeze=False)
+        fig, grid = plotting.grid_figure(6.2 * cols, 4.6 * rows, rows, cols)
         for f, (backend, combo) in enumerate(facets):
             ax = grid[f // cols][f % cols]
             z = np.full((len(ay["values"]), len(ax_["values"])), np.nan)
@@ -112,13 +98,16 @@ def plot_maps(summary: dict, plots: Path) -> list[Path]:
                     else:
                         z[r, c] = _mean_capture_time(cell)
                         d = cell.get("capture_time_s")
-                        text[r][c] = (f"{z[r, c]:.1f}\nmedian {d['q50']:.1f}" if d
-                                      else "no capture")
+                        ci = mean_interval(d)
+                        text[r][c] = ("no capture" if not d else
+                                      f"{z[r, c]:.1f}" + (f" ± {0.5 * (ci[1] - ci[0]):.1f}"
+                                                          if ci else "")
+                                      + f"\nIQR {d['q25']:.1f}–{d['q75']:.1f}")
             if what.startswith("capture probability"):
                 im = ax.imshow(z, origin="lower", cmap="viridis", vmin=0.0, vmax=1.0,
                                aspect="auto")
             else:
-                cmap = plt.get_cmap("magma_r").with_extremes(bad="#dddddd")
+                cmap = matplotlib.colormaps["magma_r"].with_extremes(bad="#dddddd")
                 im = ax.imshow(np.ma.masked_invalid(z), origin="lower", cmap=cmap, aspect="auto")
             fig.colorbar(im, ax=ax, label=what)
             finite = z[np.isfinite(z)]
@@ -143,11 +132,21 @@ def plot_maps(summary: dict, plots: Path) -> list[Path]:
 
 
 def plot_curves(summary: dict, plots: Path, i_axis: int | None) -> list[Path]:
-    """One varied key (or none): capture probability and time against it."""
+    """One varied key (or none): capture probability and time against it, every point
+    with its interval.
+
+    Capture probability with its Wilson 95 % interval; capture time as the mean with
+    its Student-t 95 % interval (thin bar) over the interquartile range of the trials
+    (thick bar), on an axis from 0 that holds every cell's 5-95 % range: a difference
+    between means inside the spread of the trials does not read as a slope.
+    """
     cells = summary["cells"]
     backends = list(dict.fromkeys(c["backend"] for c in cells))
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
-    for b in backends:
+    fig, grid = plotting.grid_figure(11, 4, 1, 2)
+    a1, a2 = grid[0]
+    top = 0.0
+    offsets = np.linspace(-0.12, 0.12, len(backends)) if len(backends) > 1 else [0.0]
+    for b, dx in zip(backends, offsets, strict=True):
         cs = [c for c in cells if c["backend"] == b]
         if i_axis is None:
             labels = [b]
@@ -161,15 +160,30 @@ def plot_curves(summary: dict, plots: Path, i_axis: int | None) -> list[Path]:
         hi = np.array([c["capture"]["wilson95"][1] for c in cs])
         # Error bars as distances, never negative (an empty cell has p = nan: no bar).
         yerr = np.clip(np.vstack([p - lo, hi - p]), 0.0, None)
-        a1.errorbar(x, p, yerr=yerr, marker="o", capsize=4, label=b)
+        line = a1.errorbar(x + dx, p, yerr=yerr, marker="o", capsize=4, label=b)
+        color = line[0].get_color()
+        dists = [c.get("capture_time_s") for c in cs]
         t = np.array([_mean_capture_time(c) for c in cs])
-        a2.plot(x, t, marker="o", label=b)
+        cis = [mean_interval(d) for d in dists]
+        t_err = np.array([[m - ci[0], ci[1] - m] if ci else [np.nan, np.nan]
+                          for m, ci in zip(t, cis, strict=True)]).T.reshape(2, -1)
+        q25 = np.array([d["q25"] if d else np.nan for d in dists])
+        q75 = np.array([d["q75"] if d else np.nan for d in dists])
+        a2.vlines(x + dx, q25, q75, color=color, lw=7, alpha=0.3,
+                  label=f"{b}: interquartile range of the trials")
+        a2.errorbar(x + dx, t, yerr=t_err, marker="o", capsize=4, color=color, ls="-",
+                    label=f"{b}: mean, 95 % interval of the mean")
+        top = max([top] + [d["q95"] for d in dists if d])
         a1.set_xticks(x, labels)
         a2.set_xticks(x, labels)
     xlabel = summary["axes"][i_axis]["key"] if i_axis is not None else ""
     a1.set(ylim=(-0.02, 1.02), ylabel="capture probability (Wilson 95 %)", xlabel=xlabel)
-    a2.set(ylabel="mean capture time (s)", xlabel=xlabel)
+    a2.set(ylim=(0.0, 1.08 * top if top > 0 else 1.0), ylabel="capture time (s)",
+           xlabel=xlabel)
+    for ax in (a1, a2):
+        plotting.style_axes(ax)
     a1.legend(fontsize=8)
+    a2.legend(fontsize=7, loc="lower right")
     return [_save(fig, plots / "capture_probability.png")]
 
 
@@ -177,7 +191,8 @@ def plot_capture_times(summary: dict, plots: Path) -> Path | None:
     cells = [c for c in summary["cells"] if c.get("capture_time_s")]
     if not cells:
         return None
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(cells) + 2), 4))
+    fig, grid = plotting.grid_figure(min(max(6.0, 0.9 * len(cells) + 2), 12.5), 4, 1, 1)
+    ax = grid[0, 0]
     stats = [{"med": c["capture_time_s"]["q50"], "q1": c["capture_time_s"]["q25"],
               "q3": c["capture_time_s"]["q75"], "whislo": c["capture_time_s"]["q05"],
               "whishi": c["capture_time_s"]["q95"], "mean": c["capture_time_s"]["mean"],
@@ -195,7 +210,7 @@ def plot_nees(summary: dict, plots: Path, who: str) -> Path | None:
         return None
     cols = min(3, len(cells))
     rows = math.ceil(len(cells) / cols)
-    fig, grid = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.2 * rows), squeeze=False)
+    fig, grid = plotting.grid_figure(4.2 * cols, 3.2 * rows, rows, cols)
     for f, c in enumerate(cells):
         ax = grid[f // cols][f % cols]
         d = c["nees"][who]
@@ -269,22 +284,22 @@ def answers(summary: dict) -> list[str]:
         never = [c for c in cs if c["capture"]["n"] and c["capture"]["wilson95"][1] <= 0.1]
         best = sorted((c for c in cs if c.get("capture_time_s")),
                       key=lambda c: (-(c["capture"]["probability"] or 0), c["capture_time_s"]["q50"]))
-        line = [f"<b>{html.escape(b)} world.</b>"]
-        names = "; ".join(html.escape(_cell_label(c["values"])) for c in likely)
+        line = [f"<b>{html.esc(b)} world.</b>"]
+        names = "; ".join(html.esc(_cell_label(c["values"])) for c in likely)
         where = f"all {len(cs)} cells" if len(likely) == len(cs) else f"{len(likely)} of {len(cs)} cells"
         line.append(f"Capture probability ≥ 0.9 in {where}"
                     + (f" ({names})" if likely and len(likely) <= 8 and len(likely) < len(cs) else "")
                     + f", {len(sure)} of them with the Wilson 95 % lower bound ≥ 0.9 too.")
         if never:
             line.append("Practically never (upper bound ≤ 0.1): "
-                        + "; ".join(html.escape(_cell_label(c["values"])) for c in never) + ".")
+                        + "; ".join(html.esc(_cell_label(c["values"])) for c in never) + ".")
         if best:
             c = best[0]
-            line.append(f"Best: {html.escape(_cell_label(c['values']))}, P = {_ci(c)}, median "
+            line.append(f"Best: {html.esc(_cell_label(c['values']))}, P = {_ci(c)}, median "
                         f"capture {c['capture_time_s']['q50']:.2f} s.")
             fast = min(best, key=lambda c: c["capture_time_s"]["q50"])
             if fast is not c:
-                line.append(f"Fastest median capture: {html.escape(_cell_label(fast['values']))} "
+                line.append(f"Fastest median capture: {html.esc(_cell_label(fast['values']))} "
                             f"({fast['capture_time_s']['q50']:.2f} s, P = {_ci(fast)}).")
         for who in ("robot", "target"):
             ds = [c["nees"].get(who) for c in cs if c["nees"].get(who)]
@@ -292,7 +307,7 @@ def answers(summary: dict) -> list[str]:
                 verdicts = {v: sum(d["verdict"] == v for d in ds)
                             for v in ("honest", "optimistic", "pessimistic")}
                 said = ", ".join(f"{n} {v}" for v, n in verdicts.items() if n)
-                honest = [html.escape(_cell_label(c["values"])) for c in cs
+                honest = [html.esc(_cell_label(c["values"])) for c in cs
                           if c["nees"].get(who) and c["nees"][who]["verdict"] == "honest"]
                 line.append(f"{who.capitalize()} filter (averaged NEES vs χ² band): {said} "
                             f"of {len(ds)} cells"
@@ -333,13 +348,13 @@ def outcome_totals(summary: dict) -> str:
                     tot[o] = tot.get(o, 0) + n
         if tot.get("collided"):
             said = ", ".join(f"{n} {o}" for o, n in tot.items() if n)
-            lines.append(f"<b>{html.escape(b)} world</b>, outcomes of all trials: {said}.")
+            lines.append(f"<b>{html.esc(b)} world</b>, outcomes of all trials: {said}.")
     return "".join(f"<p>{line}</p>" for line in lines)
 
 
 def cells_table(summary: dict) -> str:
     keys = [a["key"] for a in summary["axes"]]
-    head = "".join(f"<th>{html.escape(k)}</th>" for k in keys) + (
+    head = "".join(f"<th>{html.esc(k)}</th>" for k in keys) + (
         "<th>backend</th><th>n</th><th>failed</th><th>outcomes</th>"
         "<th>P(capture) [Wilson 95 %]</th>"
         "<th>capture time s, median [IQR]</th><th>miss distance m, median [IQR]</th>"
@@ -352,7 +367,7 @@ def cells_table(summary: dict) -> str:
         tds = [_fmt(c["values"][k]) for k in keys] + [
             c["backend"], str(c["n_trials"]), str(c["n_failed"]), _outcomes(c), _ci(c),
             _dist(c.get("capture_time_s")), _dist(c.get("min_range_m"))]
-        cells = "".join(f"<td>{html.escape(t)}</td>" for t in tds)
+        cells = "".join(f"<td class='num'>{html.esc(t)}</td>" for t in tds)
         cells += f"<td>{_nees_cell(c['nees'].get('robot'))}</td>"
         cells += f"<td>{_nees_cell(c['nees'].get('target'))}</td>"
         cells += f"<td>{_verdict_cell(c.get('verdicts', {}).get('robot'))}</td>"
@@ -360,7 +375,7 @@ def cells_table(summary: dict) -> str:
             "mean_ellipse95_coverage_robot", "mean_ellipse95_coverage_target",
             "mean_robot_pos_rmse_m", "mean_target_pos_rmse_m"))
         body.append(f"<tr>{cells}</tr>")
-    return (f"<table><tr>{head}</tr>{''.join(body)}</table>")
+    return f"<table class='wide'><tr>{head}</tr>{''.join(body)}</table>"
 
 
 def write_sweep_report(summary: dict, out_dir: str | Path) -> Path:
@@ -376,41 +391,45 @@ def write_sweep_report(summary: dict, out_dir: str | Path) -> Path:
     run = summary.get("run", {})
     status = ("complete" if summary["complete"] else
               "<b style='color:#b00'>incomplete</b> (run the same command again to resume)")
-    vary = "; ".join(f"{html.escape(k)} = {', '.join(_fmt(v) for v in vs)}"
+    vary = "; ".join(f"{html.esc(k)} = {', '.join(_fmt(v) for v in vs)}"
                      for k, vs in camp["vary"].items()) or "nothing (the base scenario only)"
     speed = (f" Last run: {run['trials_run']} trials in {run['wall_time_s']:.1f} s "
-             f"({run['trials_per_s']:.2f} trials/s, {html.escape(str(run['executor']))})."
+             f"({run['trials_per_s']:.2f} trials/s, {html.esc(str(run['executor']))})."
              if run.get("trials_run") else "")
     img = "".join
-    doc = (
-        "<!doctype html><html><head><meta charset='utf-8'>"
-        f"<title>sweep: {html.escape(camp['scenario_name'])}</title><style>{PAGE_CSS}"
-        "</style></head><body>"
-        f"<h1>Sweep of {html.escape(camp['scenario_name'])}</h1>"
-        f"<p>Varied: {vary}. {camp['trials']} trials per cell, backends "
-        f"{', '.join(camp['backends'])}. {summary['n_trials_done']} of "
-        f"{camp['n_trials_planned']} trials done, {summary['n_failed']} failed; {status}.{speed}</p>"
-        "<h2>Answers</h2>" + "".join(f"<p>{a}</p>" for a in answers(summary)) +
-        outcome_totals(summary) +
-        "<h2>Capture maps</h2>" + img(f"<p>{embed_png(p)}</p>" for p in maps) +
-        (f"<h2>Capture time</h2><p>{embed_png(times)}</p>" if times else "") +
-        "<h2>Cells</h2>" + cells_table(summary) +
-        "<h2>Filter consistency (Bar-Shalom averaged NEES)</h2>"
-        "<p>Averaged over the trials still running at each step, against the two-sided 95 % "
-        "χ² band for that many trials. Above the band: the filter claims more certainty than "
-        "it has (optimistic); below: pessimistic. The band assumes independent trials with "
-        "Gaussian errors (each NEES χ²-distributed); where errors are skewed (dead reckoning "
-        "with no absolute reference) it is too narrow.</p>"
-        f"<p>The cells table also gives, per cell, how the trials' single-run verdicts fell "
-        f"(the test the run report and <code>compare</code> print). "
-        f"{html.escape(ASSUMPTION)}</p>"
-        + img(f"<p>{embed_png(p)}</p>" for p in nees) +
-        "<h2>Definitions</h2><table>" +
-        "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>"
-                for k, v in summary["definitions"].items()) +
-        f"<tr><td>seed rule</td><td>{html.escape(camp['seed_rule'])}</td></tr></table>"
-        "<p>Numbers: <code>summary.json</code>; one row per trial: <code>results.parquet</code>; "
-        "base scenario: <code>scenario.toml</code>.</p></body></html>")
+    intro = (f"<p>Varied: {vary}. {camp['trials']} trials per cell, backends "
+             f"{', '.join(camp['backends'])}. {summary['n_trials_done']} of "
+             f"{camp['n_trials_planned']} trials done, {summary['n_failed']} failed; "
+             f"{status}.{speed}</p>")
+    sections = [
+        ("Answers", "".join(f"<p>{a}</p>" for a in answers(summary)) + outcome_totals(summary)),
+        ("Capture", img(f"<figure>{embed_png(p)}</figure>" for p in maps)
+         + "<p class='sub'>Capture probability with its Wilson 95 % interval; capture time as "
+         "the mean with the Student-t 95 % interval of the mean, over the interquartile "
+         "range of the trials.</p>"),
+    ]
+    if times:
+        sections.append(("Capture time", f"<figure>{embed_png(times)}</figure>"))
+    sections += [
+        ("Cells", cells_table(summary)),
+        ("Filter consistency",
+         "<p>Bar-Shalom's averaged NEES, over the trials still running at each step, against "
+         "the two-sided 95 % χ² band for that many trials. Above the band: the filter claims "
+         "more certainty than it has (optimistic); below: pessimistic. The band assumes "
+         "independent trials with Gaussian errors (each NEES χ²-distributed); where errors are "
+         "skewed (dead reckoning with no absolute reference) it is too narrow.</p>"
+         "<p>The cells table also gives, per cell, how the trials' single-run verdicts fell "
+         "(the test the run report and <code>compare</code> print). "
+         f"{html.esc(ASSUMPTION)}</p>"
+         + img(f"<figure>{embed_png(p)}</figure>" for p in nees)),
+        ("Definitions", "<table>" + "".join(
+            f"<tr><td>{html.esc(k)}</td><td>{html.esc(v)}</td></tr>"
+            for k, v in summary["definitions"].items())
+         + f"<tr><td>seed rule</td><td>{html.esc(camp['seed_rule'])}</td></tr></table>"
+         "<p>Numbers: <code>summary.json</code>; one row per trial: "
+         "<code>results.parquet</code>; base scenario: <code>scenario.toml</code>.</p>"),
+    ]
+    doc = html.page(f"Sweep of {camp['scenario_name']}", sections, intro=intro)
     path = out_dir / "report.html"
     safe_io.write_text(path, doc)
     return path

@@ -61,9 +61,12 @@ def grid_figure(width_in: float, height_in: float, nrows: int, ncols: int,
 
 
 def save_png(fig: Figure, path: str | Path, *, dpi: int = DPI) -> Path:
-    """Write ``fig`` as a PNG on a white background; returns the path."""
+    """Write ``fig`` as a PNG on a white background, atomically; returns the path."""
+    from tracker.core import safe_io
+
     path = Path(path)
-    fig.savefig(path, dpi=dpi, facecolor="white")
+    with safe_io.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi, facecolor="white")
     return path
 
 
@@ -166,3 +169,14 @@ def draw_world(ax, scenario, backend: str, bounds: tuple[float, float, float, fl
     draw_patches(ax, patches_in(scenario, backend), scenario.physics.floor_friction, bounds)
     if obstacles is not None:
         obstacles(ax)
+
+
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float],
+             layout: str | None = None, **kwargs) -> tuple[Figure, object]:
+    """pyplot.subplots' signature on a bare Figure: (figure, axes or array of axes).
+
+    ``kwargs`` go to :meth:`matplotlib.figure.Figure.subplots` (``gridspec_kw``,
+    ``sharex``, ``squeeze`` ...); nothing is registered with pyplot.
+    """
+    fig = Figure(figsize=figsize, layout=layout)
+    return fig, fig.subplots(nrows, ncols, **kwargs)

@@ -23,8 +23,6 @@ global state), so this module can be used from threads and never opens a window.
 
 from __future__ import annotations
 
-import base64
-import html
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -42,7 +40,7 @@ from tracker.core.state import wrap_angle_array
 from tracker.estimation import consistency
 from tracker.estimation.consistency import chi2_interval, nees_bounds  # noqa: F401  (re-exported)
 from tracker.estimation.ekf import error_ellipse
-from tracker.sinks import obstacle_art, overlay, plotting
+from tracker.sinks import html, obstacle_art, overlay, plotting
 
 #: Probability of every bound, band and ellipse in the report.
 PROBABILITY = 0.95
@@ -50,6 +48,10 @@ PROBABILITY = 0.95
 N_ELLIPSES = 18
 #: About this many dead-reckoning regions on the trajectory plot.
 N_REGIONS = 6
+#: The robot zoom inset is drawn only if it magnifies at least this much.
+MIN_ZOOM = 2.0
+#: Velocity arrows of the capture-geometry figure show this many seconds of travel.
+ARROW_S = 2.0
 #: Length of the moving window of the NEES/NIS averages, seconds.
 WINDOW_S = 2.0
 DPI = plotting.DPI
@@ -758,7 +760,17 @@ def add_robot_zoom(ax, result: RunResult, loc: str, *, probability: float = PROB
     ex, ey = t["est_robot_x_m"][i], t["est_robot_y_m"][i]
     half = max(1.25 * a, 1.25 * math.hypot(tx - ex, ty - ey), 1e-3)
     cx, cy = 0.5 * (tx + ex), 0.5 * (ty + ey)
-    ins = ax.inset_axes(list(_INSETS[loc]))
+    box = _INSETS[loc]
+    # the inset's real magnification: inches per metre inside it over the main axes'; an
+    # equal-aspect inset is as wide as the shorter side of its box
+    pos = ax.get_position()
+    fw, fh = ax.figure.get_size_inches()
+    ax_w, ax_h = pos.width * fw, pos.height * fh
+    side_in = min(box[2] * ax_w, box[3] * ax_h)
+    magnification = (side_in / (2 * half)) / (ax_w / view)
+    if magnification < MIN_ZOOM:
+        return None
+    ins = ax.inset_axes(list(box))
     ins.plot(t["robot_x_m"], t["robot_y_m"], color=palette.robot, lw=1.6)
     ins.plot(t["est_robot_x_m"], t["est_robot_y_m"], color=palette.robot, lw=1.1, ls="--")
     ins.plot(t["odo_x_m"], t["odo_y_m"], color=palette.odometry, lw=1.2, ls=(0, (1, 1.5)))
@@ -772,8 +784,7 @@ def add_robot_zoom(ax, result: RunResult, loc: str, *, probability: float = PROB
     ins.set_aspect("equal", adjustable="box")
     ins.tick_params(labelsize=7)
     ins.locator_params(nbins=4)
-    ins.set_title(f"robot at t = {t['t_s'][i]:.1f} s, zoom ×{view / (2 * half):.0f}",
-                  fontsize=7.5)
+    ins.set_title(f"robot at t = {t['t_s'][i]:.1f} s, zoom ×{magnification:.0f}", fontsize=7.5)
     ins.set_facecolor("#fbfbfb")
     ax.indicate_inset_zoom(ins, edgecolor="#555555", alpha=0.6)
     return ins
@@ -791,6 +802,82 @@ def figure_trajectory(result: RunResult) -> Figure:
     handles, labels = ax.get_legend_handles_labels()
     ax.legend(handles, labels, fontsize=8, loc=corners[0], framealpha=0.9, ncol=2)
     add_robot_zoom(ax, result, corners[1])
+    return fig
+
+
+def initial_heading_command(result: RunResult) -> float | None:
+    """The heading the guidance law asks for at t = 0 (rad), or None (rate law, no rows).
+
+    Linear law θ = Nψ + c and pursuit θ = ψ, with ψ the true line of sight of row 0
+    (where the estimate starts, too).
+    """
+    t, g = result.table, result.scenario.guidance
+    if g.law == "rate" or not t["t_s"].size or not np.isfinite(t["los_rad"][0]):
+        return None
+    psi = float(t["los_rad"][0])
+    return psi if g.law == "pursuit" else g.N * psi + g.c_rad
+
+
+def figure_capture_geometry(result: RunResult, *, title: str | None = None) -> Figure:
+    """The start of the chase: poses, velocity vectors, line of sight, the first command.
+
+    Robot and target at t = 0 with their velocity vectors (drawn as the distance each
+    covers in ``ARROW_S`` seconds), the line of sight and its angle ψ, the heading the
+    guidance law commands at once, the capture circle, and the world's patches.
+    """
+    t, sc = result.table, result.scenario
+    rx, ry, rth = (float(t[c][0]) for c in ("robot_x_m", "robot_y_m", "robot_theta_rad"))
+    tx, ty, tth = (float(t[c][0]) for c in ("target_x_m", "target_y_m", "target_theta_rad"))
+    vr, vt = sc.robot.speed_mps, sc.target.speed_mps
+    r0 = math.hypot(tx - rx, ty - ry)
+    arrow_s = ARROW_S
+    # view: both bodies, their arrows and the capture circle, with a margin
+    xs = [rx, tx, rx + vr * arrow_s * math.cos(rth), tx + vt * arrow_s * math.cos(tth)]
+    ys = [ry, ty, ry + vr * arrow_s * math.sin(rth), ty + vt * arrow_s * math.sin(tth)]
+    pad = max(0.15 * max(max(xs) - min(xs), max(ys) - min(ys)), 2 * sc.sim.capture_radius_m, 0.5)
+    bounds = (min(xs) - pad, max(xs) + pad, min(ys) - pad, max(ys) + pad)
+    # axes 5.4 in wide, as tall as the scene's aspect asks (within 2.4-6 in); legend right
+    width_in, axes_w = 9.5, 5.4
+    axes_h = min(max(axes_w * (bounds[3] - bounds[2]) / (bounds[1] - bounds[0]), 2.4), 6.0)
+    fig = Figure(figsize=(width_in, axes_h + 0.9))
+    ax = fig.add_axes([0.7 / width_in, 0.5 / (axes_h + 0.9), axes_w / width_in,
+                       axes_h / (axes_h + 0.9)])
+    plotting.draw_world(ax, sc, result.backend, bounds)
+    ax.plot([rx, tx], [ry, ty], color="#1b7a3a", lw=1.2, ls="--",
+            label=f"line of sight, r₀ = {r0:.2f} m, ψ₀ = {math.degrees(math.atan2(ty - ry, tx - rx)):.1f}°")
+    for (x, y, th, v, color, who) in ((rx, ry, rth, vr, DEFAULT_PALETTE.robot, "robot"),
+                                      (tx, ty, tth, vt, DEFAULT_PALETTE.target, "target")):
+        ax.plot([x], [y], "o", color=color, ms=9, mfc="white", mew=2, zorder=6)
+        if v > 0:
+            ax.annotate("", xy=(x + v * arrow_s * math.cos(th), y + v * arrow_s * math.sin(th)),
+                        xytext=(x, y), zorder=5,
+                        arrowprops=dict(arrowstyle="-|>", color=color, lw=2.0, mutation_scale=16))
+        ax.plot([], [], color=color, lw=2.0,
+                label=f"{who}: {v:g} m/s at {math.degrees(th):.0f}° "
+                      f"(arrow: {arrow_s:g} s of travel)")
+    cmd = initial_heading_command(result)
+    if cmd is not None:
+        length = 0.6 * max(vr * arrow_s, 0.25 * r0)
+        ax.annotate("", xy=(rx + length * math.cos(cmd), ry + length * math.sin(cmd)),
+                    xytext=(rx, ry), zorder=5,
+                    arrowprops=dict(arrowstyle="-|>", color="#e08a00", lw=1.6, ls="--",
+                                    mutation_scale=14))
+        g = sc.guidance
+        law = "θ = ψ" if g.law == "pursuit" else f"θ = {g.N:g}ψ + {g.c_rad:g}"
+        deg = math.degrees(math.atan2(math.sin(cmd), math.cos(cmd)))
+        ax.plot([], [], color="#e08a00", lw=1.6, ls="--",
+                label=f"commanded heading at t = 0: {deg:.0f}° ({law})")
+    elif t["t_s"].size and np.isfinite(t["cmd_omega_radps"][0]):
+        ax.plot([], [], ls="none", label=f"rate law: first turn rate {t['cmd_omega_radps'][0]:+.2f} rad/s")
+    ax.add_patch(Circle((tx, ty), sc.sim.capture_radius_m, fill=False, ls=":", edgecolor="#333333",
+                        lw=1.0, zorder=5, label=f"capture radius {sc.sim.capture_radius_m:g} m"))
+    ax.set_xlabel("x (m, east)")
+    ax.set_ylabel("y (m, north)")
+    style_title = title or f"{sc.name}: the start of the chase"
+    ax.set_title(style_title, fontsize=11, loc="left")
+    _style_axes(ax)
+    _fit_equal_limits(ax, bounds, pad=0.0)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
     return fig
 
 
@@ -930,6 +1017,11 @@ class PlotSpec:
 
 
 PLOTS = (
+    PlotSpec("capture_geometry", "Capture geometry",
+             "The chase at t = 0: robot (blue) and target (red) with their velocity vectors, "
+             "the line of sight, the heading the guidance law commands at once (orange, "
+             "dashed), the capture circle around the target, and the floor's friction "
+             "patches in the physics world.", figure_capture_geometry),
     PlotSpec("trajectory", "Trajectories",
              "Solid: truth. Dashed: the EKF's estimate. Dotted grey: dead reckoning from the wheel "
              "encoders alone. Ellipses: 95 % error ellipses of the estimate, every few steps "
@@ -1007,86 +1099,12 @@ def write_plots(result: RunResult, out_dir: Path) -> dict[str, Path]:
 # ---- HTML ---------------------------------------------------------------------------
 
 
-PAGE_CSS = """
-:root{--fg:#222;--muted:#666;--line:#e3e3e3;--ok:#1b7a3a;--bad:#b00020;--warn:#a86200;
---bg-ok:#e8f5ec;--bg-bad:#fdecee;--bg-warn:#fff4e0;}
-*{box-sizing:border-box}
-body{font-family:-apple-system,"Segoe UI",Roboto,"Helvetica Neue",Arial,sans-serif;color:var(--fg);
-max-width:1080px;margin:0 auto;padding:1.5em 1.5em 4em;line-height:1.45;font-size:15px}
-h1{font-size:1.6em;margin:.2em 0 .1em}h2{font-size:1.25em;margin:1.8em 0 .5em;padding-bottom:.2em;
-border-bottom:1px solid var(--line)}h3{font-size:1.05em;margin:1.2em 0 .4em}
-.sub{color:var(--muted);margin:0 0 1em}
-nav{font-size:.9em;margin:.5em 0 1em}nav a{margin-right:1em;color:#1f6fb4;text-decoration:none}
-.banner{padding:.7em 1em;border-radius:6px;margin:1em 0;font-weight:600}
-.banner.ok{background:var(--bg-ok);color:var(--ok)}.banner.bad{background:var(--bg-bad);color:var(--bad)}
-.banner.warn{background:var(--bg-warn);color:var(--warn)}
-.banner pre{font-weight:normal;white-space:pre-wrap;margin:.4em 0 0;background:none;padding:0}
-.cards{display:flex;flex-wrap:wrap;gap:.7em;margin:1em 0}
-.card{border:1px solid var(--line);border-radius:6px;padding:.5em .9em;min-width:9.5em}
-.card .v{font-size:1.3em;font-weight:600}.card .k{font-size:.8em;color:var(--muted)}
-.card.bad{border-color:#e8a0a8;background:var(--bg-bad)}.card.ok{border-color:#a9d8b8}
-table.metrics{border-collapse:collapse;width:100%;font-size:.92em}
-table.metrics th,table.metrics td{border-bottom:1px solid var(--line);padding:.28em .6em;
-text-align:left;vertical-align:top}
-table.metrics th{background:#f6f7f9;font-weight:600}
-table.metrics tr.group td{background:#eef1f5;font-weight:600;color:#334;padding-top:.5em}
-table.metrics td.val{white-space:nowrap;font-variant-numeric:tabular-nums}
-table.metrics td.exp{color:var(--muted);font-size:.92em}
-code{font-family:ui-monospace,Menlo,Consolas,monospace;font-size:.8em;color:#777}
-table.metrics code{display:block;margin-top:.05em}
-.badge{display:inline-block;font-size:.78em;font-weight:600;padding:.05em .45em;border-radius:4px;
-margin-left:.4em}.badge.ok{background:var(--bg-ok);color:var(--ok)}
-.badge.bad{background:var(--bad);color:#fff}
-.bound{display:block;font-size:.8em;color:var(--muted)}
-figure{margin:1.2em 0 2em}figure img{max-width:100%;height:auto;border:1px solid var(--line);
-border-radius:4px}figcaption{font-size:.9em;color:var(--muted);margin-top:.3em}
-pre{background:#f6f7f9;padding:1em;overflow:auto;border-radius:4px;font-size:.85em}
-details summary{cursor:pointer;color:#1f6fb4}
-.error{color:var(--bad)}
-"""
-
-
-def esc(text) -> str:
-    return html.escape(str(text), quote=True)
-
-
-def _anchor(title: str) -> str:
-    return "".join(ch if ch.isalnum() else "-" for ch in title.lower()).strip("-")
-
-
-def embed_png(path: Path, alt: str = "") -> str:
-    """An <img> with the PNG inlined as a base64 data URI (the page needs no other file)."""
-    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
-    return f'<img src="data:image/png;base64,{data}" alt="{esc(alt)}">'
-
-
-def figure_html(path_or_error, caption: str = "", alt: str = "") -> str:
-    """A <figure> with the embedded PNG and a caption; an error string shows as an error."""
-    if isinstance(path_or_error, str):
-        return f'<p class="error">This plot could not be drawn: {esc(path_or_error)}</p>'
-    cap = f"<figcaption>{esc(caption)}</figcaption>" if caption else ""
-    return f"<figure>{embed_png(path_or_error, alt)}{cap}</figure>"
-
-
-def html_page(title: str, sections: Sequence[tuple[str, str]], *, subtitle: str = "",
-              banner: str = "") -> str:
-    """A complete, self-contained HTML document.
-
-    Args:
-      title: the <h1> and <title>.
-      sections: (heading, body HTML) pairs, in order; each gets an <h2> and a link in
-        the navigation bar. Bodies are inserted as given (escape your own text).
-      subtitle: a line of plain text under the title.
-      banner: HTML inserted between the title and the navigation (e.g. ``status_banner``).
-    """
-    nav = " ".join(f'<a href="#{_anchor(h)}">{esc(h)}</a>' for h, _ in sections)
-    body = "".join(f'<section id="{_anchor(h)}"><h2>{esc(h)}</h2>{b}</section>'
-                   for h, b in sections)
-    sub = f'<p class="sub">{esc(subtitle)}</p>' if subtitle else ""
-    return ("<!doctype html><html lang='en'><head><meta charset='utf-8'>"
-            "<meta name='viewport' content='width=device-width, initial-scale=1'>"
-            f"<title>{esc(title)}</title><style>{PAGE_CSS}</style></head><body>"
-            f"<h1>{esc(title)}</h1>{sub}{banner}<nav>{nav}</nav>{body}</body></html>")
+PAGE_CSS = html.STYLESHEET
+esc = html.esc
+_anchor = html.anchor
+embed_png = html.embed_png
+figure_html = html.figure_html
+html_page = html.page
 
 
 def status_banner(result: RunResult) -> str:
@@ -1304,9 +1322,12 @@ def metrics_table(columns: Mapping[str, Mapping], *,
     by_group: dict[str, list[str]] = {g: [] for g in GROUPS}
     for k in [m.key for m in METRICS if m.key in keys] + [k for k in keys if k not in METRIC_INFO]:
         by_group[METRIC_INFO[k].group if k in METRIC_INFO else "Other"].append(k)
+    # Beyond two runs the meaning goes under the label, so the table fits 1280 px.
+    inline_meaning = len(names) > 2
     head = "".join(f"<th>{esc(n)}</th>" for n in names)
-    rows = [f"<tr><th>Metric</th>{head}<th>Meaning</th></tr>"]
-    span = len(names) + 2
+    rows = [f"<tr><th>Metric</th>{head}" + ("" if inline_meaning else "<th>Meaning</th>")
+            + "</tr>"]
+    span = len(names) + (1 if inline_meaning else 2)
     for group, group_keys in by_group.items():
         if not group_keys:
             continue
@@ -1317,9 +1338,15 @@ def metrics_table(columns: Mapping[str, Mapping], *,
             cells = "".join(
                 f'<td class="val">{_cell(columns[n].get(k), info, checks.get(n, {}).get(k))}</td>'
                 for n in names)
-            rows.append(f"<tr><td>{esc(label)} <code>{esc(k)}</code></td>{cells}"
-                        f'<td class="exp">{esc(info.explain if info else "")}</td></tr>')
-    return '<table class="metrics">' + "".join(rows) + "</table>"
+            explain = esc(info.explain if info else "")
+            if inline_meaning:
+                rows.append(f"<tr><td>{esc(label)} <code>{esc(k)}</code>"
+                            f'<span class="exp">{explain}</span></td>{cells}</tr>')
+            else:
+                rows.append(f"<tr><td>{esc(label)} <code>{esc(k)}</code></td>{cells}"
+                            f'<td class="exp">{explain}</td></tr>')
+    cls = "metrics wide" if inline_meaning else "metrics"
+    return f'<table class="{cls}">' + "".join(rows) + "</table>"
 
 
 def summary_cards(result: RunResult, checks: Mapping[str, Check]) -> str:
@@ -1353,12 +1380,17 @@ def summary_cards(result: RunResult, checks: Mapping[str, Check]) -> str:
     return '<div class="cards">' + "".join(out) + "</div>"
 
 
-def scenario_html(scenario, *, open_: bool = False) -> str:
-    """The resolved scenario (TOML, every default filled in) in a collapsible block."""
+def scenario_html(scenario, *, open_: bool = False, command: str = "tracker run",
+                  file_name: str = "scenario.toml") -> str:
+    """The resolved scenario (TOML, every default filled in) in a collapsible block.
+
+    ``command`` is what re-runs it (``tracker compare``, ``tracker umbmark``, ...), on
+    ``file_name``, the copy written beside the report.
+    """
     text = scenario_mod.dumps(scenario)
     return (f"<details{' open' if open_ else ''}><summary>show the TOML "
-            f"({len(text.splitlines())} lines; re-run it with <code>tracker run</code>)</summary>"
-            f"<pre>{esc(text)}</pre></details>")
+            f"({len(text.splitlines())} lines; re-run it with <code>{esc(command)} "
+            f"{esc(file_name)}</code>)</summary><pre>{esc(text)}</pre></details>")
 
 
 def scenario_summary(scenario) -> str:
@@ -1382,15 +1414,26 @@ def scenario_summary(scenario) -> str:
     return f'<p class="sub">{esc("; ".join(parts))}.</p>'
 
 
-def run_report_html(result: RunResult, plots: Mapping[str, Path | str]) -> str:
-    """The report page of one run, given its written plots (name -> path or error)."""
+def run_report_html(result: RunResult, plots: Mapping[str, Path | str], *,
+                    media: str = "") -> str:
+    """The report page of one run, given its written plots (name -> path or error).
+
+    ``media``: HTML of the video and recording beside the report
+    (:func:`tracker.sinks.html.media_section`), shown after the summary.
+    """
     sc = result.scenario
     checks = consistency_checks(result)
-    sections = [("Summary", summary_cards(result, checks) + scenario_summary(sc))]
     specs = {p.name: p for p in PLOTS}
+    summary = summary_cards(result, checks) + scenario_summary(sc)
+    if "capture_geometry" in plots:
+        spec = specs["capture_geometry"]
+        summary += figure_html(plots["capture_geometry"], spec.caption, spec.title)
+    sections = [("Summary", summary)]
+    if media:
+        sections.append(("Video and recording", media))
     figs = "".join(f"<h3>{esc(specs[name].title)}</h3>"
                    + figure_html(path, specs[name].caption, specs[name].title)
-                   for name, path in plots.items())
+                   for name, path in plots.items() if name != "capture_geometry")
     sections.append(("Plots", figs))
     hide = () if result.failure else ("failure",)
     sections.append((
@@ -1405,11 +1448,20 @@ def run_report_html(result: RunResult, plots: Mapping[str, Path | str]) -> str:
                      subtitle=sc.description or "", banner=status_banner(result))
 
 
-def write_run_report(result: RunResult, out_dir: Path) -> Path:
-    """Write ``out_dir/plots/*.png`` and ``out_dir/report.html``; returns the report's path."""
+def write_run_report(result: RunResult, out_dir: Path, *, reuse_plots: bool = False) -> Path:
+    """Write ``out_dir/plots/*.png`` and ``out_dir/report.html``; returns the report's path.
+
+    The page embeds ``video.mp4`` and links ``run.rrd`` when they are in ``out_dir``;
+    after writing them, call again with ``reuse_plots=True`` to rewrite the page alone
+    (the PNGs already in ``out_dir/plots`` are embedded, none is drawn again).
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    plots = write_plots(result, out_dir)
+    if reuse_plots:
+        plots = {spec.name: out_dir / "plots" / f"{spec.name}.png" for spec in plots_for(result)}
+        plots = {k: v if v.is_file() else "not found in plots/" for k, v in plots.items()}
+    else:
+        plots = write_plots(result, out_dir)
     path = out_dir / "report.html"
-    safe_io.write_text(path, run_report_html(result, plots))
+    safe_io.write_text(path, run_report_html(result, plots, media=html.media_section(out_dir)))
     return path

@@ -344,9 +344,10 @@ def comparison_data(comp: Comparison, how: dict[str, str]) -> dict:
 
 
 def _fmt(v, unit: str = "", digits: int = 3) -> str:
-    if v is None:
-        return "n/a"
-    return f"{v:.{digits}g}{(' ' + unit) if unit else ''}"
+    """A number for the prose (tracker.sinks.html.fmt), "n/a" when missing."""
+    from tracker.sinks import html
+
+    return html.fmt(v, unit, digits, missing="n/a")
 
 
 def _share(part, total) -> str:
@@ -714,7 +715,18 @@ def figure_controller(comp: Comparison):
     return fig
 
 
+def figure_capture_geometry(comp: Comparison):
+    from tracker.sinks import report
+
+    return report.figure_capture_geometry(
+        comp.runs["physics"], title=f"{comp.scenario.name}: the start of the chase (both worlds)")
+
+
 FIGURES = (
+    ("capture_geometry", "Capture geometry", figure_capture_geometry,
+     "The chase at t = 0, the same in both worlds: robot (blue) and target (red) with their "
+     "velocity vectors, the line of sight, the heading the guidance law commands at once "
+     "(orange, dashed), the capture circle, and the friction patches of the physics world."),
     ("trajectories", "Trajectories", figure_trajectories,
      "Both worlds on one map: solid truth, dashed estimate, dotted dead reckoning, 95 % "
      "ellipses; ideal in blue (robot) and red (target), physics in green and purple; the "
@@ -853,6 +865,7 @@ def filter_table(data: dict) -> str:
 
 
 def controller_table(design) -> str:
+    from tracker.sinks import html
     from tracker.sinks.report import esc
 
     d = design.as_dict()
@@ -872,7 +885,7 @@ def controller_table(design) -> str:
     rows = ["<tr><th>quantity</th><th>value</th></tr>"]
     for k, label, unit in labels:
         v = d.get(k)
-        shown = str(v) if isinstance(v, bool) or v is None else _cell(v, unit)
+        shown = html.yes_no(v) if isinstance(v, bool) or v is None else _cell(v, unit)
         rows.append(f"<tr><td>{esc(label)}</td><td class='val'>{esc(shown)}</td></tr>")
     return "<table class='metrics'>" + "".join(rows) + "</table>"
 
@@ -909,7 +922,8 @@ def _slip_html(data: dict) -> str:
     return "<table class='metrics'>" + "".join(rows) + "</table>"
 
 
-def report_html(comp: Comparison, plots: dict[str, Path | str]) -> str:
+def report_html(comp: Comparison, plots: dict[str, Path | str], *, media: str = "") -> str:
+    """The comparison's page; ``media`` is the video and recording section (or "")."""
     from tracker.estimation import consistency
     from tracker.sinks import report
 
@@ -929,7 +943,9 @@ def report_html(comp: Comparison, plots: dict[str, Path | str]) -> str:
                     + "; ".join(f"{esc(k)}: {esc(v)}" for k, v in failed_variants.items())
                     + "</div>")
     prose = "".join(f"<p>{esc(p)}</p>" for p in data["prose"])
-    sections = [("Outcome", banners + prose)]
+    sections = [("Outcome", fig("capture_geometry") + banners + prose)]
+    if media:
+        sections.append(("Video and recording", media))
     checks = {name: report.consistency_checks(r) for name, r in runs.items()}
     cols = {name.replace("_", " "): r.metrics for name, r in runs.items()}
     sections.append(("Metrics side by side", report.metrics_table(
@@ -980,7 +996,8 @@ def report_html(comp: Comparison, plots: dict[str, Path | str]) -> str:
     sections.append(("Files", "<p><a href='ideal/report.html'>ideal/report.html</a> · "
                      "<a href='physics/report.html'>physics/report.html</a> · "
                      "comparison.json · variants/*/trajectory.csv</p>"))
-    sections.append(("Resolved scenario", report.scenario_html(sc)))
+    sections.append(("Resolved scenario", report.scenario_html(
+        sc, command="tracker compare", file_name="ideal/scenario.toml")))
     return report.html_page(f"{sc.name} — ideal vs physics", sections,
                             subtitle=sc.description or "")
 
@@ -1021,19 +1038,29 @@ def write_comparison(comp: Comparison, out_dir: Path, *, video=False,
             outputs.write_run(r, out_dir / "variants" / name, report=False)
     outputs.write_json(out_dir / "comparison.json", _json_ready(comp.data))
     plots = write_figures(comp, out_dir)
-    path = out_dir / "report.html"
-    safe_io.write_text(path, report_html(comp, plots))
     main = {"ideal": comp.runs["ideal"], "physics": comp.runs["physics"]}
-    if video:
-        from tracker.sinks import render
+    # video and recording first, so that the page can show and link them; the page is
+    # written even when one of them fails (and the failure raised after it)
+    sink_error = None
+    try:
+        if video:
+            from tracker.sinks import render
 
-        cfg = video if isinstance(video, render.VideoConfig) else render.VideoConfig()
-        cfg = dataclasses.replace(cfg, progress=not quiet)
-        render.write_video([main["ideal"], main["physics"]], out_dir / "video.mp4", cfg,
-                           labels=["ideal", "physics"])
-    if rrd:
-        from tracker.sinks import rerun_sink
+            cfg = video if isinstance(video, render.VideoConfig) else render.VideoConfig()
+            cfg = dataclasses.replace(cfg, progress=not quiet)
+            render.write_video([main["ideal"], main["physics"]], out_dir / "video.mp4", cfg,
+                               labels=["ideal", "physics"])
+        if rrd:
+            from tracker.sinks import rerun_sink
 
-        rerun_sink.write_recording(main, out_dir / "run.rrd")
+            rerun_sink.write_recording(main, out_dir / "run.rrd")
+    except Exception as exc:  # noqa: BLE001 - re-raised once the page is written
+        sink_error = exc
+    from tracker.sinks import html
+
+    path = out_dir / "report.html"
+    safe_io.write_text(path, report_html(comp, plots, media=html.media_section(out_dir)))
+    if sink_error is not None:
+        raise sink_error
     return path
 

@@ -19,7 +19,6 @@ project does instead:
 
 from __future__ import annotations
 
-import base64
 import html
 import json
 import math
@@ -521,18 +520,15 @@ def navlaw_filename(N: int, c: int) -> str:
 # ---- plots -----------------------------------------------------------------------------
 
 def _plt():
-    import matplotlib
+    """The plotting toolkit, whose ``subplots`` makes bare Figures (no pyplot state)."""
+    from tracker.sinks import plotting
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return plotting
 
 
 def _save(fig, path: Path) -> None:
     with safe_io.atomic_path(path) as tmp:
         fig.savefig(tmp, format=Path(path).suffix.lstrip(".") or "png", dpi=110)
-    _plt().close(fig)
 
 
 def _hist(ax, data: np.ndarray, bins: int, **kw) -> None:
@@ -821,16 +817,16 @@ def plot_step_ellipses(path_data: dict[str, Any], path: Path) -> None:
 # ---- report ----------------------------------------------------------------------------
 
 def _img(path: Path) -> str:
-    data = base64.b64encode(path.read_bytes()).decode("ascii")
-    return f'<img alt="{html.escape(path.name)}" src="data:image/png;base64,{data}">'
+    from tracker.sinks import html as page
+
+    return page.embed_png(path, path.name)
 
 
 def _fmt(x: Any, digits: int = 4) -> str:
-    if x is None:
-        return "—"
-    if isinstance(x, float):
-        return f"{x:.{digits}g}"
-    return html.escape(str(x))
+    """A number for the page (tracker.sinks.html.fmt), escaped."""
+    from tracker.sinks import html as page
+
+    return page.esc(page.fmt(x, digits=digits))
 
 
 def _said(m: dict) -> str:
@@ -850,14 +846,12 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
     errors = dict(SEED_CODE_ERRORS)
     s: list[str] = []
     add = s.append
-    add("<!doctype html><html><head><meta charset='utf-8'><title>tracker reproduce: "
-        "the seed's figures 6–14</title><style>body{font-family:sans-serif;max-width:1250px;"
-        "margin:auto;padding:1em;line-height:1.45}img{max-width:100%;border:1px solid #ccc}"
-        "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #bbb;padding:2px 8px;"
-        "text-align:right}th{background:#eee}.seed{background:#f6f3e8;border-left:4px solid "
-        "#c9b458;padding:.4em 1em}.wrong{background:#fbeaea;border-left:4px solid #c0392b;"
-        "padding:.4em 1em}.ours{background:#eaf4ea;border-left:4px solid #2e8b57;padding:.4em "
-        "1em}</style></head><body>")
+    from tracker.sinks import html as page
+
+    add("<!doctype html><html lang='en'><head><meta charset='utf-8'>"
+        "<meta name='viewport' content='width=device-width, initial-scale=1'>"
+        "<title>tracker reproduce: the seed's figures 6–14</title>"
+        f"<style>{page.STYLESHEET}</style></head><body>")
     add("<h1>The seed's figures 6–14, regenerated</h1>")
     add("<p>Seed: <i>Robot path planning and tracking of a moving target using Kalman filter"
         "</i> (2010). Each section sets the project's figure beside what the seed describes, "
@@ -909,7 +903,7 @@ def write_report(out_dir: Path, plots: dict[str, Path], numbers: dict[str, Any])
         "0.13 rad).</div>")
     add(_img(plots["fig09"]))
     add(_img(plots["fig10"]))
-    add("<table><tr><th>N</th><th>c (rad)</th><th>first within one step (1 m), s</th>"
+    add("<table class='wide'><tr><th>N</th><th>c (rad)</th><th>first within one step (1 m), s</th>"
         "<th>path to it (m)</th><th>min range (m)</th><th>at t (s)</th>"
         "<th>first closest approach (m at s)</th><th>first heading (deg)</th>"
         "<th>final range (m)</th><th>rounding horizon (s; — never)</th></tr>")

@@ -582,7 +582,9 @@ def report_html(res: UmbmarkResult, data: dict, plot: Path | str) -> str:
                 ("Correction applied to odometry", calib),
                 ("Every run", "".join(runs_rows)),
                 ("Method", method),
-                ("Resolved scenario", report.scenario_html(res.scenario))]
+                ("Resolved scenario", report.scenario_html(
+                    res.scenario, command=f"tracker umbmark --world {res.world} "
+                    f"--runs {res.runs_per_direction} --side {res.side_m:g}"))]
     if res.failures:
         sections.insert(0, ("Failures", "<div class='banner bad'>" + "<br>".join(
             esc(x) for x in res.failures) + "</div>"))

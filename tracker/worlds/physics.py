@@ -411,6 +411,22 @@ def wheel_pi_design(scenario: Scenario, model: mujoco.MjModel | None = None) -> 
                            damping_ratio=scenario.physics.wheel_pi_damping_ratio)
 
 
+def _drop_warning(_message: str) -> None:
+    """MuJoCo's warning text, dropped: :meth:`MujocoBackend._check` reports it instead."""
+
+
+def route_warnings() -> None:
+    """Stop MuJoCo printing its raw "WARNING: Nan, Inf ..." to stderr (process-wide).
+
+    MuJoCo's default handler prints every warning (and appends it to MUJOCO_LOG.TXT);
+    the backend already reads ``data.warning`` after every control step and raises a
+    :class:`SimulationError` that names the warning, the time, the timestep and the
+    torque limit, so the raw line would only repeat it less clearly. Called by
+    :class:`MujocoBackend` when it is built; idempotent.
+    """
+    mujoco.set_mju_user_warning(_drop_warning)
+
+
 class MujocoBackend:
     """Robot and target as MuJoCo robots on a floor with friction patches.
 
@@ -450,6 +466,7 @@ class MujocoBackend:
     extra_columns = PHYSICS_COLUMNS
 
     def __init__(self, scenario: Scenario, encoder_rng: np.random.Generator):
+        route_warnings()
         self._scenario = scenario
         self.model, self.pi_design = _compile(scenario)
         self.data = mujoco.MjData(self.model)
