@@ -192,8 +192,9 @@ def test_diverged_physics_run_exits_1_with_the_tools_message_alone(tmp_path, cap
     pytest.importorskip("tracker.worlds.physics")
     monkeypatch.chdir(tmp_path)
     path = tmp_path / "wild.toml"
-    path.write_text('name = "wild"\nduration_s = 0.5\n[robot]\nspeed_mps = 1e9\n'
-                    "max_turn_rate_radps = 1e9\n[physics]\nmotor_torque_limit_Nm = 1e9\n")
+    path.write_text('name = "wild"\nduration_s = 2.0\n[sim]\ncontrol_dt_s = 0.02\n[robot]\n'
+                    "speed_mps = 100\nmax_turn_rate_radps = 1000\n[physics]\n"
+                    "motor_torque_limit_Nm = 1000\ntimestep_s = 0.02\n")  # diverges at 0.12 s
     code = cli.main(["run", str(path), "--backend", "physics", "--out", str(tmp_path / "out")])
     out, err = capfd.readouterr()
     assert code == 1
