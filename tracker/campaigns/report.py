@@ -109,13 +109,16 @@ def plot_maps(summary: dict, plots: Path) -> list[Path]:
             else:
                 cmap = matplotlib.colormaps["magma_r"].with_extremes(bad="#dddddd")
                 im = ax.imshow(np.ma.masked_invalid(z), origin="lower", cmap=cmap, aspect="auto")
-            fig.colorbar(im, ax=ax, label=what)
             finite = z[np.isfinite(z)]
-            mid = (finite.min() + finite.max()) / 2 if finite.size else 0.0
+            if finite.size:  # no colour scale for a map with nothing on it
+                fig.colorbar(im, ax=ax, label=what)
+            lo, hi = im.get_clim()
             for r in range(z.shape[0]):
                 for c in range(z.shape[1]):
-                    light = np.isfinite(z[r, c]) and (z[r, c] < mid if what.startswith("capture p")
-                                                      else z[r, c] > mid)
+                    # white on the dark half of the colour map (viridis low, magma_r high)
+                    rel = (z[r, c] - lo) / (hi - lo) if hi > lo else 0.0
+                    light = np.isfinite(z[r, c]) and (rel < 0.5 if what.startswith("capture p")
+                                                      else rel > 0.5)
                     ax.text(c, r, text[r][c], ha="center", va="center", fontsize=8,
                             color="white" if light else "black")
             ax.set_xticks(range(len(ax_["values"])), [_fmt(v) for v in ax_["values"]])
