@@ -5,6 +5,7 @@ Video tests skip only where no OpenGL context can be made (the skip reason says 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -115,20 +116,96 @@ def test_physics_panel_uses_the_recorded_qpos(physics):
     np.testing.assert_array_equal(panel.data.qpos, physics.qpos[i])
 
 
-def test_tracking_camera_keeps_robot_and_target_in_frame():
-
-    res = runner.run(_short(duration_s=12.0))
+def _panel(res, cfg):
     model = render.render_model(res.scenario)
-    cfg = render.VideoConfig(**SMALL)
-    panel = render._Panel(res, model, cfg, render._frame_times([res], cfg.fps), "ideal")
-    cam = panel.camera
-    half_h = cam["distance"] * math.tan(math.radians(model.vis.global_.fovy) / 2)
+    return render._Panel(res, model, cfg, render._frame_times([res], cfg.fps), res.backend,
+                         caption_px=20)
+
+
+def test_tracking_camera_keeps_the_robot_big_and_marks_a_body_out_of_frame():
+    # 640x480: a body is never under MIN_BODY_PX across, so the camera zooms out no
+    # further than ~3.3 m of half height; robot and target start 12.6 m apart, so the
+    # target begins outside the frame, marked at the edge, and comes in as they close.
+    res = runner.run(_short(duration_s=14.0))
+    cfg = render.VideoConfig(width=640, height=480, fps=10.0, progress=False)
+    panel = _panel(res, cfg)
+    assert np.all(panel.px_per_m_tracking * render.BODY_SIZE_M >= render.MIN_BODY_PX - 1e-9)
+    cam, t = panel.camera, res.table
+    half_h = 0.5 * cfg.height / panel.px_per_m_tracking
     half_w = half_h * cfg.width / cfg.height
-    t = res.table
-    for body in ("robot", "target"):
-        x, y = t[f"{body}_x_m"][panel.rows], t[f"{body}_y_m"][panel.rows]
-        assert np.all(np.abs(x - cam["x"]) < half_w), body
-        assert np.all(np.abs(y - cam["y"]) < half_h), body
+    rx, ry = t["robot_x_m"][panel.rows], t["robot_y_m"][panel.rows]
+    assert np.all(np.abs(rx - cam["x"]) < half_w) and np.all(np.abs(ry - cam["y"]) < half_h)
+    tx, ty = t["target_x_m"][panel.rows], t["target_y_m"][panel.rows]
+    inside = (np.abs(tx - cam["x"]) < half_w - 0.1) & (np.abs(ty - cam["y"]) < half_h - 0.1)
+    assert not inside[0] and inside[-1]
+    for k in range(0, panel.rows.size, 7):
+        marks = {who: (u, v) for who, u, v, _r in panel.offscreen_markers(k)}
+        assert "robot" not in marks
+        if "target" in marks:
+            u, v = marks["target"]
+            assert u <= 12 or u >= cfg.width - 12 or v <= 36 or v >= cfg.height - 12, (k, u, v)
+        if inside[k]:
+            assert "target" not in marks, k
+
+
+@needs_gl
+def test_side_by_side_panels_share_one_scale(ideal, physics):
+    vr = render.VideoRenderer([ideal, physics], render.VideoConfig(**SMALL), ["ideal", "physics"])
+    try:
+        a, b = vr.panels
+        np.testing.assert_array_equal(a.camera["distance"], b.camera["distance"])
+        np.testing.assert_array_equal(a.px_per_m_tracking, b.px_per_m_tracking)
+    finally:
+        vr.close()
+
+
+def test_framing_ignores_estimate_outliers():
+    res = runner.run(_short(duration_s=6.0))
+    t = dict(res.table)
+    for c in ("est_target_x_m", "est_robot_y_m"):
+        wild = t[c].copy()
+        wild[40:60] += 500.0  # a filter that jumped far away for 0.4 s
+        t[c] = wild
+    cfg = render.VideoConfig(width=640, height=480, fps=10.0, progress=False)
+    calm, jumpy = _panel(res, cfg), _panel(dataclasses.replace(res, table=t), cfg)
+    np.testing.assert_allclose(jumpy.camera["distance"], calm.camera["distance"])
+
+
+def test_capture_circle_is_drawn_around_the_target(ideal):
+    panel = _panel(ideal, render.VideoConfig(**SMALL))
+    i = 30
+    lines, _meshes = panel.frame_overlays(i)
+    a, _b, _w = lines["line_of_sight"]
+    assert len(a) == 1 + render.CAPTURE_SEGMENTS
+    t = ideal.table
+    r = np.hypot(a[1:, 0] - t["target_x_m"][i], a[1:, 1] - t["target_y_m"][i])
+    np.testing.assert_allclose(r, ideal.scenario.sim.capture_radius_m, rtol=1e-12)
+
+
+@needs_gl
+def test_tyres_are_tinted_by_slip_in_the_scene(physics):
+    t = dict(physics.table)
+    n = t["t_s"].size
+    late = np.arange(n) > n // 2
+    t["slip_left"] = np.where(late, 0.8, 0.0)           # the left wheel spins, late on
+    t["slip_right"] = np.zeros(n)
+    t["skid_left_mps"] = np.zeros(n)
+    t["skid_right_mps"] = np.where(late, 0.05, 0.0)     # a quarter of the full tint
+    res = dataclasses.replace(physics, table=t)
+    vr = render.VideoRenderer([res], render.VideoConfig(**SMALL))
+    try:
+        panel = vr.panels[0]
+        geom = int(mujoco.mjtObj.mjOBJ_GEOM)
+        for k, left, right in ((0, 0.0, 0.0), (vr.n_frames - 1, 1.0, 0.25)):
+            vr.prepare(panel, k)
+            scene = vr.renderer(panel).scene
+            colours = {g.objid: np.array(g.rgba) for g in scene.geoms[:scene.ngeom]
+                       if g.objtype == geom and g.objid in panel.tyre_geoms}
+            for gid, f in zip(panel.tyre_geoms, (left, right), strict=True):
+                want = render._TYRE_RGBA + f * (render._SLIP_RGBA - render._TYRE_RGBA)
+                np.testing.assert_allclose(colours[gid], want, atol=1e-6)
+    finally:
+        vr.close()
 
 
 @needs_gl

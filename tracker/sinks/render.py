@@ -71,6 +71,22 @@ ELLIPSE_MIN_SEGMENTS = 8
 REGION_SEGMENTS = 64
 #: How long (s) the latest measurement stays drawn.
 MEASUREMENT_PERSIST_S = 0.4
+#: Robot and target never shrink below this many pixels across (the chassis with its
+#: wheels, ~0.33 m): the tracking camera zooms out no further, keeps the robot in
+#: frame and marks a body outside it at the frame's edge, with its distance.
+MIN_BODY_PX = 24.0
+BODY_SIZE_M = 0.33
+#: The framing follows an estimate only while it is within this far of its truth
+#: (or a quarter of the robot-target range, if more): a wild estimate jump does not
+#: zoom the camera out.
+ESTIMATE_FRAME_TOL_M = 2.0
+#: Capture circle segments, and how strongly a wheel is tinted: fully at this slip
+#: ratio, or at this sideways skid speed, whichever is reached first.
+CAPTURE_SEGMENTS = 24
+TINT_FULL_SLIP = 0.5
+TINT_FULL_SKID_MPS = 0.2
+_TYRE_RGBA = np.array([0.08, 0.08, 0.08, 1.0], np.float32)
+_SLIP_RGBA = np.array([1.0, 0.45, 0.0, 1.0], np.float32)
 #: Half-diagonals (m) of the flat diamond markers: estimate centres, measurements.
 DIAMOND_RADIUS_M = {"estimate": 0.04, "measurement": 0.07}
 
@@ -500,6 +516,9 @@ class _Panel:
         n = t["t_s"].size
         dt = result.scenario.sim.control_dt_s
         self.rows = np.minimum(np.round(frame_times / dt).astype(int), n - 1)
+        # the frame that shows a row (the last of them, if several do): captions and
+        # edge markers are drawn from the row alone, on the writer thread
+        self.frame_of_row = {int(r): k for k, r in enumerate(self.rows)}
         if result.qpos is not None:
             qpos = np.asarray(result.qpos, dtype=float)
             if qpos.shape != (n, model.nq):
@@ -529,11 +548,8 @@ class _Panel:
                                   "with tracker.sinks.render.render_model")
             self.ribbons[name] = (sid, int(model.skin_vertadr[sid]), int(model.skin_vertnum[sid]))
         self.caption_px = caption_px
-        self.camera = self._camera()
-        # on-floor scale of every frame seen by the tracking (or oblique) camera
-        half_h = self.camera["distance"] * math.tan(0.5 * math.radians(model.vis.global_.fovy))
-        self.px_per_m_tracking = 0.5 * cfg.height / half_h
-        self._path_segments()
+        self.framing = self._framing()
+        self.apply_scale(self.framing["half_h"])
         self.named_camera = None
         if cfg.camera not in CAMERAS:
             cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cfg.camera)
@@ -543,19 +559,45 @@ class _Panel:
                                  f"in the model ({', '.join(names) or 'none'})")
             self.named_camera = cid
         self.captured_at = result.metrics.get("capture_time_s")
+        a = np.linspace(0.0, 2.0 * math.pi, CAPTURE_SEGMENTS + 1)
+        radius = result.scenario.sim.capture_radius_m
+        self.capture_ring = np.stack([radius * np.cos(a), radius * np.sin(a), 0 * a], axis=-1)
+        # the robot's visual tyres, tinted by slip (physics runs), and their tint per row
+        from tracker.worlds import physics as world
 
-    def _camera(self) -> dict[str, np.ndarray]:
-        """Per-frame look-at point and distance keeping robot and target in frame.
+        self.tyre_geoms = tuple(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM,
+                                                  world.ROBOT_PREFIX + g)
+                                for g in (world.LEFT_TYRE_GEOM, world.RIGHT_TYRE_GEOM))
+        self.tyre_rgba = None
+        if "slip_left" in t and "skid_left_mps" in t:
+            tint = [np.clip(np.maximum(np.abs(np.nan_to_num(t[f"slip_{side}"])) / TINT_FULL_SLIP,
+                                       np.abs(np.nan_to_num(t[f"skid_{side}_mps"]))
+                                       / TINT_FULL_SKID_MPS), 0.0, 1.0)
+                    for side in ("left", "right")]
+            self.tyre_rgba = np.stack([_TYRE_RGBA + f[:, None] * (_SLIP_RGBA - _TYRE_RGBA)
+                                       for f in tint], axis=1).astype(np.float32)  # (n, 2, 4)
 
-        Frames the true robot and target and their estimates (where there are any),
-        below the caption band, with a margin; centre and zoom are smoothed over
-        +-1 s (the zoom as a moving mean of a moving max, so it never cuts a body).
+    def _framing(self) -> dict[str, np.ndarray]:
+        """Per frame: where the camera would look and the half height it would show.
+
+        Frames the true robot and target, and their estimates while they stay near
+        the truth (:data:`ESTIMATE_FRAME_TOL_M`), below the caption band, with a
+        margin; centre and zoom are smoothed over +-1 s (the zoom as a moving mean of
+        a moving max, so it never cuts a body). The zoom is capped so that a body is
+        at least :data:`MIN_BODY_PX` across: see :meth:`apply_scale`.
         """
         t, rows, cfg = self.table, self.rows, self.cfg
-        xs = np.stack([t[c][rows] for c in ("robot_x_m", "target_x_m", "est_robot_x_m",
-                                            "est_target_x_m")])
-        ys = np.stack([t[c][rows] for c in ("robot_y_m", "target_y_m", "est_robot_y_m",
-                                            "est_target_y_m")])
+        pts_x = [t["robot_x_m"][rows], t["target_x_m"][rows]]
+        pts_y = [t["robot_y_m"][rows], t["target_y_m"][rows]]
+        rng = np.hypot(pts_x[1] - pts_x[0], pts_y[1] - pts_y[0])
+        tol = np.maximum(ESTIMATE_FRAME_TOL_M, 0.25 * rng)
+        for who in ("robot", "target"):
+            ex, ey = t[f"est_{who}_x_m"][rows], t[f"est_{who}_y_m"][rows]
+            with np.errstate(invalid="ignore"):
+                near = np.hypot(ex - t[f"{who}_x_m"][rows], ey - t[f"{who}_y_m"][rows]) <= tol
+            pts_x.append(np.where(near, ex, np.nan))
+            pts_y.append(np.where(near, ey, np.nan))
+        xs, ys = np.stack(pts_x), np.stack(pts_y)
         with np.errstate(invalid="ignore"):
             lo_x, hi_x = np.nanmin(xs, axis=0), np.nanmax(xs, axis=0)
             lo_y, hi_y = np.nanmin(ys, axis=0), np.nanmax(ys, axis=0)
@@ -566,14 +608,73 @@ class _Panel:
         margin = 1.2
         need_x = np.maximum(hi_x - cx, cx - lo_x)
         need_y = np.maximum(hi_y - cy, cy - lo_y)
-        caption = cfg.height / max(cfg.height - 2 * self.caption_px, 1)
-        half_h = 1.1 * caption * np.maximum(need_y, need_x / aspect) + margin
+        half_h = 1.1 * self.caption_factor * np.maximum(need_y, need_x / aspect) + margin
         half_h = _moving(_moving(half_h, half_s, np.max), half_s, np.mean)
+        return {"x": cx, "y": cy, "half_h": np.minimum(half_h, self.max_half_h)}
+
+    @property
+    def caption_factor(self) -> float:
+        """Full frame height over the height left below the caption band (and its mirror)."""
+        h = self.cfg.height
+        return h / max(h - 2 * self.caption_px, 1)
+
+    @property
+    def max_half_h(self) -> float:
+        """The widest view (half height, m) at which a body is MIN_BODY_PX across."""
+        return 0.5 * self.cfg.height * BODY_SIZE_M / MIN_BODY_PX
+
+    def apply_scale(self, half_h: np.ndarray) -> None:
+        """Set the camera of every frame for this half height (m) of the view.
+
+        A comparison gives every panel the same ``half_h`` (the larger of the two), so
+        the panels share one scale. Where robot and target do not both fit, the view
+        is moved just enough to keep the robot (with a body's margin) in frame.
+        """
+        t, rows, cfg = self.table, self.rows, self.cfg
+        half_h = np.minimum(np.asarray(half_h, float), self.max_half_h)
+        # the view below the caption band, less a margin of one body and a half
+        pad = 1.5 * BODY_SIZE_M
+        vis_h = np.maximum(half_h / self.caption_factor - pad, 0.0)
+        vis_w = np.maximum(half_h * cfg.width / cfg.height - pad, 0.0)
+        rx, ry = t["robot_x_m"][rows], t["robot_y_m"][rows]
+        cx = rx + np.clip(self.framing["x"] - rx, -vis_w, vis_w)
+        cy = ry + np.clip(self.framing["y"] - ry, -vis_h, vis_h)
         fovy = math.radians(self.model.vis.global_.fovy)
         dist = half_h / math.tan(0.5 * fovy)
         if cfg.camera == "oblique":
             dist = dist * 1.25
-        return {"x": cx, "y": cy, "distance": dist}
+        self.camera = {"x": cx, "y": cy, "distance": dist}
+        # on-floor scale of every frame seen by the tracking (or oblique) camera
+        cam_half = self.camera["distance"] * math.tan(0.5 * fovy)
+        self.px_per_m_tracking = 0.5 * cfg.height / cam_half
+        self._path_segments()
+
+    def offscreen_markers(self, k: int) -> list[tuple[str, int, int, float]]:
+        """Bodies outside frame k (tracking camera only): (who, u, v, range_m) at the edge.
+
+        (u, v) is where the line from the frame's centre to the body leaves the view
+        below the caption band, in pixels.
+        """
+        if self.named_camera is not None or self.cfg.camera != "tracking":
+            return []
+        t, i, cfg = self.table, int(self.rows[k]), self.cfg
+        s = float(self.px_per_m_tracking[k])
+        w, h = cfg.width, cfg.height
+        cx, cy = float(self.camera["x"][k]), float(self.camera["y"][k])
+        top, edge = self.caption_px + 4, 10
+        out = []
+        for who in ("robot", "target"):
+            du = (float(t[f"{who}_x_m"][i]) - cx) * s
+            dv = -(float(t[f"{who}_y_m"][i]) - cy) * s
+            u, v = 0.5 * w + du, 0.5 * h + dv
+            if edge <= u <= w - edge and top + edge <= v <= h - edge:
+                continue
+            # scale the offset back onto the border of the visible box
+            lim_u, lim_v = 0.5 * w - edge, (0.5 * h - edge) if dv > 0 else (0.5 * h - top - edge)
+            f = min(lim_u / abs(du) if du else math.inf, lim_v / abs(dv) if dv else math.inf)
+            out.append((who, int(0.5 * w + du * f), int(0.5 * h + dv * f),
+                        float(t["range_m"][i])))
+        return out
 
     # -- per frame ---------------------------------------------------------------
 
@@ -628,6 +729,19 @@ class _Panel:
         dist = math.hypot(dist, cam[2])
         fovy = math.radians(float(self.model.cam_fovy[self.named_camera]))
         return 0.5 * self.cfg.height / max(dist * math.tan(0.5 * fovy), 1e-6)
+
+    def tint_tyres(self, scene: mujoco.MjvScene, k: int) -> None:
+        """Colour the robot's tyres in the scene by their slip at frame k (black: gripping,
+        orange: slipping along the wheel by TINT_FULL_SLIP or skidding sideways at
+        TINT_FULL_SKID_MPS). A no-op for runs without slip columns."""
+        if self.tyre_rgba is None:
+            return
+        rgba = self.tyre_rgba[int(self.rows[k])]
+        geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
+        for j in range(scene.ngeom):
+            g = scene.geoms[j]
+            if g.objtype == geom_type and g.objid in self.tyre_geoms:
+                g.rgba[:] = rgba[self.tyre_geoms.index(g.objid)]
 
     def add_overlays(self, scene: mujoco.MjvScene, k: int) -> int:
         """Append frame k's overlays to ``scene`` (after update_scene); returns its row.
@@ -704,6 +818,8 @@ class _Panel:
         add("line_of_sight_hidden" if hidden else "line_of_sight",
             np.array([[t["robot_x_m"][i], t["robot_y_m"][i], z]]),
             np.array([[t["target_x_m"][i], t["target_y_m"][i], z]]), 1.0 if hidden else 2.0)
+        ring = self.capture_ring + (t["target_x_m"][i], t["target_y_m"][i], z)
+        add("line_of_sight", ring[:-1], ring[1:], 2.0)  # the capture circle
         discs, diamonds = [], []  # (pos, 3x3 linear map, rgba) of each mesh drawn
         for body in ("robot", "target"):
             cx, cy, sa, sb, ang = self.ellipses[body][i]
@@ -761,9 +877,13 @@ class _Panel:
             status = (f"run failed: {self.result.failure}" if self.result.failure else
                       f"end of run, not captured (min range {np.min(t['range_m']):.2f} m)")
         else:
-            status = f"v {t['cmd_v_mps'][i]:+.2f} m/s  w {t['cmd_omega_radps'][i]:+.2f} rad/s"
+            status = f"v {t['cmd_v_mps'][i]:+.2f} m/s w {t['cmd_omega_radps'][i]:+.2f} rad/s"
         if "slip_left" in t and math.isfinite(t["slip_left"][i]):
-            status += f"   slip L {t['slip_left'][i]:+.2f} R {t['slip_right'][i]:+.2f}"
+            status += f" | slip L{t['slip_left'][i]:+.2f} R{t['slip_right'][i]:+.2f}"
+        if "sideslip_rad" in t and math.isfinite(t["sideslip_rad"][i]):
+            skid = max(abs(t["skid_left_mps"][i]), abs(t["skid_right_mps"][i]))
+            status += (f" | side slip {math.degrees(t['sideslip_rad'][i]):+.0f} deg,"
+                       f" skid {skid:.2f} m/s")
         status += "".join(text for col, text in (
             ("guidance_mode", "   AVOIDING"), ("target_occluded", "   TARGET HIDDEN"),
             ("collided", "   COLLISION")) if col in t and t[col][i] > 0.5)
@@ -899,6 +1019,11 @@ class VideoRenderer:
                 model = render_model(r.scenario)
                 models.append((r.scenario, model))
             self.panels.append(_Panel(r, model, config, self.times, label, caption_px=band))
+        if len(self.panels) > 1:
+            # side by side at one scale: every panel shows as much as the widest needs
+            shared = np.max([p.framing["half_h"] for p in self.panels], axis=0)
+            for p in self.panels:
+                p.apply_scale(shared)
         # one renderer per panel: each keeps its overlays in its own scene
         self._renderers = [make_renderer(p.model, config.width, config.height)
                            for p in self.panels]
@@ -926,6 +1051,7 @@ class VideoRenderer:
         rd.update_scene(panel.data, camera=panel.mjv_camera(k, self._cam),
                         scene_option=self._opt)
         self._set_flags(rd.scene)
+        panel.tint_tyres(rd.scene, k)
         return panel.add_overlays(rd.scene, k)
 
     def panel_image(self, panel: _Panel, k: int) -> tuple[np.ndarray, int]:
@@ -941,6 +1067,22 @@ class VideoRenderer:
         _blit(img, self._text.mask(top), pad, 3, (255, 255, 255))
         if status:
             _blit(img, self._text.mask(status), pad, 5 + self._text.height, (215, 215, 215))
+        for who, u, v, rng in panel.offscreen_markers(panel.frame_of_row.get(i, 0)):
+            self._draw_marker(img, who, u, v, rng)
+
+    def _draw_marker(self, img: np.ndarray, who: str, u: int, v: int, range_m: float) -> None:
+        """A body outside the frame: a disc in its colour at the edge, and its range."""
+        rgb = tuple(int(255 * c) for c in _RGBA[who][:3])
+        r = 7
+        h, w = img.shape[:2]
+        y0, y1, x0, x1 = max(v - r, 0), min(v + r + 1, h), max(u - r, 0), min(u + r + 1, w)
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        disc = (yy - v) ** 2 + (xx - u) ** 2 <= r * r
+        img[y0:y1, x0:x1][disc] = rgb
+        label = self._text.mask(f"{who} {range_m:.1f} m")
+        lx = min(max(u - label.shape[1] // 2, 2), w - label.shape[1] - 2)
+        ly = v + r + 2 if v < h // 2 else v - r - 2 - label.shape[0]
+        _blit(img, label, lx, min(max(ly, 0), h - label.shape[0]), (255, 255, 255))
 
     def render_frame(self, k: int) -> tuple[list[np.ndarray], list[int]]:
         """The rendered panels of frame k (no captions yet) and their rows.
