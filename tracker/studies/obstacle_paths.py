@@ -66,13 +66,10 @@ def plot(base, runs: dict[str, Any], path: Path) -> Path:
     """Two panels (plain law, avoiding), a path per c, collisions marked, the pillar drawn."""
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from tracker.sinks import obstacle_art, plotting
 
-    from tracker.sinks import obstacle_art
-
-    fig, axes = plt.subplots(1, 2, figsize=(12.5, 7.6), layout="constrained", sharey=True)
-    cmap = plt.get_cmap("plasma")
+    fig, axes = plotting.subplots(1, 2, figsize=(12.5, 7.6), layout="constrained", sharey=True)
+    cmap = matplotlib.colormaps["plasma"]
     cs = sorted(next(iter(runs.values())))
     ob = base.obstacles[0]
     for ax, (mode, by_c) in zip(axes, runs.items(), strict=True):
@@ -122,7 +119,5 @@ def plot(base, runs: dict[str, Any], path: Path) -> Path:
     fig.suptitle(f"Seed ch. 6's obstacle claim, built: {len(cs)} values of c around a "
                  f"{base.obstacles[0].radius_m:g} m pillar — plain law {n_hit} collisions, "
                  f"avoiding {n_hit_avoid}", fontsize=11)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return plotting.save_png(fig, path, dpi=110)
 
