@@ -823,7 +823,8 @@ def figure_capture_geometry(result: RunResult, *, title: str | None = None) -> F
 
     Robot and target at t = 0 with their velocity vectors (drawn as the distance each
     covers in ``ARROW_S`` seconds), the line of sight and its angle ψ, the heading the
-    guidance law commands at once, the capture circle, and the world's patches.
+    guidance law commands at once, the capture circle, and the world's patches and
+    obstacles.
     """
     t, sc = result.table, result.scenario
     rx, ry, rth = (float(t[c][0]) for c in ("robot_x_m", "robot_y_m", "robot_theta_rad"))
@@ -842,7 +843,8 @@ def figure_capture_geometry(result: RunResult, *, title: str | None = None) -> F
     fig = Figure(figsize=(width_in, axes_h + 0.9))
     ax = fig.add_axes([0.7 / width_in, 0.5 / (axes_h + 0.9), axes_w / width_in,
                        axes_h / (axes_h + 0.9)])
-    plotting.draw_world(ax, sc, result.backend, bounds)
+    plotting.draw_world(ax, sc, result.backend, bounds,
+                        obstacles=lambda a: obstacle_art.draw_obstacles(a, sc))
     ax.plot([rx, tx], [ry, ty], color="#1b7a3a", lw=1.2, ls="--",
             label=f"line of sight, r₀ = {r0:.2f} m, ψ₀ = {math.degrees(math.atan2(ty - ry, tx - rx)):.1f}°")
     for (x, y, th, v, color, who) in ((rx, ry, rth, vr, DEFAULT_PALETTE.robot, "robot"),
@@ -1020,8 +1022,8 @@ PLOTS = (
     PlotSpec("capture_geometry", "Capture geometry",
              "The chase at t = 0: robot (blue) and target (red) with their velocity vectors, "
              "the line of sight, the heading the guidance law commands at once (orange, "
-             "dashed), the capture circle around the target, and the floor's friction "
-             "patches in the physics world.", figure_capture_geometry),
+             "dashed), the capture circle around the target, the obstacles, and the floor's "
+             "friction patches in the physics world.", figure_capture_geometry),
     PlotSpec("trajectory", "Trajectories",
              "Solid: truth. Dashed: the EKF's estimate. Dotted grey: dead reckoning from the wheel "
              "encoders alone. Ellipses: 95 % error ellipses of the estimate, every few steps "

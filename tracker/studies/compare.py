@@ -726,7 +726,8 @@ FIGURES = (
     ("capture_geometry", "Capture geometry", figure_capture_geometry,
      "The chase at t = 0, the same in both worlds: robot (blue) and target (red) with their "
      "velocity vectors, the line of sight, the heading the guidance law commands at once "
-     "(orange, dashed), the capture circle, and the friction patches of the physics world."),
+     "(orange, dashed), the capture circle, the obstacles and the friction patches of the "
+     "physics world."),
     ("trajectories", "Trajectories", figure_trajectories,
      "Both worlds on one map: solid truth, dashed estimate, dotted dead reckoning, 95 % "
      "ellipses; ideal in blue (robot) and red (target), physics in green and purple; the "
