@@ -193,7 +193,7 @@ def test_consistency_plot_has_chi_square_bound_lines(captured_run):
     assert any(v == pytest.approx(lo) for v in levels)
     assert any(v == pytest.approx(hi) for v in levels)
     verdict = captured_run.metrics["consistency_target"]
-    assert f"(expect 4): {verdict}, p = " in target_ax.get_title(loc="right")
+    assert f": {verdict} (p = " in target_ax.get_title(loc="right")
     assert robot_ax.get_yscale() == "log"
     assert any("moving mean" in lab for lab in nis_ax.get_legend_handles_labels()[1])
 

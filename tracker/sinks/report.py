@@ -544,10 +544,10 @@ def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window:
         verdict = (res.verdict, res.p_value, res.n_eff) if res else None
     if verdict is not None:
         word, p, n_eff = verdict
-        head = f"mean {mean:.2f} (expect {dof}): {word}, p = {p:.2g}, n_eff {n_eff:.1f}"
+        head = f"mean {mean:.2f}: {word} (p = {p:.2g}, n_eff {n_eff:.3g})"
     else:
-        word, p, head = None, None, f"mean {mean:.2f} (expect {dof}): too few values to test"
-    ax.set_title(f"{head} · {100 * inside:.1f} % of values inside one-value bounds",
+        word, p, head = None, None, f"mean {mean:.2f}: too few values to test"
+    ax.set_title(f"{head} · {100 * inside:.1f} % in one-value bounds",
                  loc="right", fontsize=8.5,
                  color={"honest": "#1b7a3a", None: plotting.TEXT}.get(word, "#b00020"))
     return {"mean": mean, "n": int(v.size), "inside_share": inside, "bounds": (lo, hi),
@@ -922,7 +922,7 @@ def figure_consistency(result: RunResult) -> Figure:
                      color=DEFAULT_PALETTE.target, window_label=f"{w_nees} steps",
                      verdict=verdict("consistency_target"))
     plot_consistency(axes[2], t["t_s"], t["nis"], NIS_DOF, window=w_nis,
-                     title=f"NIS of target observations ({NIS_DOF} dof: range, bearing)",
+                     title=f"Target NIS ({NIS_DOF} dof: range, bearing)",
                      color=DEFAULT_PALETTE.measured, accepted=t.get("gate_accepted"),
                      window_label=f"{w_nis} observations", verdict=verdict("consistency_nis"))
     for ax in axes:
