@@ -7,11 +7,13 @@ For N seeded runs (default 200) of each of
   kf_dead_reckoning  an honest linear Kalman filter without measurements (3 dof, 1000
                      steps): the errors are a random walk, the long-memory case;
   kf_observed        the same filter with a measurement every step (short memory);
-  ekf_landmarks      the joint EKF on scenarios/landmarks.toml, 40 s, guidance on truth
-                     (near honest);
-  ekf_inconsistent   issue 14's inconsistent case: the plain EKF with robot-frame
+  ekf_landmarks      the plain joint EKF on scenarios/landmarks.toml, 40 s, guidance on
+                     truth (near honest);
+  invariant_inconsistent_case  issue 14's inconsistent configuration (robot-frame
                      bearings, no landmarks, a randomly turning target, PN on the estimate,
-                     k = 2e-4 / 3e-4 m^2/m, 40 s (not stopped at capture);
+                     k = 2e-4 / 3e-4 m^2/m, 40 s, not stopped at capture) with the
+                     invariant EKF (the consistent filter: the honest case that matters);
+  ekf_inconsistent   the same with the plain EKF;
 it prints the share of runs each test calls honest / optimistic / pessimistic (robot
 NEES; for the EKF cases also target NEES and NIS with the verdict):
   verdict        consistency.mean_test (spread at the honest level, n_eff from the
@@ -20,7 +22,7 @@ NEES; for the EKF cases also target NEES and NIS with the verdict):
   batch_means_B  Student's t on B batch means of the NEES (B = 4, 10);
   chi2_band      the mean against the chi-square band of n independent samples (what
                  the reports showed before).
-Runs in about two minutes on one core.
+Runs in about four minutes on one core.
 """
 
 from __future__ import annotations
@@ -97,8 +99,14 @@ def robot_signed(t):
 def landmarks_case(seed: int) -> scenario.Scenario:
     sc = scenario.load(SCENARIO_DIR / "landmarks.toml")
     return scenario.with_overrides(sc, {"duration_s": 40.0, "seed": seed,
+                                        "estimation.filter": "ekf",
                                         "estimation.guidance_uses_estimate": False},
                                    source="bench")
+
+
+def invariant_case(seed: int) -> scenario.Scenario:
+    return scenario.with_overrides(inconsistent_case(seed),
+                                   {"estimation.filter": "invariant_ekf"}, source="bench")
 
 
 def ekf_case(make, n):
@@ -135,7 +143,9 @@ def main() -> None:
     for name, measured, seed in (("kf_dead_reckoning", False, 1), ("kf_observed", True, 2)):
         nees, signed = kalman_random_walk(n, 1000, 3, measured=measured, seed=seed)
         report(name, list(zip(nees, signed, strict=True)), 3)
-    for name, make in (("ekf_landmarks", landmarks_case), ("ekf_inconsistent", inconsistent_case)):
+    for name, make in (("ekf_landmarks", landmarks_case),
+                       ("invariant_inconsistent_case", invariant_case),
+                       ("ekf_inconsistent", inconsistent_case)):
         series, metrics = ekf_case(make, n)
         report(name, series, 3, metrics)
     print(f"\n{time.perf_counter() - t0:.0f} s")

@@ -186,11 +186,22 @@ def inconsistent_case(seed: int) -> scenario.Scenario:
 def test_the_plain_ekf_in_the_inconsistent_case_is_called_optimistic_never_pessimistic():
     calls = [run(inconsistent_case(seed)).metrics for seed in range(8)]
     robot = [m["consistency_robot"] for m in calls]
-    # Over 200 seeds (bench/verdicts.py) 84.5 % are called optimistic and none pessimistic.
-    # At that rate 8 runs give at least 5 optimistic with probability 0.97.
+    # Over 200 seeds (bench/verdicts.py) 82.5 % are called optimistic and none pessimistic.
+    # At that rate 8 runs give at least 5 optimistic with probability 0.96.
     assert robot.count("pessimistic") == 0
     assert robot.count("optimistic") >= 5
     assert all(m["consistency_robot_p"] is not None for m in calls)
+
+
+def test_the_invariant_ekf_in_the_same_case_is_called_honest():
+    # The consistent filter on the same seeds: over 200 seeds (bench/verdicts.py) 0.955
+    # of its runs are called honest (robot); at that rate 8 runs give at most one
+    # "not honest" with probability 0.95.
+    calls = [run(scenario.with_overrides(inconsistent_case(seed),
+                                         {"estimation.filter": "invariant_ekf"},
+                                         source="test")).metrics for seed in range(8)]
+    robot = [m["consistency_robot"] for m in calls]
+    assert sum(v != "honest" for v in robot) <= 1, robot
 
 
 # ---- relative covariance and coverage ---------------------------------------------

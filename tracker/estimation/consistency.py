@@ -43,23 +43,26 @@ covariance is too small) or "pessimistic". The assumption, in one sentence, is
 Why not batch means (the alternative the issue names), measured by ``bench/verdicts.py``
 on 200 seeded runs each (share of runs *not* called honest):
 
-=====================  =======  ==============  ==============  =========
-honest runs            verdict  own-spread t    batch means 4   ... 10
-=====================  =======  ==============  ==============  =========
-Kalman, dead reckoning  0.05     0.17            0.35            0.56
-Kalman, observed        0.05     0.07            0.07            0.08
-EKF, landmarks          0.03     0.14            0.28            0.47
-=====================  =======  ==============  ==============  =========
+=========================  =======  ============  =============  =====  =========
+honest runs                verdict  own-spread t  batch means 4  ... 10  chi2 band
+=========================  =======  ============  =============  =====  =========
+Kalman, dead reckoning     0.05     0.17          0.35           0.56   0.95
+Kalman, observed           0.05     0.07          0.07           0.08   0.71
+plain EKF, landmarks       0.03     0.14          0.28           0.47   0.94
+invariant EKF, issue 14    0.045    0.20          0.38           0.63   0.97
+=========================  =======  ============  =============  =====  =========
 
-and on the plain EKF in issue 14's inconsistent case the share called optimistic is
-0.845 (verdict), 0.005 (own-spread t), 0.03 and 0.725 (batch means). Adjacent batch
+(the last: issue 14's inconsistent configuration, robot-frame bearings, no landmarks,
+40 s, run with the consistent filter), and on the plain EKF in that configuration the
+share called optimistic is 0.825 (verdict), 0.01 (own-spread t), 0.065 and 0.69 (batch
+means). Adjacent batch
 means of a random walk's NEES stay correlated whatever the batch length, and few
 batches leave the spread itself too uncertain to reject anything.
 
 **Limits.** A run whose errors are a random walk has only 2-4 effective samples,
-whatever its length (the plain EKF's inconsistent runs: median n_eff 3.3); then even a
-large excess of NEES is not always significant in one run (the 15 % of those runs called
-honest have run means of NEES from 2.2 to 17.5, median 5.7), and Monte Carlo over trials
+whatever its length (the plain EKF's inconsistent runs: median n_eff 3.4); then even a
+large excess of NEES is not always significant in one run (the 17.5 % of those runs
+called honest have run means of NEES from 2.4 to 18, median 6.4), and Monte Carlo over trials
 (:func:`nees_bounds`, the sweep) is the test that can tell.
 """
 

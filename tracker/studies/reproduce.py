@@ -447,11 +447,11 @@ def ekf_consistency(motion: np.ndarray, rng: np.random.Generator, n_runs: int
     share of steps inside that 95 % band should be about 0.95. Steps within a run are
     correlated, so the per-run means are judged by their spread across runs.
     """
-    from scipy.stats import chi2
+    from tracker.estimation.consistency import nees_bounds
 
     nees = np.array([ekf_redo(motion, rng)["nees"][1:] for _ in range(n_runs)])
     per_step = nees.mean(axis=0)
-    lo, hi = chi2.ppf([0.025, 0.975], 3 * n_runs) / n_runs
+    lo, hi = nees_bounds(3, n_runs)
     run_means = nees.mean(axis=1)
     return {
         "n_runs": int(n_runs),
