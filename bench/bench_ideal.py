@@ -4,8 +4,8 @@ Usage:
   /work/venv/bin/python bench/bench_ideal.py [--steps N] [--pairs P] [--profile]
                                              [--tree DIR] [--json]
 
-The scenario: the ideal backend, the plain EKF ("ekf", CV target model, robot-frame
-bearing, 10 Hz sensor, two landmarks), a weaving target that is not caught within the
+The scenario: the ideal backend, the plain EKF ("ekf", or ``--filter invariant_ekf``; CV
+target model, robot-frame bearing, 10 Hz sensor, two landmarks), a weaving target not caught within the
 run, 200 s (10,000 control steps of 0.02 s) by default. "Off" is the same run with
 ``sensor.enabled`` and ``estimation.enabled`` false (guidance on truth either way).
 
@@ -55,12 +55,12 @@ STAGES = (
 )
 
 
-def bench_scenario(scenario, n_steps: int, *, filter_on: bool = True):
+def bench_scenario(scenario, n_steps: int, *, filter_on: bool = True, filter_name: str = "ekf"):
     dt = 0.02
     estimation = {"enabled": filter_on,
                   "landmarks": [{"x_m": 5.0, "y_m": 0.0}, {"x_m": 0.0, "y_m": 8.0}]}
     if "filter" in getattr(scenario.EstimationConfig, "__dataclass_fields__", {}):
-        estimation["filter"] = "ekf"  # the plain EKF, in trees that have another default
+        estimation["filter"] = filter_name  # (older trees have the plain EKF only)
     return scenario.from_dict({
         "name": "bench_ideal",
         "duration_s": n_steps * dt,
@@ -92,8 +92,8 @@ def cpu_rate(runner, sc) -> tuple[float, object]:
     return result.metrics["n_control_steps"] / (time.process_time() - c0), result
 
 
-def measure(runner, scenario, n_steps: int, pairs: int) -> dict:
-    on_sc = bench_scenario(scenario, n_steps, filter_on=True)
+def measure(runner, scenario, n_steps: int, pairs: int, filter_name: str = "ekf") -> dict:
+    on_sc = bench_scenario(scenario, n_steps, filter_on=True, filter_name=filter_name)
     off_sc = bench_scenario(scenario, n_steps, filter_on=False)
     runner.run(bench_scenario(scenario, 200))  # warm imports (filterpy, scipy)
     on, off = [], []
@@ -120,14 +120,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", action="store_true", help="add a cProfile cost split")
     ap.add_argument("--tree", help="import tracker from this source tree")
     ap.add_argument("--json", action="store_true", help="one JSON line of results")
+    ap.add_argument("--filter", default="ekf", help="estimation.filter (ekf, invariant_ekf)")
     args = ap.parse_args(argv)
     runner, scenario = _import_tracker(args.tree)
-    res = measure(runner, scenario, args.steps, args.pairs)
+    res = measure(runner, scenario, args.steps, args.pairs, args.filter)
     if args.json:
         print(json.dumps(res))
         return 0
     r = res["ratios"]
-    print(f"ideal backend, {args.steps} control steps of 0.02 s, EKF on: "
+    print(f"ideal backend, {args.steps} control steps of 0.02 s, filter {args.filter!r} on: "
           f"{res['target_accepted']} target and {res['landmark_accepted']} landmark updates "
           f"accepted; {args.pairs} interleaved pairs, load average {res['load']:.1f} on "
           f"{os.cpu_count()} cores")
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  ratio on/off        : {res['ratio_median']:.2f} (median of pairs; range "
           f"{min(r):.2f}-{max(r):.2f}); issue 12's target >= 0.6")
     if args.profile:
-        sc = bench_scenario(scenario, args.steps)
+        sc = bench_scenario(scenario, args.steps, filter_name=args.filter)
         prof = cProfile.Profile()
         prof.enable()
         runner.run(sc)

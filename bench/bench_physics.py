@@ -5,8 +5,8 @@ happens, then three loops are timed on the same compiled model, interleaved in
 rounds so machine load hits them alike, best round of each reported:
 
   raw        a bare Python loop of mujoco.mj_step, one call per physics step,
-             replaying the actuator inputs of the recorded run (the wheel-speed
-             targets and PI activations written at each control step), so the
+             replaying the actuator inputs of the recorded run (the PI activations
+             and their rates written at each control step), so the
              physics does the same work with no Python around it: the floor cost
              (also printed: the same replay with one mj_step(model, data, nstep)
              call per control step, which saves the per-call overhead);
@@ -54,10 +54,10 @@ class _Recording(MujocoBackend):
         self.commands, self.controls, self.activations = [], [], []
 
     def _carry_integrals(self, reference):
-        out = super()._carry_integrals(reference)
-        self.controls.append(list(reference))
-        self.activations.append(list(out))
-        return out
+        activations, rates = super()._carry_integrals(reference)
+        self.controls.append(list(rates))
+        self.activations.append(list(activations))
+        return activations, rates
 
     def step(self, command):
         self.commands.append(command)
