@@ -232,6 +232,39 @@ class ModelEKF(ExtendedKalmanFilter):
         self.x = self._step(self.x, u)
 
 
+def initial_estimate(scenario: Scenario, robot0: Pose2D, target0: Pose2D,
+                     target_speed0_mps: float, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The filter's prior: the true initial state plus a draw of the configured sigmas.
+
+    Both filters start from it, so the prior is honest and the same for the same seed.
+
+    Returns:
+      (x0, sigma): (n,) initial estimate [robot x, y, theta, target block] and (n,) the
+      prior's standard deviations (n = 7 for cv, 8 for ctrv).
+    """
+    est = scenario.estimation
+    ctrv = est.target_model == "ctrv"
+    ps, ts = est.init_target_pos_sigma_m, est.init_target_vel_sigma_mps
+    robot_sig = [est.init_robot_pos_sigma_m] * 2 + [est.init_robot_theta_sigma_rad]
+    vx, vy = (target_speed0_mps * math.cos(target0.theta_rad),
+              target_speed0_mps * math.sin(target0.theta_rad))
+    if ctrv:
+        truth = [target0.x_m, target0.y_m, target0.theta_rad, target_speed0_mps, 0.0]
+        speed = max(target_speed0_mps, 0.1)
+        target_sig = [ps, ps, min(ts / speed, math.pi / 2), ts, 0.3]
+    else:
+        truth = [target0.x_m, target0.y_m, vx, vy]
+        target_sig = [ps, ps, ts, ts]
+    sig = np.array(robot_sig + target_sig)
+    x0 = np.array([robot0.x_m, robot0.y_m, robot0.theta_rad, *truth])
+    x0 = x0 + sig * rng.standard_normal(est.ROBOT_STATE_DIM + est.target_state_dim)
+    x0[2] = wrap_angle(x0[2])
+    if ctrv:
+        x0[5] = wrap_angle(x0[5])
+    return x0, sig
+
+
 class JointEstimator:
     """Robot pose and target state in one EKF, built once from the scenario.
 
@@ -259,23 +292,8 @@ class JointEstimator:
         n = est.ROBOT_STATE_DIM + est.target_state_dim
         self.dim_x = n
 
-        ps, ts = est.init_target_pos_sigma_m, est.init_target_vel_sigma_mps
-        robot_sig = [est.init_robot_pos_sigma_m] * 2 + [est.init_robot_theta_sigma_rad]
-        vx, vy = (target_speed0_mps * math.cos(target0.theta_rad),
-                  target_speed0_mps * math.sin(target0.theta_rad))
-        if self.ctrv:
-            truth = [target0.x_m, target0.y_m, target0.theta_rad, target_speed0_mps, 0.0]
-            speed = max(target_speed0_mps, 0.1)
-            target_sig = [ps, ps, min(ts / speed, math.pi / 2), ts, 0.3]
-        else:
-            truth = [target0.x_m, target0.y_m, vx, vy]
-            target_sig = [ps, ps, ts, ts]
-        sig = np.array(robot_sig + target_sig)
-        x0 = np.array([robot0.x_m, robot0.y_m, robot0.theta_rad, *truth])
-        x0 = x0 + sig * rng.standard_normal(n)
-        x0[2] = wrap_angle(x0[2])
-        if self.ctrv:
-            x0[5] = wrap_angle(x0[5])
+        x0, sig = initial_estimate(scenario, robot0, target0, target_speed0_mps, rng)
+        ts = est.init_target_vel_sigma_mps
 
         self._accel = est.target_accel_sigma_mps2
         self._yaw_accel = est.target_turn_accel_sigma_radps2

@@ -100,6 +100,7 @@ from tracker.estimation.ekf import (
     ctrv_process_noise,
     ctrv_step,
     cv_process_noise,
+    initial_estimate,
 )
 from tracker.models import se2
 from tracker.models.sensing import Observation
@@ -230,28 +231,13 @@ class InvariantEstimator:
         self._R = np.diag([max(sr, 1e-6) ** 2, max(sb, 1e-6) ** 2])
         self.gate = float(chi2.ppf(est.gate_probability, 2))
         self.ctrv = est.target_model == "ctrv"
-        n = 8 if self.ctrv else 7
+        n = est.ROBOT_STATE_DIM + est.target_state_dim
         self.dim_x = n
         self._vectors = (0, 1, 3, 4) if self.ctrv else (0, 1, 3, 4, 5, 6)
 
-        # The prior: drawn exactly as JointEstimator draws it.
-        ps, ts = est.init_target_pos_sigma_m, est.init_target_vel_sigma_mps
-        robot_sig = [est.init_robot_pos_sigma_m] * 2 + [est.init_robot_theta_sigma_rad]
-        vx, vy = (target_speed0_mps * math.cos(target0.theta_rad),
-                  target_speed0_mps * math.sin(target0.theta_rad))
-        if self.ctrv:
-            truth = [target0.x_m, target0.y_m, target0.theta_rad, target_speed0_mps, 0.0]
-            speed = max(target_speed0_mps, 0.1)
-            target_sig = [ps, ps, min(ts / speed, math.pi / 2), ts, 0.3]
-        else:
-            truth = [target0.x_m, target0.y_m, vx, vy]
-            target_sig = [ps, ps, ts, ts]
-        sig = np.array(robot_sig + target_sig)
-        x0 = np.array([robot0.x_m, robot0.y_m, robot0.theta_rad, *truth])
-        x0 = x0 + sig * rng.standard_normal(n)
-        x0[2] = wrap_angle(x0[2])
-        if self.ctrv:
-            x0[5] = wrap_angle(x0[5])
+        # The prior: the same draw as the plain EKF's (same seed, same start).
+        x0, sig = initial_estimate(scenario, robot0, target0, target_speed0_mps, rng)
+        ts = est.init_target_vel_sigma_mps
 
         self._accel = est.target_accel_sigma_mps2
         self._yaw_accel = est.target_turn_accel_sigma_radps2
