@@ -41,7 +41,7 @@ def test_slip_metrics_absent_in_the_ideal_world():
 
 
 def test_bundled_ice_corner_skids_and_the_grippy_floor_does_not():
-    # physics_ice_corner turns hard on mu 0.05: the chassis slides at 0.44 rad (25 deg);
+    # physics_ice_corner turns hard on mu 0.05: the chassis slides at 0.45 rad (26 deg);
     # the same chase with the ice sheet removed stays under 0.03 rad.
     sc = scenario.load(Path(__file__).resolve().parents[1] / "scenarios" / "physics_ice_corner.toml")
     ice = runner.run(sc, "physics")

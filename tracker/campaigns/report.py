@@ -199,10 +199,12 @@ def plot_capture_times(summary: dict, plots: Path) -> Path | None:
     stats = [{"med": c["capture_time_s"]["q50"], "q1": c["capture_time_s"]["q25"],
               "q3": c["capture_time_s"]["q75"], "whislo": c["capture_time_s"]["q05"],
               "whishi": c["capture_time_s"]["q95"], "mean": c["capture_time_s"]["mean"],
-              "label": _cell_label(c["values"]).replace(", ", "\n") + f"\n[{c['backend']}]"}
+              "label": _cell_label(c["values"]).replace(", ", "\n")
+              + f"\n[{c['backend']}] n = {c['capture_time_s']['n']}"}
              for c in cells]
     ax.bxp(stats, showfliers=False, showmeans=True)
     ax.set_ylabel("capture time (s): 5-25-50-75-95 %, mean ▲")
+    ax.set_ylim(bottom=0.0)  # from 0: a shift inside the spread does not read as a trend
     ax.tick_params(axis="x", labelsize=7)
     return _save(fig, plots / "capture_time.png")
 
