@@ -618,13 +618,9 @@ def figure_wheels(comp: Comparison):
     ax.axhspan(-math.degrees(slip.SIDESLIP_THRESHOLD_RAD), math.degrees(slip.SIDESLIP_THRESHOLD_RAD),
                color="#cccccc", alpha=0.4, lw=0, label="counted as gripping")
     _shade(ax, spans, label=False)
-    ax.set_ylabel("side slip (°)")
-    skid_ax = ax.twinx()
-    skid_ax.plot(t["t_s"], slip.wheel_skid(t), color="#e08a00", lw=0.8, alpha=0.8)
-    skid_ax.set_ylabel("max |skid| (m/s)", color="#e08a00", fontsize=8)
-    skid_ax.tick_params(axis="y", labelcolor="#e08a00", labelsize=7)
-    skid_ax.set_ylim(bottom=0)
-    ax.plot([], [], color="#e08a00", lw=0.8, label="sideways contact speed, larger wheel (right axis)")
+    ax.plot(t["t_s"], 100.0 * slip.wheel_skid(t), color="#e08a00", lw=0.8, alpha=0.8,
+            label="sideways contact speed, larger wheel (cm/s)")
+    ax.set_ylabel("side slip (°)\nskid (cm/s)")
     ax.set_title("Side slip: the angle between heading and velocity — physics", fontsize=10,
                  loc="left")
     ax.legend(fontsize=8, frameon=False, ncol=2, loc="upper left")
