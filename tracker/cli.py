@@ -588,6 +588,15 @@ def _raise_terminated(signum, frame) -> None:
     raise _Terminated
 
 
+def _ignore_further_interrupts() -> None:
+    """Once the tool is stopping, another Ctrl-C must not interrupt the goodbye (a traceback)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -606,9 +615,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --video: {exc}; nothing written", file=sys.stderr)
         return EXIT_FAILED
     except _Terminated:
+        _ignore_further_interrupts()
         print("terminated (SIGTERM); no output folder half written", file=sys.stderr)
         return 143
     except KeyboardInterrupt:
+        _ignore_further_interrupts()
         print("interrupted; no output folder half written", file=sys.stderr)
         return 130
     except OSError as exc:  # a full disk, a folder made read-only under us
