@@ -143,3 +143,22 @@ def test_physics_run_adds_slip_and_torque(tmp_path):
     np.testing.assert_array_equal(beta, physics.table["sideslip_rad"][steps])
     steps, torque = _column(chunks["/physics/signals/torque/left_Nm"], "Scalars:scalars")
     np.testing.assert_array_equal(torque, physics.table["torque_left_Nm"][steps])
+
+
+def test_obstacles_collisions_and_hidden_spans_are_recorded(tmp_path):
+    sc = scenario.from_dict({
+        "duration_s": 6.0, "robot": {"speed_mps": 1.0},
+        "target": {"x_m": 8.0, "y_m": 0.0, "theta_rad": 0.0, "speed_mps": 0.2},
+        "obstacles": [{"shape": "circle", "x_m": 3.0, "y_m": 0.0, "radius_m": 0.5},
+                      {"shape": "box", "x_m": 3.0, "y_m": 4.0, "half_length_m": 1.0,
+                       "half_width_m": 0.2, "theta_rad": 0.4}]})
+    res = runner.run(sc)
+    assert res.metrics["outcome"] == "collided"  # the plain law drives into the pillar
+    _indexes, entities, chunks = _read(rerun_sink.write_run_recording(res, tmp_path / "o.rrd"))
+    for e in ("world/obstacles/circles", "world/obstacles/boxes", "world/collisions/robot",
+              "signals/obstacles/target_hidden", "signals/obstacles/robot_clearance_m"):
+        assert f"/ideal/{e}" in entities, e
+    (cyl,) = [c for c in chunks["/ideal/world/obstacles/circles"] if c.is_static]
+    assert cyl.to_record_batch().column("Cylinders3D:radii").to_pylist()[0] == [0.5]
+    _steps, hidden = _column(chunks["/ideal/signals/obstacles/target_hidden"], "Scalars:scalars")
+    assert hidden.max() == 1.0  # the pillar hides the target on the way in
