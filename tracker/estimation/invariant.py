@@ -493,21 +493,41 @@ class InvariantEstimator:
             px, py = x[0], x[1]
             h[0, 2] = -(dx * -py + dy * px) / r
             h[1, 2] = -(dx * px + dy * py) / r2 - (1.0 if self._robot_frame else 0.0)
-        p = self._f.P
-        if point_xy is None:  # C = cov(xi_T - xi_p)
-            c = p[3:5, 3:5] + p[0:2, 0:2] - p[3:5, 0:2] - p[0:2, 3:5]
-        else:  # delta d = -(xi_p + xi_th J p): G = -[I, J p]
-            g = np.array([[1.0, 0.0, -x[1]], [0.0, 1.0, x[0]]])
-            c = g @ p[:3, :3] @ g.T
+        # Second order: d = d_hat + G xi + 1/2 [xi^T B_k xi]_k + ..., so each measurement
+        # has the Hessian H2_i = G^T Hg_i G + sum_k dg_i/dd_k B_k in xi (module docstring).
+        g = np.zeros((2, n))
+        b_x, b_y = np.zeros((n, n)), np.zeros((n, n))
+        if point_xy is None:  # d = R(xi_th) d_hat + V(xi_th) (xi_T - xi_p) - d_hat
+            g[0, 0] = g[1, 1] = -1.0
+            g[0, 3] = g[1, 4] = 1.0
+            g[0, 2], g[1, 2] = -dy, dx  # J d
+            b_x[2, 2], b_y[2, 2] = -dx, -dy  # -xi_th^2 / 2 d
+            # + xi_th / 2 J (xi_T - xi_p), J e = (-e_y, e_x)
+            b_x[2, 4] = b_x[4, 2] = -0.5
+            b_x[2, 1] = b_x[1, 2] = 0.5
+            b_y[2, 3] = b_y[3, 2] = 0.5
+            b_y[2, 0] = b_y[0, 2] = -0.5
+        else:  # d = l - R(xi_th) p_hat - V(xi_th) xi_p
+            px, py = x[0], x[1]
+            g[0, 0] = g[1, 1] = -1.0
+            g[0, 2], g[1, 2] = py, -px  # -J p
+            b_x[2, 2], b_y[2, 2] = px, py  # + xi_th^2 / 2 p
+            # - xi_th / 2 J xi_p
+            b_x[2, 1] = b_x[1, 2] = 0.5
+            b_y[2, 0] = b_y[0, 2] = -0.5
         r3, r4 = r2 * r, r2 * r2
-        hess = (np.array([[dy * dy, -dx * dy], [-dx * dy, dx * dx]]) / r3,
-                np.array([[2 * dx * dy, dy * dy - dx * dx], [dy * dy - dx * dx, -2 * dx * dy]]) / r4)
-        hc = (hess[0] @ c, hess[1] @ c)
-        mean = 0.5 * np.array([np.trace(hc[0]), np.trace(hc[1])])
+        hess_d = (np.array([[dy * dy, -dx * dy], [-dx * dy, dx * dx]]) / r3,
+                  np.array([[2 * dx * dy, dy * dy - dx * dx],
+                            [dy * dy - dx * dx, -2 * dx * dy]]) / r4)
+        grad_d = ((dx / r, dy / r), (-dy / r2, dx / r2))
+        p = self._f.P
+        hp = [(g.T @ hess_d[i] @ g + grad_d[i][0] * b_x + grad_d[i][1] * b_y) @ p
+              for i in range(2)]
+        mean = 0.5 * np.array([np.trace(hp[0]), np.trace(hp[1])])
         extra = np.empty((2, 2))
         for i in range(2):
             for j in range(2):
-                extra[i, j] = 0.5 * float(np.sum(hc[i] * hc[j].T))  # 1/2 tr(Hi C Hj C)
+                extra[i, j] = 0.5 * float(np.sum(hp[i] * hp[j].T))  # 1/2 tr(Hi P Hj P)
         return hx, h, mean, extra
 
     def reinitialise_target(self, z: np.ndarray) -> None:

@@ -221,7 +221,11 @@ def second_order_noise(s: np.ndarray, q: np.ndarray, *, rotation: int,
     qs = q_r * s_r.T
     inner = s[r, r] * q + q[r, r] * s - qs - qs.T
     e2q = mask * (s_r * q_r.T - s[r, r] * q)
-    return q + 0.25 * signs * inner[perm][:, perm] + (e2q + e2q.T) / 12.0
+    # and the noise's own second order acting on the accumulated error, E[ad_n^2] S
+    # (1/12 ad_n^2 a in the series): the roles of S and Q swapped
+    e2s = mask * (q_r * s_r.T - q[r, r] * s)
+    second = e2q + e2s
+    return q + 0.25 * signs * inner[perm][:, perm] + (second + second.T) / 12.0
 
 
 def propagate(pose, cov, d_left_m: float, d_right_m: float, *, wheelbase_m: float,
