@@ -215,3 +215,47 @@ def test_both_filters_through_the_runner_in_both_worlds(backend, filt, model):
                 "dead_reckoning_coverage95"):
         assert m[key] is not None and math.isfinite(m[key]), key
     assert np.all(a.table["est_robot_cov_xx_m2"] > 0)
+
+
+@pytest.mark.parametrize("frame", ["robot", "world"])
+@pytest.mark.parametrize("point", [None, LANDMARK], ids=["target", "landmark"])
+def test_second_order_measurement_terms_against_monte_carlo(frame, point):
+    """The predicted measurement's mean (h + the second-order term) and covariance
+    (H P H^T + the second-order term) against the exact h of X = exp(xi) X_hat, xi ~
+    N(0, P), for a P as the world-frame filter has it: heading sigma 0.14 rad, the
+    line-of-sight error xi_T - xi_p (or xi_p for a landmark) anticorrelated with the
+    rotation's lever arm -xi_th J d, the Cartesian relative error small. The second-order
+    terms taken from cov(xi_T - xi_p) alone predicted a range bias of 0.24 m and a range
+    variance 2.5x the truth here. Bounds: 5 standard errors of the sample mean, and 5 %
+    of the sample variance (its standard error is 1.6 % at 8000 samples)."""
+    sc = scenario.from_dict({"sensor": {"bearing_frame": frame},
+                             "estimation": {"landmarks": [{"x_m": 3.0, "y_m": -4.0}]}})
+    est = InvariantEstimator(sc, Pose2D(30.0, 20.0, 0.5), Pose2D(50.0, 32.0, 1.0), 0.7,
+                             np.random.default_rng(0))
+    f, n = est._f, est.dim_x
+    rng = np.random.default_rng(5)
+    a = rng.standard_normal((n, n)) * 0.1
+    p = a @ a.T
+    p[2, :] = p[:, 2] = 0.0
+    p[2, 2] = 0.02
+    x0 = f.x.copy()
+    d = x0[3:5] - x0[0:2] if point is None else np.array(point) - x0[0:2]
+    t = np.eye(n)
+    t[[3, 0][point is not None], 2], t[[4, 1][point is not None], 2] = (
+        (d[1], -d[0]) if point is None else (x0[1], -x0[0]))
+    f.P = t @ p @ t.T
+    hx, h, mean, extra = est._jacobian(point)
+    xi = rng.multivariate_normal(np.zeros(n), f.P, 8000)
+    z = np.empty((len(xi), 2))
+    for k, e in enumerate(xi):
+        f.x = x0.copy()
+        f.retract(e)
+        z[k] = est._jacobian(point)[0]
+    f.x = x0
+    dz = z - hx
+    dz[:, 1] = (dz[:, 1] + math.pi) % (2 * math.pi) - math.pi
+    cov = np.cov(dz.T)
+    se = np.sqrt(np.diag(cov) / len(dz))
+    assert np.all(np.abs(dz.mean(0) - mean) <= 5 * se), (dz.mean(0), mean)
+    pred = h @ f.P @ h.T + extra
+    np.testing.assert_allclose(np.diag(pred), np.diag(cov), rtol=0.05, err_msg=f"{mean} {dz.mean(0)}")

@@ -61,8 +61,9 @@ is second order (:mod:`tracker.models.se2`): a first-order robot block cannot be
 honest there. With m = Ad_{X_hat'} n ~ N(0, M) and the accumulated error a = F xi ~
 N(0, S),
 
-    xi' = log(exp(a) exp(m)) = a + m + 1/2 ad_a m + 1/12 ad_a^2 m + ...,
-    P'  = S + M + 1/4 E[ad_a M ad_a^T] + 1/12 (E[ad_a^2] M + M E[ad_a^2]^T),
+    xi' = log(exp(a) exp(m)) = a + m + 1/2 ad_a m + 1/12 ad_a^2 m + 1/12 ad_m^2 a + ...,
+    P'  = S + M + 1/4 E[ad_a M ad_a^T] + 1/12 (E[ad_a^2] M + M E[ad_a^2]^T)
+                + 1/12 (E[ad_m^2] S + S E[ad_m^2]^T),
 
 in closed form by :func:`tracker.models.se2.second_order_noise` over the whole joint
 state (the rotation acts on every world vector, so heading noise spreads into the
@@ -460,15 +461,25 @@ class InvariantEstimator:
         """h (2,), H (2, n) with respect to xi, and the second-order terms of the mean
         (2,) and of S (2, 2), to the target (None) or a landmark.
 
-        The second-order term (Gelb's truncated second-order filter): with C the
-        covariance of the line-of-sight vector d and Hr = (I - u u^T)/r, Hb the
-        Hessians of range and bearing in d, the predicted measurement gains
-        1/2 tr(H_i C) and S gains 1/2 tr(H_i C H_j C). It matters at close range, where
-        a first-order bearing update would turn the relative-position uncertainty into
-        a confident (and wrong) heading correction. For the target, d = R(xi_th) d_hat +
-        V (xi_T - xi_p) and the rotation changes the bearing exactly linearly, so C is
-        the covariance of xi_T - xi_p alone; for a landmark, d = l - R(xi_th) p_hat -
-        V xi_p, and C includes the rotation's lever arm.
+        The second-order term (Gelb's truncated second-order filter): with H2_i the
+        Hessian of measurement i in xi, the predicted measurement gains 1/2 tr(H2_i P)
+        and S gains 1/2 tr(H2_i P H2_j P). It matters at close range, where a first-order
+        bearing update would turn the relative-position uncertainty into a confident (and
+        wrong) heading correction. The Hessian is taken over the whole error, not over
+        the line of sight's translation part alone: for the target, d = R(xi_th) d_hat +
+        V(xi_th) (xi_T - xi_p), so to second order
+
+            d = d_hat + xi_th J d_hat + e - xi_th^2 / 2 d_hat + xi_th / 2 J e,
+            e = xi_T - xi_p,
+
+        and H2_i = G^T Hd_i G + sum_k (dh_i/dd_k) B_k, with G = dd/dxi, Hd_i the Hessians
+        of range and bearing in d (Hd_r = (I - u u^T)/r) and B_k the Hessians of d's
+        components. The rotation's terms are not negligible: once world-frame bearings
+        observe the heading, e carries -xi_th J d_hat (the Cartesian relative error is
+        small, e and xi_th are not), and Hd_r on cov(e) alone predicted a range bias of
+        tenths of a metre and a range variance several times the truth (the test
+        checks both against a Monte Carlo of the exact h). For a landmark, d = l -
+        R(xi_th) p_hat - V(xi_th) xi_p, the same with p_hat and xi_p.
         """
         x = self._f.x
         n = self.dim_x
