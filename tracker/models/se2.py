@@ -32,18 +32,14 @@ G = d log(U(d)^-1 U(d + delta)) / d delta. Then exactly
 and by the Baker-Campbell-Hausdorff series, to first order in the (small, per-step) n
 and second order in the (accumulated, not small) a,
 
-    xi' = a + n + 1/2 ad_a n + 1/12 ad_a^2 n + 1/12 ad_n^2 a + ...
+    xi' = a + n + 1/2 ad_a n + 1/12 ad_a^2 n + O(|a|^3 |n|, |n|^2 |a|).
 
-Its mean stays 0 (a and n are independent and zero-mean); to first order in Q (the
-last term is second order in n, but times a it is of the same order in the covariance
-as the others) its covariance is
+Its mean stays 0 (a and n are independent and zero-mean); its covariance is
 
-    Sigma' = S + Q + 1/4 E[ad_a Q ad_a^T] + 1/12 (E[ad_a^2] Q + Q E[ad_a^2]^T)
-                   + 1/12 (E[ad_n^2] S + S E[ad_n^2]^T),
+    Sigma' = S + Q + 1/4 E[ad_a Q ad_a^T] + 1/12 (E[ad_a^2] Q + Q E[ad_a^2]^T),
     S = Ad_{U^-1} Sigma Ad_{U^-1}^T,
 
-the second-order composition of Wang & Chirikjian (2008) that Long et al. use (with
-the 1/12 ad_n^2 a term of the series beside 1/12 ad_a^2 n: Barfoot & Furgale 2014), in
+the second-order composition of Wang & Chirikjian (2008) that Long et al. use, in
 closed form for SE(2) (:func:`second_order_noise`). The terms in S times Q are what
 a first-order propagation (Sigma' = S + Q) leaves out; they are the heading spread
 times the along-track noise and vice versa, and they widen the band as it curls.
@@ -197,12 +193,7 @@ def _structure(n: int, rotation: int, vectors: tuple[int, ...]
 
 def second_order_noise(s: np.ndarray, q: np.ndarray, *, rotation: int,
                        vectors: tuple[int, ...]) -> np.ndarray:
-    """Cov(log(exp(a) exp(n))) - S to first order in Q, second order in a.
-
-    E[J(a) Q J(a)^T], J(a) = I + 1/2 ad_a + 1/12 ad_a^2, plus the series' 1/12 ad_n^2 a
-    term, 1/12 (E[ad_n^2] S + S E[ad_n^2]^T) (Barfoot & Furgale 2014's A2 Sigma1): it
-    shrinks the vector block by S_VV Q_rr / 6 and was missing before (a paired Monte
-    Carlo of the exact composition agrees with both terms, not with the first alone).
+    """E[J(a) Q J(a)^T] to second order in a, J(a) = I + 1/2 ad_a + 1/12 ad_a^2.
 
     For a group SO(2) x| R^(2m) (x) R^p: one rotation coordinate, m planar vectors the
     rotation acts on, and p scalars it does not (SE(2) is m = 1, p = 0; the joint
@@ -212,8 +203,7 @@ def second_order_noise(s: np.ndarray, q: np.ndarray, *, rotation: int,
     (V the vector indices, r the rotation's, JJ = diag(J, ..., J)):
 
       1/4 E[ad Q ad^T]_VV = 1/4 JJ (S_rr Q_VV - Q_Vr S_rV - S_Vr Q_rV + Q_rr S_VV) JJ^T,
-      (E[ad^2] Q)_V. = -S_rr Q_V. + S_Vr Q_r.   (zero outside the rows V),
-      (E[ad_n^2] S)_V. = -Q_rr S_V. + Q_Vr S_r.  (the same with S and Q swapped).
+      (E[ad^2] Q)_V. = -S_rr Q_V. + S_Vr Q_r.   (zero outside the rows V).
 
     Args:
       s: (n, n) covariance of the accumulated error a.
@@ -231,11 +221,7 @@ def second_order_noise(s: np.ndarray, q: np.ndarray, *, rotation: int,
     qs = q_r * s_r.T
     inner = s[r, r] * q + q[r, r] * s - qs - qs.T
     e2q = mask * (s_r * q_r.T - s[r, r] * q)
-    # and the noise's own second order acting on the accumulated error, E[ad_n^2] S
-    # (1/12 ad_n^2 a in the series): the roles of S and Q swapped
-    e2s = mask * (q_r * s_r.T - q[r, r] * s)
-    second = e2q + e2s
-    return q + 0.25 * signs * inner[perm][:, perm] + (second + second.T) / 12.0
+    return q + 0.25 * signs * inner[perm][:, perm] + (e2q + e2q.T) / 12.0
 
 
 def propagate(pose, cov, d_left_m: float, d_right_m: float, *, wheelbase_m: float,
