@@ -607,7 +607,10 @@ def main(argv: list[str] | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         old_term = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
-        return args.func(args)
+        status = args.func(args)
+        if status in (130, 143):  # stopped by a signal: the rest is goodbye (and exit hooks)
+            _ignore_further_interrupts()
+        return status
     except (BadInput, scenario_mod.ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
