@@ -66,7 +66,7 @@ def bundled_scenario(name: str) -> Path | None:
     Only names are looked up, only inside the scenarios folder: no separators, no ``..``.
     """
     stem = name.removesuffix(".toml")
-    if not BUNDLED_NAME.fullmatch(stem):
+    if len(stem) > 200 or not BUNDLED_NAME.fullmatch(stem):  # (a longer name: ENAMETOOLONG)
         return None
     folder = scenarios_dir()
     path = folder / f"{stem}.toml"

@@ -52,7 +52,10 @@ def resolve_scenario_path(text: str) -> Path:
     path = Path(text)
     if _exists(path):
         return path
-    bundled = assets.bundled_scenario(text)
+    try:
+        bundled = assets.bundled_scenario(text)
+    except (OSError, ValueError):  # a name the file system cannot hold
+        bundled = None
     if bundled is not None:
         return bundled
     names = ", ".join(p.stem for p in bundled_scenarios())
