@@ -319,9 +319,14 @@ def interruptions(quick: bool) -> None:
             m = d / "out" / "metrics.json"
             if o.code == want:
                 data = json.loads(m.read_text()) if m.exists() else {}
-                if not (data.get("complete") and data.get("failed")):
+                early = not (d / "out").exists() and "no output folder half written" in o.err
+                if early:  # the signal came before the loop began: nothing simulated to keep
+                    TALLY[cls].gives.add("before the loop: nothing written")
+                elif not (data.get("complete") and data.get("failed")):
                     record(cls, name + " (what was simulated)", False, "lost",
                            f"metrics: {sorted(data)[:5]}")
+                else:
+                    TALLY[cls].gives.add("folder complete, failed: true")
             shutil.rmtree(d, ignore_errors=True)
     for delay in ((3.0,) if quick else (1.0, 3.0, 6.0)):
         d = workdir()

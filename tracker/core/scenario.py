@@ -635,11 +635,18 @@ def _check_cross(s: Scenario, source: str) -> None:
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
         _fail(source, ("physics", "timestep_s"), s.physics.timestep_s,
               f"must divide sim.control_dt_s = {dt} a whole number of times")
-    every = 1.0 / (s.sensor.rate_hz * dt)
-    if abs(every - round(every)) > 1e-6 or round(every) < 1:
+    product = s.sensor.rate_hz * dt
+    every = 1.0 / product if product > 0 else math.inf  # (tiny values underflow to 0)
+    if not math.isfinite(every) or abs(every - round(every)) > 1e-6 or round(every) < 1:
         _fail(source, ("sensor", "rate_hz"), s.sensor.rate_hz,
               f"1/rate_hz must be a whole multiple of sim.control_dt_s = {dt}")
     steps = s.duration_s / dt
+    if not steps <= MAX_CONTROL_STEPS + 0.5:  # also inf: a control step that underflows
+        _fail(source, ("duration_s",), s.duration_s,
+              f"{f'{steps:.0f}' if math.isfinite(steps) else 'unbounded'} control steps of "
+              f"sim.control_dt_s = {dt} s exceed the budget of "
+              f"{MAX_CONTROL_STEPS} (about 1 kB of memory a step): at most "
+              f"{MAX_CONTROL_STEPS * dt:g} s at this control step")
     if abs(steps - round(steps)) > 1e-6:
         _fail(source, ("duration_s",), s.duration_s,
               f"must be a whole multiple of sim.control_dt_s = {dt}")
