@@ -609,11 +609,9 @@ def main(argv: list[str] | None = None) -> int:
     old_term = None
     if threading.current_thread() is threading.main_thread():
         old_term = signal.signal(signal.SIGTERM, _raise_terminated)
+    old_int = signal.getsignal(signal.SIGINT)
     try:
-        status = args.func(args)
-        if status in (130, 143):  # stopped by a signal: the rest is goodbye (and exit hooks)
-            _ignore_further_interrupts()
-        return status
+        return args.func(args)
     except (BadInput, scenario_mod.ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -635,6 +633,20 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
+        if threading.current_thread() is threading.main_thread() and old_int is not None:
+            signal.signal(signal.SIGINT, old_int)  # in-process callers get theirs back
+
+
+def entry() -> None:
+    """The console script and ``python -m tracker``: :func:`main`, then exit with its status.
+
+    After a run stopped by a signal (130, 143), a further Ctrl-C is ignored while the
+    interpreter exits (it would land in an exit hook and print a traceback).
+    """
+    status = main()
+    if status in (130, 143):
+        _ignore_further_interrupts()
+    sys.exit(status)
 
 
 if __name__ == "__main__":
