@@ -74,9 +74,9 @@ def test_a_signal_writes_what_was_simulated_and_exits_128_plus_n(tmp_path, capsy
     assert metrics["failed"] is True and metrics["failure"].endswith(f"interrupted by {name}")
     assert 1 <= table["t_s"].size < 150_001 and metrics["complete"] is True
     assert metrics["n_control_steps"] == table["t_s"].size - 1
-    # the CLI ignores a further Ctrl-C for the rest of an exit on a signal; this test
-    # process goes on, so it takes Ctrl-C back
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # main() gives an in-process caller its Ctrl-C handler back (only the process entry
+    # point, cli.entry, ignores a further Ctrl-C while the interpreter exits)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 def test_rerunning_replaces_the_folder_whole(tmp_path, capsys):
