@@ -232,6 +232,15 @@ class ModelEKF(ExtendedKalmanFilter):
         self.x = self._step(self.x, u)
 
 
+def measurement_noise(scenario: Scenario) -> np.ndarray:
+    """R (2x2): range (m^2) and bearing (rad^2) variances the filters assume.
+
+    A zero sigma is allowed in a scenario but would make S singular: floored at 1e-6.
+    """
+    sr, sb = scenario.sensor.range_sigma_m, scenario.sensor.bearing_sigma_rad
+    return np.diag([max(sr, 1e-6) ** 2, max(sb, 1e-6) ** 2])
+
+
 def initial_estimate(scenario: Scenario, robot0: Pose2D, target0: Pose2D,
                      target_speed0_mps: float, rng: np.random.Generator
                      ) -> tuple[np.ndarray, np.ndarray]:
@@ -284,9 +293,7 @@ class JointEstimator:
         self._k = (scenario.odometry.k_left_m, scenario.odometry.k_right_m)
         self._robot_frame = scenario.sensor.bearing_frame == "robot"
         self._landmarks = tuple((lm.x_m, lm.y_m) for lm in est.landmarks)
-        sr, sb = scenario.sensor.range_sigma_m, scenario.sensor.bearing_sigma_rad
-        # A zero sigma is allowed in a scenario but would make S singular: floor it.
-        self._R = np.diag([max(sr, 1e-6) ** 2, max(sb, 1e-6) ** 2])
+        self._R = measurement_noise(scenario)
         self.gate = float(chi2.ppf(est.gate_probability, 2))
         self.ctrv = est.target_model == "ctrv"
         n = est.ROBOT_STATE_DIM + est.target_state_dim

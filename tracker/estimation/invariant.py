@@ -101,6 +101,7 @@ from tracker.estimation.ekf import (
     ctrv_step,
     cv_process_noise,
     initial_estimate,
+    measurement_noise,
 )
 from tracker.models import se2
 from tracker.models.sensing import Observation
@@ -227,8 +228,7 @@ class InvariantEstimator:
         self._k = (scenario.odometry.k_left_m, scenario.odometry.k_right_m)
         self._robot_frame = scenario.sensor.bearing_frame == "robot"
         self._landmarks = tuple((lm.x_m, lm.y_m) for lm in est.landmarks)
-        sr, sb = scenario.sensor.range_sigma_m, scenario.sensor.bearing_sigma_rad
-        self._R = np.diag([max(sr, 1e-6) ** 2, max(sb, 1e-6) ** 2])
+        self._R = measurement_noise(scenario)
         self.gate = float(chi2.ppf(est.gate_probability, 2))
         self.ctrv = est.target_model == "ctrv"
         n = est.ROBOT_STATE_DIM + est.target_state_dim
