@@ -62,9 +62,9 @@ def test_straight_line_closed_form_to_second_order():
     Q_th = 2k/b^2 (Q_rho_y, Q_rho_y th vanish with the step), so the first-order terms
     integrate to Chong-Kleeman's robot-frame closed form (S_th = 2kD/b^2,
     S_y th = kD^2/b^2, S_y = 2kD^3/(3b^2)), and the second-order terms add to the
-    along-track variance d S_x / dD = 1/4 Q_th S_y - 1/6 S_th Q_x, i.e.
+    along-track variance d S_x / dD = 1/4 Q_th S_y - 1/6 S_th Q_x - 1/6 Q_th S_x, i.e.
 
-        S_x(D) = kD/2 + k^2 D^4 / (12 b^4) - k^2 D^2 / (12 b^2) + O(k^3),
+        S_x(D) = kD/2 + k^2 D^4 / (12 b^4) - k^2 D^2 / (6 b^2) + O(k^3),
 
     the along-track spread of the shortening. At k = 1e-6 over 40 m the O(k^3) rest is
     ~1e-4 relative; the 2 cm steps' Riemann sums differ from the integrals by ds/D."""
@@ -74,7 +74,7 @@ def test_straight_line_closed_form_to_second_order():
     assert cov[2, 2] == pytest.approx(2 * k * d / B**2, rel=1e-12)
     assert cov[1, 2] == pytest.approx(k * d**2 / B**2, rel=2 * ds / d)
     assert cov[1, 1] == pytest.approx(2 * k * d**3 / (3 * B**2), rel=3 * ds / d)
-    second = k**2 * d**4 / (12 * B**4) - k**2 * d**2 / (12 * B**2)
+    second = k**2 * d**4 / (12 * B**4) - k**2 * d**2 / (6 * B**2)
     assert cov[0, 0] == pytest.approx(k * d / 2 + second, rel=4 * ds / d)
     assert second > k * d / 2  # the term the first order misses is not small here
     assert cov[0, 1] == pytest.approx(0.0, abs=1e-15) and cov[0, 2] == pytest.approx(0.0, abs=1e-15)
@@ -177,3 +177,61 @@ def test_runner_writes_the_se2_covariance_and_the_coverage_metric():
     ck = runner.run(scenario.with_overrides(sc, {"odometry.uncertainty": "chong_kleeman"}))
     assert 0.0 <= ck.metrics["dead_reckoning_coverage95"] <= 1.0
     assert "odo_cov_tt_rad2" in ck.table
+
+
+def test_second_order_noise_against_a_monte_carlo_of_one_composition():
+    """cov(log(exp(a) exp(m))) - S for a joint state SO(2) x| R^4 (the robot's and one
+    more world vector), a ~ N(0, S) not small (heading sigma 0.3 rad, vectors ~1 m),
+    m ~ N(0, M) small: the closed form against 10^6 antithetic samples (+m and -m, so
+    the terms odd in m cancel exactly). Without the 1/12 (E[ad_m^2] S + S E[ad_m^2]^T)
+    term the closed form is off by 46 % of the increment's largest element; with it,
+    under 1 % (the sampling error here is ~0.3 %)."""
+    rot, vec = 2, (0, 1, 3, 4)
+
+    def coeffs(th):
+        return se2._v_coeffs(th)
+
+    def g_exp(xi):
+        a, b = coeffs(xi[:, rot])
+        out = xi.copy()
+        for ix, iy in ((0, 1), (3, 4)):
+            out[:, ix] = a * xi[:, ix] - b * xi[:, iy]
+            out[:, iy] = b * xi[:, ix] + a * xi[:, iy]
+        return out
+
+    def g_log(x):
+        a, b = coeffs(x[:, rot])
+        d = a * a + b * b
+        out = x.copy()
+        for ix, iy in ((0, 1), (3, 4)):
+            out[:, ix] = (a * x[:, ix] + b * x[:, iy]) / d
+            out[:, iy] = (-b * x[:, ix] + a * x[:, iy]) / d
+        return out
+
+    def g_mul(x, y):
+        c, s = np.cos(x[:, rot]), np.sin(x[:, rot])
+        out = np.empty_like(x)
+        for ix, iy in ((0, 1), (3, 4)):
+            out[:, ix] = x[:, ix] + c * y[:, ix] - s * y[:, iy]
+            out[:, iy] = x[:, iy] + s * y[:, ix] + c * y[:, iy]
+        out[:, rot] = x[:, rot] + y[:, rot]
+        return out
+
+    rng = np.random.default_rng(1)
+    a_ = rng.standard_normal((5, 5))
+    s = a_ @ a_.T
+    s[rot] *= 0.3
+    s[:, rot] *= 0.3
+    b_ = rng.standard_normal((5, 5))
+    m = 1e-3 * b_ @ b_.T
+    n = 1_000_000
+    a = rng.standard_normal((n, 5)) @ np.linalg.cholesky(s).T
+    dm = rng.standard_normal((n, 5)) @ np.linalg.cholesky(m).T
+    inc = np.zeros((5, 5))
+    for sign in (1.0, -1.0):
+        xi = g_log(g_mul(g_exp(a), g_exp(sign * dm)))
+        inc += (xi.T @ xi - a.T @ a) / (2 * n)
+    closed = se2.second_order_noise(s, m, rotation=rot, vectors=vec)
+    scale = np.abs(inc).max()
+    assert np.abs(closed - inc).max() < 0.01 * scale
+    assert inc[4, 4] < 0  # the composition can narrow a long axis of S (not a sampling accident)

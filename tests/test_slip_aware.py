@@ -109,5 +109,8 @@ def test_slip_aware_odometry_brings_nees_down_on_a_spin_out():
     aware = runner.run(scenario.with_overrides(sc, {"odometry.slip_aware": True}), "physics").metrics
     assert nominal["nees_robot_mean"] > 1000
     assert aware["nees_robot_mean"] < 30
-    assert aware["ellipse95_coverage_robot"] > nominal["ellipse95_coverage_robot"] + 0.2
+    # Coverage measured 0.016 nominal, 0.108 aware: the inflation is a heuristic for slip
+    # that is not white wheel noise, so it narrows the gap rather than closing it (it
+    # read 0.2 higher while the propagation over-stated the vector variance; se2 tests).
+    assert aware["ellipse95_coverage_robot"] > nominal["ellipse95_coverage_robot"] + 0.05
     assert aware["slip_aware_gyro_steps"] > 0

@@ -61,8 +61,9 @@ is second order (:mod:`tracker.models.se2`): a first-order robot block cannot be
 honest there. With m = Ad_{X_hat'} n ~ N(0, M) and the accumulated error a = F xi ~
 N(0, S),
 
-    xi' = log(exp(a) exp(m)) = a + m + 1/2 ad_a m + 1/12 ad_a^2 m + ...,
-    P'  = S + M + 1/4 E[ad_a M ad_a^T] + 1/12 (E[ad_a^2] M + M E[ad_a^2]^T),
+    xi' = log(exp(a) exp(m)) = a + m + 1/2 ad_a m + 1/12 ad_a^2 m + 1/12 ad_m^2 a + ...,
+    P'  = S + M + 1/4 E[ad_a M ad_a^T] + 1/12 (E[ad_a^2] M + M E[ad_a^2]^T)
+            + 1/12 (E[ad_m^2] S + S E[ad_m^2]^T),
 
 in closed form by :func:`tracker.models.se2.second_order_noise` over the whole joint
 state (the rotation acts on every world vector, so heading noise spreads into the

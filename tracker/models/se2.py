@@ -32,17 +32,26 @@ G = d log(U(d)^-1 U(d + delta)) / d delta. Then exactly
 and by the Baker-Campbell-Hausdorff series, to first order in the (small, per-step) n
 and second order in the (accumulated, not small) a,
 
-    xi' = a + n + 1/2 ad_a n + 1/12 ad_a^2 n + O(|a|^3 |n|, |n|^2 |a|).
+    xi' = a + n + 1/2 ad_a n + 1/12 ad_a^2 n + 1/12 ad_n^2 a + ...
 
-Its mean stays 0 (a and n are independent and zero-mean); its covariance is
+Its mean stays 0 to this order (a and n are independent and zero-mean); its
+covariance, to first order in Q (each step's noise is small) and second order in S
+(the accumulated error is not), is
 
-    Sigma' = S + Q + 1/4 E[ad_a Q ad_a^T] + 1/12 (E[ad_a^2] Q + Q E[ad_a^2]^T),
+    Sigma' = S + Q + 1/4 E[ad_a Q ad_a^T] + 1/12 (E[ad_a^2] Q + Q E[ad_a^2]^T)
+               + 1/12 (E[ad_n^2] S + S E[ad_n^2]^T),
     S = Ad_{U^-1} Sigma Ad_{U^-1}^T,
 
-the second-order composition of Wang & Chirikjian (2008) that Long et al. use, in
-closed form for SE(2) (:func:`second_order_noise`). The terms in S times Q are what
-a first-order propagation (Sigma' = S + Q) leaves out; they are the heading spread
-times the along-track noise and vice versa, and they widen the band as it curls.
+the second-order composition of Wang & Chirikjian (2008) that Long et al. use, with
+all the terms of Barfoot & Furgale (2014, "Associating uncertainty with
+three-dimensional poses", eq. 55) that are of order S Q, in closed form for SE(2)
+(:func:`second_order_noise`). The last term is second order in n but first in S, so
+per step it is as large as the others: without it the composition over-states the
+vector variance by up to 1/6 Q_th S_vv per step (46 % of the increment in the test's
+Monte Carlo of one composition). The terms in S times Q are what a first-order
+propagation (Sigma' = S + Q) leaves out; they are the heading spread times the
+along-track noise and vice versa, and they widen the band as it curls (and, along a
+long axis of S, can narrow it: exponential coordinates straighten the band).
 """
 
 from __future__ import annotations
@@ -193,7 +202,11 @@ def _structure(n: int, rotation: int, vectors: tuple[int, ...]
 
 def second_order_noise(s: np.ndarray, q: np.ndarray, *, rotation: int,
                        vectors: tuple[int, ...]) -> np.ndarray:
-    """E[J(a) Q J(a)^T] to second order in a, J(a) = I + 1/2 ad_a + 1/12 ad_a^2.
+    """cov(log(exp(a) exp(n))) - S to order S Q: the step's noise with its second-order terms.
+
+    log(exp(a) exp(n)) = a + n + 1/2 ad_a n + 1/12 ad_a^2 n + 1/12 ad_n^2 a + ... (BCH);
+    the covariance terms of order S Q are Q + 1/4 E[ad_a Q ad_a^T] + 1/12 (E[ad_a^2] Q +
+    Q E[ad_a^2]^T) + 1/12 (E[ad_n^2] S + S E[ad_n^2]^T) (module docstring).
 
     For a group SO(2) x| R^(2m) (x) R^p: one rotation coordinate, m planar vectors the
     rotation acts on, and p scalars it does not (SE(2) is m = 1, p = 0; the joint
@@ -203,7 +216,8 @@ def second_order_noise(s: np.ndarray, q: np.ndarray, *, rotation: int,
     (V the vector indices, r the rotation's, JJ = diag(J, ..., J)):
 
       1/4 E[ad Q ad^T]_VV = 1/4 JJ (S_rr Q_VV - Q_Vr S_rV - S_Vr Q_rV + Q_rr S_VV) JJ^T,
-      (E[ad^2] Q)_V. = -S_rr Q_V. + S_Vr Q_r.   (zero outside the rows V).
+      (E[ad_a^2] Q)_V. = -S_rr Q_V. + S_Vr Q_r.,
+      (E[ad_n^2] S)_V. = -Q_rr S_V. + Q_Vr S_r.   (both zero outside the rows V).
 
     Args:
       s: (n, n) covariance of the accumulated error a.
@@ -220,8 +234,8 @@ def second_order_noise(s: np.ndarray, q: np.ndarray, *, rotation: int,
     # JJ zeroes every row and column outside V, so the full matrices can be used.
     qs = q_r * s_r.T
     inner = s[r, r] * q + q[r, r] * s - qs - qs.T
-    e2q = mask * (s_r * q_r.T - s[r, r] * q)
-    return q + 0.25 * signs * inner[perm][:, perm] + (e2q + e2q.T) / 12.0
+    e2 = mask * (s_r * q_r.T + q_r * s_r.T - s[r, r] * q - q[r, r] * s)
+    return q + 0.25 * signs * inner[perm][:, perm] + (e2 + e2.T) / 12.0
 
 
 def propagate(pose, cov, d_left_m: float, d_right_m: float, *, wheelbase_m: float,
