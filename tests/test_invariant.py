@@ -13,6 +13,7 @@ from tracker.core import runner, scenario
 from tracker.core.state import Pose2D, wrap_angle
 from tracker.estimation.ekf import JointEstimator
 from tracker.estimation.invariant import InvariantEstimator
+from tracker.models import odometry
 from tracker.models.sensing import Observation
 
 LANDMARK = (3.0, -4.0)
@@ -259,3 +260,103 @@ def test_second_order_measurement_terms_against_monte_carlo(frame, point):
     assert np.all(np.abs(dz.mean(0) - mean) <= 5 * se), (dz.mean(0), mean)
     pred = h @ f.P @ h.T + extra
     np.testing.assert_allclose(np.diag(pred), np.diag(cov), rtol=0.05, err_msg=f"{mean} {dz.mean(0)}")
+
+
+# ---- the fast filter against a frozen copy of the unoptimised code (issue 12) -------
+
+FROZEN_CASES = [pytest.param(m, f, id=f"{m}-{f}") for m in ("cv", "ctrv") for f in ("robot", "world")]
+
+
+def _assert_close_per_element(got: np.ndarray, want: np.ndarray, tol: float) -> float:
+    """Every element of P within tol of the frozen one, relative to its own scale
+    sqrt(P_ii P_jj) (what the element is measured against: a correlation of 1e-12)."""
+    d = np.sqrt(np.abs(np.diag(want)))
+    scale = np.outer(d, d)
+    worst = float((np.abs(got - want) / scale).max())
+    assert worst < tol, worst
+    return worst
+
+
+@pytest.mark.parametrize(("model", "frame"), FROZEN_CASES)
+def test_fast_invariant_filter_gives_the_frozen_filters_estimates(model, frame):
+    # The same wheel travels (slip-aware k_scale now and then) and observations (target
+    # and two landmarks, outliers gated out, lost tracks restarted) through today's
+    # invariant filter and the frozen copy of the unoptimised one (tests/frozen_invariant.py,
+    # with the corrected se2.second_order_noise): every estimate element to 1e-12 of its
+    # size (angles: of 1 rad) and every covariance element to 1e-12 of
+    # sqrt(P_ii P_jj), after every predict and every update, and the same gate verdicts,
+    # NIS, restarts, errors and Cartesian covariance.
+    import frozen_invariant
+
+    sc = scenario.from_dict({
+        "sensor": {"bearing_frame": frame},
+        "estimation": {"target_model": model, "reinit_after_rejections": 3,
+                       "filter": "invariant_ekf",
+                       "landmarks": [{"x_m": 5.0, "y_m": 0.0}, {"x_m": 0.0, "y_m": 8.0}]},
+    }, "test")
+    args = (sc, Pose2D(0.0, 0.0, 0.3), Pose2D(6.0, 4.0, 1.0), 0.8)
+    fast = InvariantEstimator(*args, np.random.default_rng(3))
+    frozen = frozen_invariant.InvariantEstimator(*args, np.random.default_rng(3))
+    rng = np.random.default_rng(4)
+    robot, target = np.array([0.0, 0.0, 0.3]), np.array([6.0, 4.0])
+    tol = 1e-12
+    # ctrv: the Jacobian's v/w^2 (sin th - sin th1) + v dt cos th1 / w cancels to
+    # v dt^2 / 2, amplifying a rounding difference in the turn rate w by 2 / (|w| dt);
+    # with w weakly observed and wandering near 0, two correct implementations drift
+    # apart past 1e-12 after ~80 steps (as the plain EKF's frozen test notes). So ctrv
+    # runs free for its first 60 steps, then every operation (predict, update,
+    # restart) is checked from the frozen filter's own state (resynchronised after
+    # each check): 1e-12 per operation.
+    n_steps, free_steps, turn = (1500, 1500, 0.001) if model == "cv" else (400, 60, 0.001)
+    x_scale = np.ones(fast.dim_x)
+
+    def check():
+        x_scale[:] = np.maximum(x_scale, np.abs(frozen.x))
+        assert float((np.abs(fast.x - frozen.x) / x_scale).max()) < tol
+        _assert_close_per_element(fast.P, frozen.P, tol)
+        if k >= free_steps:
+            fast._f.x, fast._f.P = frozen.x.copy(), frozen.P.copy()
+
+    k = 0
+    check()
+    updates = 0
+    for k in range(n_steps):  # noqa: B007  (check reads k)
+        d_left, d_right = 0.02 + 0.004 * rng.standard_normal(2)
+        if k % 50 == 25:
+            d_left, d_right = -d_left, d_right  # a spin on the spot now and then
+        scale = 1.0 if k % 7 else 3.0
+        fast.predict(d_left, d_right, scale)
+        frozen.predict(d_left, d_right, scale)
+        check()
+        robot = odometry.step_pose(robot, d_left, d_right, sc.robot.wheelbase_m)
+        target += 0.016 * np.array([math.cos(turn * k), math.sin(turn * k)])
+        if k % 5 == 0:
+            points = [(None, target)] + [(j, np.array(p)) for j, p in
+                                         enumerate(((5.0, 0.0), (0.0, 8.0)))]
+            for landmark, (px, py) in points:
+                dx, dy = px - robot[0], py - robot[1]
+                psi = math.atan2(dy, dx)
+                bearing = wrap_angle(psi - robot[2]) if frame == "robot" else psi
+                outlier = 2.0 if k % 95 == 0 else 0.0  # now and then far outside the gate
+                obs = Observation(range_m=math.hypot(dx, dy) + 0.3 * rng.standard_normal()
+                                  + outlier, bearing_rad=wrap_angle(
+                                      bearing + 0.2 * rng.standard_normal() + outlier),
+                                  landmark=landmark)
+                got, want = fast.update(obs), frozen.update(obs)
+                assert got[0] == want[0]
+                assert got[1] == pytest.approx(want[1], rel=tol, abs=tol)
+                updates += got[0]
+                check()
+        fast.keep_covariance_row()
+        frozen.keep_covariance_row()
+    assert updates > n_steps / 3 and fast.n_rejected > 5 and fast.n_reinitialised >= 1
+    assert (fast.n_accepted, fast.n_rejected, fast.n_reinitialised, fast.n_landmark_accepted,
+            fast.n_landmark_rejected) == (
+        frozen.n_accepted, frozen.n_rejected, frozen.n_reinitialised,
+        frozen.n_landmark_accepted, frozen.n_landmark_rejected)
+    for got_p, want_p in zip(fast.covariance_rows(), frozen.covariance_rows(), strict=True):
+        _assert_close_per_element(got_p, want_p, tol)  # (kept as each step ended)
+    truth = frozen.target_truth_vector(Pose2D(6.0, 4.0, 1.0), 0.8, 0.0)
+    np.testing.assert_allclose(fast.errors(Pose2D(*robot), truth),
+                               frozen.errors(Pose2D(*robot), truth), rtol=0, atol=1e-9)
+    _assert_close_per_element(fast.cartesian_cov(), frozen.cartesian_cov(), 1e-9)

@@ -137,70 +137,97 @@ class RightInvariantEKF(ExtendedKalmanFilter):
         self.vectors = vectors
         self.ctrv_heading = ctrv_heading
         self.x = np.zeros(dim_x)
+        self._operator = se2.second_order_operator(dim_x, ROTATION, tuple(vectors))
 
-    def retract(self, delta: np.ndarray) -> None:
+    def retract(self, delta) -> None:
         """X_hat <- exp(delta) X_hat, ``delta`` in xi coordinates (n,)."""
-        x = self.x
-        dth = float(delta[ROTATION])
+        x = self.x.tolist()
+        d = delta.tolist() if isinstance(delta, np.ndarray) else list(delta)
+        dth = d[ROTATION]
         c, s = math.cos(dth), math.sin(dth)
         a, b = _v_matrix(dth)
         v = self.vectors
         for i in range(0, len(v), 2):
             ix, iy = v[i], v[i + 1]
             px, py = x[ix], x[iy]
-            ex, ey = delta[ix], delta[iy]
+            ex, ey = d[ix], d[iy]
             x[ix] = c * px - s * py + a * ex - b * ey
             x[iy] = s * px + c * py + b * ex + a * ey
         x[ROTATION] = wrap_angle(x[ROTATION] + dth)
         if self.ctrv_heading is not None:
             h = self.ctrv_heading
-            x[h] = wrap_angle(x[h] + dth + delta[h])
-            x[h + 1] += delta[h + 1]
-            x[h + 2] += delta[h + 2]
+            x[h] = wrap_angle(x[h] + dth + d[h])
+            x[h + 1] += d[h + 1]
+            x[h + 2] += d[h + 2]
+        self.x = np.array(x)
 
     def predict_invariant(self, s: np.ndarray, m: np.ndarray) -> None:
         """P <- S + second-order noise of M (the mean is moved by the caller).
+
+        :func:`tracker.models.se2.second_order_noise` as the operator of
+        :func:`tracker.models.se2.second_order_operator`: the bracket once, its signed
+        permutation by one ``take`` (the same matrix, a dozen numpy calls instead of
+        thirty).
 
         Args:
           s: (n, n) F P F^T, the error covariance carried through the step's dynamics.
           m: (n, n) the step's noise covariance in xi coordinates.
         """
-        self.Q = se2.second_order_noise(s, m, rotation=ROTATION, vectors=self.vectors)
-        p = s + self.Q
-        self.P = 0.5 * (p + p.T)
-        self.x_prior = self.x.copy()
-        self.P_prior = self.P
+        flat, c1, c2 = self._operator
+        r = ROTATION
+        qs = m[:, r, None] * s[:, r, None].T
+        inner = s[r, r] * m
+        inner += m[r, r] * s
+        inner -= qs
+        inner -= qs.T
+        k = inner.take(flat).reshape(inner.shape)
+        k *= c1
+        inner *= c2
+        p = s + m
+        p += k
+        p -= inner
+        p += p.T
+        p *= 0.5
+        self.P = self.P_prior = p
 
-    def update_invariant(self, z: np.ndarray, hx: np.ndarray, h: np.ndarray,
-                         r: np.ndarray, gate: float) -> tuple[bool, float]:
-        """Gate, then the Joseph-form update and the retraction. Returns (accepted, NIS).
+    def update_invariant(self, y0: float, y1: float, ht: np.ndarray, s: tuple[float, ...],
+                         gate: float) -> tuple[bool, float]:
+        """Gate, then the update and the retraction. Returns (accepted, NIS).
+
+        With M = P H^T (one product) and S = H M + R + the second-order term as 2 x 2
+        scalars, its Cholesky factor L: NIS = |L^-1 y|^2; then W = M L^-T, the
+        correction W L^-1 y = K y and P - W W^T, which is the Joseph form's
+        (I - K H) P (I - K H)^T + K R K^T for this (optimal) gain K = M S^-1, exactly
+        symmetric, in three products.
 
         Args:
-          z, hx: (2,) measurement and its prediction; the bearing residual is wrapped.
-          h: (2, n) Jacobian of h with respect to xi.
-          r: (2, 2) measurement noise.
+          y0, y1: the innovation (range, wrapped bearing).
+          ht: (n, 2) H^T, H the Jacobian of h with respect to xi.
+          s: (s00, s01, s11) of S without the product H P H^T, i.e. R + the
+            second-order term.
           gate: chi-square threshold on y^T S^-1 y.
         """
-        y = z - hx
-        y[1] = wrap_angle(y[1])
         p = self.P
-        pht = p @ h.T
-        s = h @ pht + r
-        det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
-        si = np.array([[s[1, 1], -s[0, 1]], [-s[1, 0], s[0, 0]]]) / det
-        nis = float(y @ si @ y)
+        pht = np.dot(p, ht)
+        hcols = ht.T.tolist()
+        rows = pht.tolist()
+        s00, s01, s11 = s
+        for (m0, m1), h0, h1 in zip(rows, hcols[0], hcols[1], strict=True):
+            if h0 or h1:
+                s00 += h0 * m0
+                s01 += h0 * m1
+                s11 += h1 * m1
+        l00 = math.sqrt(s00)
+        l10 = s01 / l00
+        l11 = math.sqrt(s11 - l10 * l10)
+        z0 = y0 / l00
+        z1 = (y1 - l10 * z0) / l11
+        nis = z0 * z0 + z1 * z1
         if not nis <= gate:
             return False, nis
-        k = pht @ si
-        # (I - K H) P (I - K H)^T + K R K^T, expanded (the same matrix, no n x n products
-        # with I - K H): P - K (H P) - (P H^T) K^T + K S K^T.
-        kpt = k @ pht.T
-        p = p - kpt - kpt.T + k @ s @ k.T
-        self.P = 0.5 * (p + p.T)
-        self.y, self.S, self.SI, self.K, self.z = y, s, si, k, z.copy()
-        self.retract(k @ y)
-        self.x_post = self.x.copy()
-        self.P_post = self.P
+        w = np.dot(pht, np.array(((1.0 / l00, -l10 / (l00 * l11)), (0.0, 1.0 / l11))))
+        self.P = self.P_post = p - np.dot(w, w.T)
+        self.retract(np.dot(w, (z0, z1)))
         return True, nis
 
 
@@ -244,6 +271,16 @@ class InvariantEstimator:
         self._yaw_accel = est.target_turn_accel_sigma_radps2
         self._q_cv = cv_process_noise(self._dt, self._accel) if not self.ctrv else None
         self._f = RightInvariantEKF(n, self._vectors, 5 if self.ctrv else None)
+        self._eye = np.eye(n)
+        self._F = np.eye(n)
+        if not self.ctrv:  # the cv target: F = I + dt (position <- velocity), constant
+            self._F[3, 5] = self._F[4, 6] = self._dt
+        self._F_T = self._F.T.copy()
+        self._q_full = np.zeros((n, n))
+        if self._q_cv is not None:
+            self._q_full[3:, 3:] = self._q_cv
+        self._ht = np.zeros((n, 2))  # H^T of the observation being applied
+        self._r_diag = (float(self._R[0, 0]), float(self._R[1, 1]))
         self._f.x = x0
         self._f.R = self._R
         t = self._cartesian_to_xi(x0)
@@ -413,10 +450,20 @@ class InvariantEstimator:
     # -- predict --------------------------------------------------------------------
 
     def predict(self, d_left_m: float, d_right_m: float, k_scale: float = 1.0) -> None:
-        """Propagate with one step of wheel travel; ``k_scale`` inflates the wheel noise."""
+        """Propagate with one step of wheel travel; ``k_scale`` inflates the wheel noise.
+
+        The mean moves by the midpoint odometry step and the target model (the same
+        floating-point operations as ever). The error covariance: S = F P F^T (two
+        products; F constant for cv), the step's noise M = Ad n n^T Ad^T + Q_target with
+        n the body-twist error, and P = S + second-order noise of M
+        (:meth:`RightInvariantEKF.predict_invariant`). The body noise
+        Q_b = G diag(kR |dR|, kL |dL|) G^T (:func:`tracker.models.se2.twist_noise`) has
+        rank 2, so Ad Q_b Ad^T = Z Z^T with Z = Ad G diag(kR |dR|, kL |dL|)^(1/2) (n, 2),
+        written on floats: Ad's rows are the SE(2) adjoint on the robot and
+        -n_th J x_i on each world vector x_i (ctrv heading -n_th).
+        """
         f = self._f
-        x, p, dt, b = f.x, f.P, self._dt, self._b
-        n = self.dim_x
+        x, dt, b = f.x, self._dt, self._b
         # mean: the midpoint odometry step and the target model
         ds = 0.5 * (d_right_m + d_left_m)
         dth = (d_right_m - d_left_m) / b
@@ -425,34 +472,44 @@ class InvariantEstimator:
         x[1] += ds * math.sin(thm)
         x[2] = wrap_angle(x[2] + dth)
         if self.ctrv:
-            fj = np.eye(n)
+            fj = self._eye.copy()
             fj[3:, 3:] = ctrv_jacobian(x[3:], dt)
             q_target = ctrv_process_noise(x[3:], dt, self._accel, self._yaw_accel)
             x[3:] = ctrv_step(x[3:], dt)
-            s = fj @ p @ fj.T
+            s = np.dot(np.dot(fj, f.P), fj.T)
         else:
             x[3] += dt * x[5]
             x[4] += dt * x[6]
-            q_target = self._q_cv
-            s = p.copy()  # F = I + dt (position <- velocity), written as row and column ops
-            s[3:5, :] += dt * s[5:7, :]
-            s[:, 3:5] += dt * s[:, 5:7]
-        f.F = None  # the dynamics are applied in place above (F is not formed for cv)
-        # noise: body twist error of the wheel travel, mapped by Ad_{X_hat'} (robot rows:
-        # the SE(2) adjoint; each world vector x_i gets -n_th J x_i; ctrv heading -n_th)
-        qb = se2.twist_noise(d_left_m, d_right_m, wheelbase_m=b,
-                             k_left_m=self._k[0] * k_scale, k_right_m=self._k[1] * k_scale)
-        g = np.zeros((n, 3))
-        c, sn = math.cos(x[2]), math.sin(x[2])
-        g[0, 0], g[0, 1], g[1, 0], g[1, 1] = c, -sn, sn, c
-        g[0, 2], g[1, 2], g[2, 2] = x[1], -x[0], 1.0
-        g[3, 2], g[4, 2] = x[4], -x[3]
+            s = np.dot(np.dot(self._F, f.P), self._F_T)
+        # Z = Ad G sqrt(w): G the twist Jacobian of se2.twist_noise, columns (dR, dL)
+        h = 0.5 * (d_right_m - d_left_m) / b
+        ch, sh = math.cos(h), math.sin(h)
+        a = ds / (2.0 * b)
+        tr0, tr1 = 0.5 * ch - a * sh, 0.5 * sh + a * ch
+        tl0, tl1 = 0.5 * ch + a * sh, 0.5 * sh - a * ch
+        c2, s2 = math.cos(2.0 * h), math.sin(2.0 * h)
+        wr = math.sqrt(self._k[1] * k_scale * abs(d_right_m))
+        wl = math.sqrt(self._k[0] * k_scale * abs(d_left_m))
+        g0r, g1r = (c2 * tr0 + s2 * tr1) * wr, (-s2 * tr0 + c2 * tr1) * wr
+        g0l, g1l = (c2 * tl0 + s2 * tl1) * wl, (-s2 * tl0 + c2 * tl1) * wl
+        gr, gl = wr / b, -wl / b
+        xs = x.tolist()
+        c, sn = math.cos(xs[2]), math.sin(xs[2])
+        x0, x1, x3, x4 = xs[0], xs[1], xs[3], xs[4]
+        rows = [c * g0r - sn * g1r + x1 * gr, c * g0l - sn * g1l + x1 * gl,
+                sn * g0r + c * g1r - x0 * gr, sn * g0l + c * g1l - x0 * gl,
+                gr, gl, x4 * gr, x4 * gl, -x3 * gr, -x3 * gl]
         if self.ctrv:
-            g[5, 2] = -1.0
+            rows += [-gr, -gl, 0.0, 0.0, 0.0, 0.0]
         else:
-            g[5, 2], g[6, 2] = x[6], -x[5]
-        m = g @ qb @ g.T
-        m[3:, 3:] += q_target
+            x5, x6 = xs[5], xs[6]
+            rows += [x6 * gr, x6 * gl, -x5 * gr, -x5 * gl]
+        z = np.array(rows).reshape(self.dim_x, 2)
+        m = np.dot(z, z.T)
+        if self.ctrv:
+            m[3:, 3:] += q_target
+        else:
+            m += self._q_full
         f.predict_invariant(s, m)
 
     # -- update ---------------------------------------------------------------------
@@ -481,65 +538,94 @@ class InvariantEstimator:
         checks both against a Monte Carlo of the exact h). For a landmark, d = l -
         R(xi_th) p_hat - V(xi_th) xi_p, the same with p_hat and xi_p.
         """
-        x = self._f.x
-        n = self.dim_x
-        h = np.zeros((2, n))
-        if point_xy is None:
-            dx, dy = x[3] - x[0], x[4] - x[1]
+        hx0, hx1, (m0, m1, e00, e01, e11) = self._measurement(point_xy)
+        return (np.array([hx0, hx1]), self._ht.T.copy(), np.array([m0, m1]),
+                np.array([[e00, e01], [e01, e11]]))
+
+    def _measurement(self, point_xy) -> tuple[float, float, tuple[float, ...]]:
+        """h, H (written into ``self._ht`` as H^T) and the second-order terms on floats.
+
+        :meth:`_jacobian`'s terms in closed form. The Hessians H2_i are non-zero on
+        (xi_p, xi_th, xi_T) only, through z = (e, xi_th) with e = xi_T - xi_p (target) or
+        -xi_p (landmark): H2_i = T^T Hz_i T, z = T xi, so tr(H2_i P) = tr(Hz_i Pz) and
+        tr(H2_i P H2_j P) = tr(Hz_i Pz Hz_j Pz) with Pz = T P T^T = cov(z), 3 x 3. In z,
+        d = d_hat + e + z_th J c - z_th^2 / 2 c + z_th / 2 J e with c = d_hat (target)
+        or -p_hat (landmark), so Hz_i = Gz^T Hd_i Gz + sum_k (dh_i/dd_k) Bz_k,
+        Gz = [I, J c], Bz_x = -c_x at (th, th) and -1/2 at (th, e_y); Bz_y = -c_y at
+        (th, th) and +1/2 at (th, e_x).
+
+        Returns:
+          (h_range, h_bearing, (mean_r, mean_b, extra_rr, extra_rb, extra_bb)).
+        """
+        xs = self._f.x.tolist()
+        p = self._f.P
+        ht = self._ht
+        target = point_xy is None
+        if target:
+            dx, dy = xs[3] - xs[0], xs[4] - xs[1]
+            cx, cy = dx, dy
         else:
-            dx, dy = point_xy[0] - x[0], point_xy[1] - x[1]
+            dx, dy = point_xy[0] - xs[0], point_xy[1] - xs[1]
+            cx, cy = -xs[0], -xs[1]
         r2 = dx * dx + dy * dy
         r = math.sqrt(r2)
         psi = math.atan2(dy, dx)
-        hx = np.array([r, wrap_angle(psi - x[2]) if self._robot_frame else psi])
-        # range: d^T delta d / r; bearing: (J d)^T delta d / r^2 (- xi_th, robot frame)
-        h[0, 0], h[0, 1] = -dx / r, -dy / r
-        h[1, 0], h[1, 1] = dy / r2, -dx / r2
-        if point_xy is None:
-            h[0, 3], h[0, 4] = dx / r, dy / r
-            h[1, 3], h[1, 4] = -dy / r2, dx / r2
-            h[1, 2] = 0.0 if self._robot_frame else 1.0
+        hx1 = wrap_angle(psi - xs[2]) if self._robot_frame else psi
+        # first order (H^T): range d^T delta d / r; bearing (J d)^T delta d / r^2
+        ht[0, 0], ht[1, 0] = -dx / r, -dy / r
+        ht[0, 1], ht[1, 1] = dy / r2, -dx / r2
+        if target:
+            ht[3, 0], ht[4, 0] = dx / r, dy / r
+            ht[3, 1], ht[4, 1] = -dy / r2, dx / r2
+            ht[2, 0] = 0.0
+            ht[2, 1] = 0.0 if self._robot_frame else 1.0
         else:
-            # delta d = -(xi_p + xi_th J p): J p = (-y, x)
-            px, py = x[0], x[1]
-            h[0, 2] = -(dx * -py + dy * px) / r
-            h[1, 2] = -(dx * px + dy * py) / r2 - (1.0 if self._robot_frame else 0.0)
-        # Second order: d = d_hat + G xi + 1/2 [xi^T B_k xi]_k + ..., so each measurement
-        # has the Hessian H2_i = G^T Hg_i G + sum_k dg_i/dd_k B_k in xi (module docstring).
-        g = np.zeros((2, n))
-        b_x, b_y = np.zeros((n, n)), np.zeros((n, n))
-        if point_xy is None:  # d = R(xi_th) d_hat + V(xi_th) (xi_T - xi_p) - d_hat
-            g[0, 0] = g[1, 1] = -1.0
-            g[0, 3] = g[1, 4] = 1.0
-            g[0, 2], g[1, 2] = -dy, dx  # J d
-            b_x[2, 2], b_y[2, 2] = -dx, -dy  # -xi_th^2 / 2 d
-            # + xi_th / 2 J (xi_T - xi_p), J e = (-e_y, e_x)
-            b_x[2, 4] = b_x[4, 2] = -0.5
-            b_x[2, 1] = b_x[1, 2] = 0.5
-            b_y[2, 3] = b_y[3, 2] = 0.5
-            b_y[2, 0] = b_y[0, 2] = -0.5
-        else:  # d = l - R(xi_th) p_hat - V(xi_th) xi_p
-            px, py = x[0], x[1]
-            g[0, 0] = g[1, 1] = -1.0
-            g[0, 2], g[1, 2] = py, -px  # -J p
-            b_x[2, 2], b_y[2, 2] = px, py  # + xi_th^2 / 2 p
-            # - xi_th / 2 J xi_p
-            b_x[2, 1] = b_x[1, 2] = 0.5
-            b_y[2, 0] = b_y[0, 2] = -0.5
+            px, py = xs[0], xs[1]
+            ht[3, 0] = ht[4, 0] = ht[3, 1] = ht[4, 1] = 0.0
+            ht[2, 0] = -(dx * -py + dy * px) / r
+            ht[2, 1] = -(dx * px + dy * py) / r2 - (1.0 if self._robot_frame else 0.0)
+        # Pz = cov(e_x, e_y, xi_th)
+        if target:
+            b = p[:5, :5].tolist()
+            exx = b[3][3] + b[0][0] - b[3][0] - b[0][3]
+            exy = b[3][4] + b[0][1] - b[3][1] - b[0][4]
+            eyy = b[4][4] + b[1][1] - b[4][1] - b[1][4]
+            ext = b[3][2] - b[0][2]
+            eyt = b[4][2] - b[1][2]
+        else:
+            b = p[:3, :3].tolist()
+            exx, exy, eyy = b[0][0], b[0][1], b[1][1]
+            ext, eyt = -b[0][2], -b[1][2]
+        ttt = b[2][2]
+        pz = ((exx, exy, ext), (exy, eyy, eyt), (ext, eyt, ttt))
+        # Hz_i = Gz^T Hd_i Gz + g_ix Bz_x + g_iy Bz_y, Gz = [[1, 0, -cy], [0, 1, cx]]
         r3, r4 = r2 * r, r2 * r2
-        hess_d = (np.array([[dy * dy, -dx * dy], [-dx * dy, dx * dx]]) / r3,
-                  np.array([[2 * dx * dy, dy * dy - dx * dx],
-                            [dy * dy - dx * dx, -2 * dx * dy]]) / r4)
-        grad_d = ((dx / r, dy / r), (-dy / r2, dx / r2))
-        p = self._f.P
-        hp = [(g.T @ hess_d[i] @ g + grad_d[i][0] * b_x + grad_d[i][1] * b_y) @ p
-              for i in range(2)]
-        mean = 0.5 * np.array([np.trace(hp[0]), np.trace(hp[1])])
-        extra = np.empty((2, 2))
-        for i in range(2):
-            for j in range(2):
-                extra[i, j] = 0.5 * float(np.sum(hp[i] * hp[j].T))  # 1/2 tr(Hi P Hj P)
-        return hx, h, mean, extra
+        hds = (((dy * dy / r3, -dx * dy / r3), (-dx * dy / r3, dx * dx / r3)),
+               ((2 * dx * dy / r4, (dy * dy - dx * dx) / r4),
+                ((dy * dy - dx * dx) / r4, -2 * dx * dy / r4)))
+        grads = ((dx / r, dy / r), (-dy / r2, dx / r2))
+        prods = []
+        for (h00, h01), (_, h11) in hds:
+            gx, gy = grads[len(prods)]
+            # Gz^T Hd Gz: columns e_x, e_y, th with the th column (-cy, cx)
+            a02 = -cy * h00 + cx * h01
+            a12 = -cy * h01 + cx * h11
+            a22 = -cy * a02 + cx * a12
+            hz = ((h00, h01, a02 + 0.5 * gy),
+                  (h01, h11, a12 - 0.5 * gx),
+                  (a02 + 0.5 * gy, a12 - 0.5 * gx, a22 - gx * cx - gy * cy))
+            prods.append([[hz[i][0] * pz[0][j] + hz[i][1] * pz[1][j] + hz[i][2] * pz[2][j]
+                           for j in range(3)] for i in range(3)])
+        a0, a1 = prods
+        m0 = 0.5 * (a0[0][0] + a0[1][1] + a0[2][2])
+        m1 = 0.5 * (a1[0][0] + a1[1][1] + a1[2][2])
+        e00 = e01 = e11 = 0.0
+        for i in range(3):
+            for j in range(3):
+                e00 += a0[i][j] * a0[j][i]
+                e01 += a0[i][j] * a1[j][i]
+                e11 += a1[i][j] * a1[j][i]
+        return r, hx1, (m0, m1, 0.5 * e00, 0.5 * e01, 0.5 * e11)
 
     def reinitialise_target(self, z: np.ndarray) -> None:
         """Restart a lost target track from one range/bearing observation.
@@ -586,10 +672,12 @@ class InvariantEstimator:
 
     def update(self, obs: Observation) -> tuple[bool, float]:
         """Gate and apply one observation; returns (accepted, NIS before the update)."""
-        z = np.array([obs.range_m, obs.bearing_rad])
         point = None if obs.landmark is None else self._landmarks[obs.landmark]
-        hx, h, mean, extra = self._jacobian(point)
-        ok, nis = self._f.update_invariant(z, hx + mean, h, self._R + extra, self.gate)
+        hx0, hx1, (m0, m1, e00, e01, e11) = self._measurement(point)
+        r0, r1 = self._r_diag
+        ok, nis = self._f.update_invariant(
+            obs.range_m - (hx0 + m0), wrap_angle(obs.bearing_rad - (hx1 + m1)), self._ht,
+            (r0 + e00, e01, r1 + e11), self.gate)
         if obs.landmark is None:
             if ok:
                 self.n_accepted += 1
@@ -598,7 +686,7 @@ class InvariantEstimator:
                 self.n_rejected += 1
                 self._consecutive_rejections += 1
                 if 0 < self._reinit_after <= self._consecutive_rejections:
-                    self.reinitialise_target(z)
+                    self.reinitialise_target(np.array([obs.range_m, obs.bearing_rad]))
         elif ok:
             self.n_landmark_accepted += 1
         else:

@@ -238,6 +238,26 @@ def second_order_noise(s: np.ndarray, q: np.ndarray, *, rotation: int,
     return q + 0.25 * signs * inner[perm][:, perm] + (e2 + e2.T) / 12.0
 
 
+@functools.lru_cache(maxsize=16)
+def second_order_operator(n: int, rotation: int, vectors: tuple[int, ...]
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`second_order_noise` as one linear operator on the bracket it is built from.
+
+    With inner = S_rr Q + Q_rr S - Q_r S_r^T - S_r Q_r^T (the bracket of both terms: the
+    second is minus it on the rows V), second_order_noise(S, Q) = Q + K(inner),
+    K(Y) = C1 * Y.take(perm_flat) - C2 * Y elementwise, C1 = 1/4 sign_a sign_b (the
+    signed permutation JJ Y JJ^T) and C2 = (mask_a + mask_b) / 12 (the rows and columns
+    V). Returns (perm_flat (n*n,), C1 (n, n), C2 (n, n)), read-only.
+    """
+    perm, signs, mask = _structure(n, rotation, tuple(vectors))
+    flat = (perm[:, None] * n + perm[None, :]).ravel()
+    c1 = 0.25 * signs
+    c2 = (mask + mask.T) / 12.0
+    for arr in (flat, c1, c2):
+        arr.setflags(write=False)
+    return flat, c1, c2
+
+
 def propagate(pose, cov, d_left_m: float, d_right_m: float, *, wheelbase_m: float,
               k_left_m: float, k_right_m: float) -> tuple[np.ndarray, np.ndarray]:
     """One dead-reckoning step in exponential coordinates, second order.
