@@ -17,7 +17,7 @@ import operator
 
 import numpy as np
 
-from tracker.core.run_data import COLUMNS, batched_nees
+from tracker.core.run_data import COLUMNS, batched_nees, whiten
 from tracker.core.state import BackendStep
 from tracker.models import kinematics
 
@@ -139,6 +139,17 @@ class Recorder:
             c["est_rel_cov_yy_m2"][rows] = p[:, 4, 4] + p[:, 1, 1] - 2.0 * p[:, 4, 1]
         c["nees_robot"][rows] = batched_nees(errors[:, :3], p[:, :3, :3])
         c["nees_target"][rows] = batched_nees(errors[:, 3:], p[:, 3:, 3:])
+        c["nees_robot_position"][rows] = batched_nees(errors[:, :2], p[:, :2, :2])
+        c["nees_target_position"][rows] = batched_nees(errors[:, 3:5], p[:, 3:5, 3:5])
+        var = np.diagonal(p, axis1=1, axis2=2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c["nees_robot_heading"][rows] = np.where(var[:, 2] > 0, errors[:, 2] ** 2 / var[:, 2],
+                                                     np.nan)
+        w = np.column_stack([whiten(errors[:, :3], p[:, :3, :3]),
+                             whiten(errors[:, 3:5], p[:, 3:5, 3:5])])
+        for j, name in enumerate(("nerr_robot_x", "nerr_robot_y", "nerr_robot_theta",
+                                  "nerr_target_x", "nerr_target_y")):
+            c[name][rows] = w[:, j]
 
     def table(self) -> dict[str, np.ndarray]:
         """The finished table: NEES filled in, every column trimmed to the rows written."""

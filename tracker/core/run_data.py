@@ -52,6 +52,12 @@ COLUMNS = (
     # after the loop from the truth columns, footprint clearances and the occlusion flag
     "collided", "target_collided", "guidance_mode", "guidance_c_rad",
     "clearance_m", "target_clearance_m", "target_occluded",
+    # NEES of blocks and normalised errors e_i / sigma_i, all in the filter's own error
+    # coordinates (Cartesian for estimation.filter = "ekf", the right-invariant xi for
+    # "invariant_ekf"; the same coordinates as nees_robot): the robot's position (2 dof)
+    # and heading (1 dof), the target's position (2 dof)
+    "nees_robot_position", "nees_robot_heading", "nees_target_position",
+    "nerr_robot_x", "nerr_robot_y", "nerr_robot_theta", "nerr_target_x", "nerr_target_y",
 )
 #: The columns the physics world adds (it declares them: ``MujocoBackend.extra_columns``).
 PHYSICS_COLUMNS = ("slip_left", "slip_right", "torque_left_Nm", "torque_right_Nm",
@@ -89,6 +95,28 @@ def batched_nees(errors: np.ndarray, covs: np.ndarray) -> np.ndarray:
     """e^T P^-1 e per row: errors (n, d), covs (n, d, d) -> (n,)."""
     sol = np.linalg.solve(covs, errors[:, :, None])
     return (errors[:, None, :] @ sol)[:, 0, 0]
+
+
+def whiten(errors: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """w = L^-1 e per row (P = L L^T, lower Cholesky), so that |w|^2 is the NEES; rows
+    whose covariance is not positive definite give NaN. (n, d) errors, (n, d, d)."""
+    out = np.full(errors.shape, np.nan)
+    d = errors.shape[1]
+    # Cholesky-Banachiewicz over all rows at once (d is 2 or 3 here)
+    ell = np.zeros(covs.shape)
+    ok = np.ones(errors.shape[0], dtype=bool)
+    for j in range(d):
+        s = covs[:, j, j] - np.sum(ell[:, j, :j] ** 2, axis=1)
+        ok &= s > 0
+        ell[:, j, j] = np.sqrt(np.where(s > 0, s, 1.0))
+        for i in range(j + 1, d):
+            ell[:, i, j] = (covs[:, i, j] - np.sum(ell[:, i, :j] * ell[:, j, :j], axis=1)
+                            ) / ell[:, j, j]
+    w = np.zeros(errors.shape)
+    for i in range(d):  # forward substitution
+        w[:, i] = (errors[:, i] - np.sum(ell[:, i, :i] * w[:, :i], axis=1)) / ell[:, i, i]
+    out[ok] = w[ok]
+    return out
 
 
 def _min_range_between_steps(table: dict[str, np.ndarray]) -> float:

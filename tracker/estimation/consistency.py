@@ -16,15 +16,20 @@ not that of chi2(d) (non-Gaussian errors give 2.5-4x its variance). The test the
 1. estimates the spread of the samples from the series itself (its coefficient of
    variation CV = s / m), and the effective sample size n_eff = n / tau with the
    integrated autocorrelation time tau = 1 + 2 sum_k rho_k of the NEES;
-2. takes rho_k from the *signed* normalised errors w_i(t) = e_i(t) / sigma_i(t) when
-   they are given: for a zero-mean Gaussian process corr(w_t^2, w_{t+k}^2) = rho_w(k)^2,
-   and because an honest filter's errors have mean zero, rho_w is estimated about that
-   known mean. (The autocorrelation of the NEES series itself must be taken about its
+2. takes rho_k from the *signed* errors when they are given, whitened jointly in the
+   filter's own error coordinates (w = L^-1 e with P = L L^T, so that NEES = |w|^2):
+   for a zero-mean Gaussian process corr(|w_t|^2, |w_{t+k}|^2) = ||C(k)||_F^2 /
+   ||C(0)||_F^2 with C(k) = E[w_t w_{t+k}^T], every pair of components included, and
+   because an honest filter's errors have mean zero, C is estimated about that known
+   mean. (The autocorrelation of the NEES series itself must be taken about its
    sample mean, which on a series only a few correlation times long removes most of the
-   slow fluctuation and makes tau far too small.) The sum is truncated by Geyer's
-   initial positive sequence on the mean signed autocorrelation. Without signed errors
-   (NIS, nearly white for an honest filter) the NEES-like series' own autocorrelation is
-   used with the same truncation;
+   slow fluctuation and makes tau far too small. Errors normalised one component at a
+   time, without the cross terms, were worse where the components are strongly
+   correlated, as the invariant filter's position and heading errors are: on the
+   landmark study they called 85 % of the honest runs optimistic or pessimistic; jointly
+   whitened, 0 of 100.) The sum is truncated by Geyer's initial positive sequence on
+   tr C(k) / tr C(0). Without signed errors (NIS, nearly white for an honest filter) the
+   NEES-like series' own autocorrelation is used with the same truncation;
 3. tests H0: E[NEES] = d with the spread the samples would have *at the honest level*:
    z = (m - d) / (CV d / sqrt(n_eff)), against Student's t with n_eff - 1 degrees of
    freedom (the spread is estimated). NEES is a scale family (a filter whose
@@ -46,24 +51,26 @@ on 200 seeded runs each (share of runs *not* called honest):
 =========================  =======  ============  =============  =====  =========
 honest runs                verdict  own-spread t  batch means 4  ... 10  chi2 band
 =========================  =======  ============  =============  =====  =========
-Kalman, dead reckoning     0.05     0.17          0.35           0.56   0.95
-Kalman, observed           0.05     0.07          0.07           0.08   0.71
-plain EKF, landmarks       0.03     0.14          0.28           0.47   0.94
-invariant EKF, issue 14    0.045    0.20          0.38           0.63   0.97
+Kalman, dead reckoning     0.01     0.05          0.345          0.555  0.95
+Kalman, observed           0.025    0.045         0.065          0.08   0.71
+plain EKF, landmarks       0.055    0.18          0.28           0.47   0.94
+invariant EKF, issue 14    0.02     0.105         0.365          0.645  0.965
 =========================  =======  ============  =============  =====  =========
 
 (the last: issue 14's inconsistent configuration, robot-frame bearings, no landmarks,
 40 s, run with the consistent filter), and on the plain EKF in that configuration the
-share called optimistic is 0.825 (verdict), 0.01 (own-spread t), 0.065 and 0.69 (batch
-means). Adjacent batch
-means of a random walk's NEES stay correlated whatever the batch length, and few
-batches leave the spread itself too uncertain to reject anything.
+share called optimistic is 0.705 (verdict), 0.005 (own-spread t), 0.065 and 0.69 (batch
+means). Adjacent batch means of a random walk's NEES stay correlated whatever the batch
+length, and few batches leave the spread itself too uncertain to reject anything.
 
 **Limits.** A run whose errors are a random walk has only 2-4 effective samples,
-whatever its length (the plain EKF's inconsistent runs: median n_eff 3.4); then even a
-large excess of NEES is not always significant in one run (the 17.5 % of those runs
-called honest have run means of NEES from 2.4 to 18, median 6.4), and Monte Carlo over trials
-(:func:`nees_bounds`, the sweep) is the test that can tell.
+whatever its length (the plain EKF's inconsistent runs: median n_eff 2.6); then even a
+large excess of NEES is not always significant in one run: 29.5 % of those 40 s runs
+are called honest, although their run means of NEES (10-90 %: 6.4 to 107) sit mostly
+above the honest filter's (1.2 to 4.9). A threshold between the two would separate
+them, but placing it needs the distribution of an honest run's mean, which one run
+cannot supply without assuming it; Monte Carlo over trials (:func:`nees_bounds`, the
+sweep) is the test that can tell.
 """
 
 from __future__ import annotations
@@ -174,9 +181,12 @@ def autocorrelation_time(values: np.ndarray, signed: np.ndarray | None = None) -
 
     Args:
       values: (n,) the series (finite).
-      signed: optional (k, n) signed normalised error components (e_i / sigma_i), the same
-        rows; then rho_k = mean_i rho_i(k)^2 with rho_i taken about zero (see the module
-        docstring); else the series' own autocorrelation about its mean.
+      signed: optional (k, n) signed normalised errors of the same rows, best whitened
+        jointly (w = L^-1 e, P = L L^T, so that the NEES is |w|^2); then, for a Gaussian
+        process, corr(|w_t|^2, |w_{t+k}|^2) = ||C(k)||_F^2 / ||C(0)||_F^2 with C(k) =
+        E[w_t w_{t+k}^T] taken about zero (every pair of components, cross terms
+        included; module docstring), truncated where Geyer's sequence on tr C(k) / tr C(0)
+        stops being positive; else the series' own autocorrelation about its mean.
 
     Returns:
       tau = 1 + 2 sum_{k=1}^{K-1} rho_k, K from Geyer's initial positive sequence.
@@ -186,11 +196,20 @@ def autocorrelation_time(values: np.ndarray, signed: np.ndarray | None = None) -
         k = _initial_positive_lag(rho)
         return max(1.0, 1.0 + 2.0 * float(rho[1:k].sum()))
     w = np.atleast_2d(np.asarray(signed, float))
-    rhos = np.array([_autocorrelation(c, demean=False) for c in w if np.any(c != 0)])
-    if rhos.size == 0:
+    w = w[np.any(w != 0, axis=1)]
+    if w.size == 0:
         return 1.0
-    k = _initial_positive_lag(rhos.mean(axis=0))
-    return max(1.0, 1.0 + 2.0 * float((rhos[:, 1:k] ** 2).mean(axis=0).sum()))
+    n = w.shape[1]
+    f = np.fft.rfft(w, 2 * n, axis=1)
+    # C_ij(k) = sum_t w_i(t) w_j(t + k), every pair (cross terms included), about zero
+    c = np.fft.irfft(np.conj(f)[:, None, :] * f[None, :, :], 2 * n, axis=2)[:, :, :n]
+    diag = np.einsum("iik->k", c)
+    if not diag[0] > 0:
+        return 1.0
+    k = _initial_positive_lag(diag / diag[0])
+    sq = np.einsum("ijk,ijk->k", c, c)
+    rho = sq / sq[0]
+    return max(1.0, 1.0 + 2.0 * float(rho[1:k].sum()))
 
 
 @dataclass(frozen=True, slots=True)
@@ -348,12 +367,19 @@ def run_consistency(table, *, target_dof: int, probability: float = PROBABILITY)
     ty = t["target_y_m"] - t["est_target_y_m"]
     txx, txy, tyy = (t["est_target_cov_xx_m2"], t["est_target_cov_xy_m2"],
                      t["est_target_cov_yy_m2"])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w_robot = np.vstack([ex / np.sqrt(sxx), ey / np.sqrt(syy), eth / np.sqrt(sth)])
-        w_target = np.vstack([tx / np.sqrt(txx), ty / np.sqrt(tyy)])
-        heading = eth**2 / sth
-    position = mahalanobis2_2d(ex, ey, sxx, sxy, syy)
-    target_position = mahalanobis2_2d(tx, ty, txx, txy, tyy)
+    if "nees_robot_position" in t:
+        # the filter's own coordinates (those of nees_robot; a run's table has them)
+        w_robot = np.vstack([t["nerr_robot_x"], t["nerr_robot_y"], t["nerr_robot_theta"]])
+        w_target = np.vstack([t["nerr_target_x"], t["nerr_target_y"]])
+        position, heading = t["nees_robot_position"], t["nees_robot_heading"]
+        target_position = t["nees_target_position"]
+    else:  # a table without them: the Cartesian columns
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w_robot = np.vstack([ex / np.sqrt(sxx), ey / np.sqrt(syy), eth / np.sqrt(sth)])
+            w_target = np.vstack([tx / np.sqrt(txx), ty / np.sqrt(tyy)])
+            heading = np.where(sth > 0, eth**2 / sth, np.nan)
+        position = mahalanobis2_2d(ex, ey, sxx, sxy, syy)
+        target_position = mahalanobis2_2d(tx, ty, txx, txy, tyy)
     for key, col, dof, w in (("robot", "nees_robot", 3, w_robot),
                              ("target", "nees_target", target_dof, w_target),
                              ("nis", "nis", 2, None)):
@@ -362,7 +388,7 @@ def run_consistency(table, *, target_dof: int, probability: float = PROBABILITY)
         out[f"consistency_{key}_p"] = res.p_value if res else None
         out[f"consistency_{key}_n_eff"] = res.n_eff if res else None
     out["nees_robot_position_mean"] = _finite_mean(position)
-    out["nees_robot_heading_mean"] = _finite_mean(np.where(sth > 0, heading, np.nan))
+    out["nees_robot_heading_mean"] = _finite_mean(heading)
     out["nees_target_position_mean"] = _finite_mean(target_position)
     rel = relative_d2(t)
     out["nees_relative_mean"] = _finite_mean(rel) if rel is not None else None
