@@ -209,14 +209,12 @@ class RightInvariantEKF(ExtendedKalmanFilter):
         """
         p = self.P
         pht = np.dot(p, ht)
-        hcols = ht.T.tolist()
-        rows = pht.tolist()
         s00, s01, s11 = s
-        for (m0, m1), h0, h1 in zip(rows, hcols[0], hcols[1], strict=True):
-            if h0 or h1:
-                s00 += h0 * m0
-                s01 += h0 * m1
-                s11 += h1 * m1
+        for (m0, m1), h0, h1 in zip(pht.tolist()[:5], ht[:5, 0].tolist(), ht[:5, 1].tolist(),
+                                    strict=True):
+            s00 += h0 * m0
+            s01 += h0 * m1
+            s11 += h1 * m1
         l00 = math.sqrt(s00)
         l10 = s01 / l00
         l11 = math.sqrt(s11 - l10 * l10)
@@ -464,22 +462,27 @@ class InvariantEstimator:
         """
         f = self._f
         x, dt, b = f.x, self._dt, self._b
-        # mean: the midpoint odometry step and the target model
+        # mean: the midpoint odometry step and the target model (on floats: the same
+        # operations as on the array's elements, the same bits)
         ds = 0.5 * (d_right_m + d_left_m)
         dth = (d_right_m - d_left_m) / b
-        thm = x[2] + 0.5 * dth
-        x[0] += ds * math.cos(thm)
-        x[1] += ds * math.sin(thm)
-        x[2] = wrap_angle(x[2] + dth)
+        xs = x.tolist()
+        thm = xs[2] + 0.5 * dth
+        xs[0] += ds * math.cos(thm)
+        xs[1] += ds * math.sin(thm)
+        xs[2] = wrap_angle(xs[2] + dth)
         if self.ctrv:
+            x[:3] = xs[:3]
             fj = self._eye.copy()
             fj[3:, 3:] = ctrv_jacobian(x[3:], dt)
             q_target = ctrv_process_noise(x[3:], dt, self._accel, self._yaw_accel)
             x[3:] = ctrv_step(x[3:], dt)
+            xs = x.tolist()
             s = np.dot(np.dot(fj, f.P), fj.T)
         else:
-            x[3] += dt * x[5]
-            x[4] += dt * x[6]
+            xs[3] += dt * xs[5]
+            xs[4] += dt * xs[6]
+            f.x = np.array(xs)
             s = np.dot(np.dot(self._F, f.P), self._F_T)
         # Z = Ad G sqrt(w): G the twist Jacobian of se2.twist_noise, columns (dR, dL)
         h = 0.5 * (d_right_m - d_left_m) / b
@@ -493,7 +496,6 @@ class InvariantEstimator:
         g0r, g1r = (c2 * tr0 + s2 * tr1) * wr, (-s2 * tr0 + c2 * tr1) * wr
         g0l, g1l = (c2 * tl0 + s2 * tl1) * wl, (-s2 * tl0 + c2 * tl1) * wl
         gr, gl = wr / b, -wl / b
-        xs = x.tolist()
         c, sn = math.cos(xs[2]), math.sin(xs[2])
         x0, x1, x3, x4 = xs[0], xs[1], xs[3], xs[4]
         rows = [c * g0r - sn * g1r + x1 * gr, c * g0l - sn * g1l + x1 * gl,
@@ -597,34 +599,41 @@ class InvariantEstimator:
             exx, exy, eyy = b[0][0], b[0][1], b[1][1]
             ext, eyt = -b[0][2], -b[1][2]
         ttt = b[2][2]
-        pz = ((exx, exy, ext), (exy, eyy, eyt), (ext, eyt, ttt))
         # Hz_i = Gz^T Hd_i Gz + g_ix Bz_x + g_iy Bz_y, Gz = [[1, 0, -cy], [0, 1, cx]]
         r3, r4 = r2 * r, r2 * r2
         hds = (((dy * dy / r3, -dx * dy / r3), (-dx * dy / r3, dx * dx / r3)),
                ((2 * dx * dy / r4, (dy * dy - dx * dx) / r4),
                 ((dy * dy - dx * dx) / r4, -2 * dx * dy / r4)))
         grads = ((dx / r, dy / r), (-dy / r2, dx / r2))
-        prods = []
+        out = []
         for (h00, h01), (_, h11) in hds:
-            gx, gy = grads[len(prods)]
-            # Gz^T Hd Gz: columns e_x, e_y, th with the th column (-cy, cx)
+            gx, gy = grads[len(out) // 2]
+            # Gz^T Hd Gz: columns e_x, e_y, th with the th column (-cy, cx); A = Hz Pz
             a02 = -cy * h00 + cx * h01
             a12 = -cy * h01 + cx * h11
             a22 = -cy * a02 + cx * a12
-            hz = ((h00, h01, a02 + 0.5 * gy),
-                  (h01, h11, a12 - 0.5 * gx),
-                  (a02 + 0.5 * gy, a12 - 0.5 * gx, a22 - gx * cx - gy * cy))
-            prods.append([[hz[i][0] * pz[0][j] + hz[i][1] * pz[1][j] + hz[i][2] * pz[2][j]
-                           for j in range(3)] for i in range(3)])
-        a0, a1 = prods
-        m0 = 0.5 * (a0[0][0] + a0[1][1] + a0[2][2])
-        m1 = 0.5 * (a1[0][0] + a1[1][1] + a1[2][2])
-        e00 = e01 = e11 = 0.0
-        for i in range(3):
-            for j in range(3):
-                e00 += a0[i][j] * a0[j][i]
-                e01 += a0[i][j] * a1[j][i]
-                e11 += a1[i][j] * a1[j][i]
+            k02, k12, k22 = a02 + 0.5 * gy, a12 - 0.5 * gx, a22 - gx * cx - gy * cy
+            out.append(((h00 * exx + h01 * exy + k02 * ext,
+                         h00 * exy + h01 * eyy + k02 * eyt,
+                         h00 * ext + h01 * eyt + k02 * ttt),
+                        (h01 * exx + h11 * exy + k12 * ext,
+                         h01 * exy + h11 * eyy + k12 * eyt,
+                         h01 * ext + h11 * eyt + k12 * ttt),
+                        (k02 * exx + k12 * exy + k22 * ext,
+                         k02 * exy + k12 * eyy + k22 * eyt,
+                         k02 * ext + k12 * eyt + k22 * ttt)))
+            out.append(None)
+        ((a00, a01, a02), (a10, a11, a12), (a20, a21, a22)) = out[0]
+        ((b00, b01, b02), (b10, b11, b12), (b20, b21, b22)) = out[2]
+        m0 = 0.5 * (a00 + a11 + a22)
+        m1 = 0.5 * (b00 + b11 + b22)
+        # tr(A B) = sum_ij A_ij B_ji
+        e00 = (a00 * a00 + a11 * a11 + a22 * a22
+               + 2.0 * (a01 * a10 + a02 * a20 + a12 * a21))
+        e11 = (b00 * b00 + b11 * b11 + b22 * b22
+               + 2.0 * (b01 * b10 + b02 * b20 + b12 * b21))
+        e01 = (a00 * b00 + a01 * b10 + a02 * b20 + a10 * b01 + a11 * b11 + a12 * b21
+               + a20 * b02 + a21 * b12 + a22 * b22)
         return r, hx1, (m0, m1, 0.5 * e00, 0.5 * e01, 0.5 * e11)
 
     def reinitialise_target(self, z: np.ndarray) -> None:
