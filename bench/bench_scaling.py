@@ -2,10 +2,12 @@
 simulated hour, and a sweep's trials/s on 1 and 2 workers.
 
   /work/venv/bin/python bench/bench_scaling.py [--rounds 3] [--trials 4] [--no-sweep]
+                                             [--filter invariant_ekf|ekf]
 
 1. Throughput against run length: the ideal-world bench scenario of bench/bench_ideal.py
-   (plain EKF, 10 Hz sensor, two landmarks, a weaving target never caught) for 10, 100
-   and 1,000 s of simulated time (500, 5,000 and 50,000 control steps), in interleaved
+   (``--filter``: invariant_ekf, the default filter, or ekf; 10 Hz sensor, two
+   landmarks, a weaving target never caught) for 10, 100 and 1,000 s
+   of simulated time (500, 5,000 and 50,000 control steps), in interleaved
    rounds; control steps per CPU second of ``runner.run`` (set-up and metrics included),
    median of the rounds. Flat means the cost of a step does not grow with the run
    (preallocated columns, batched NEES, no per-step history search).
@@ -65,17 +67,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--trials", type=int, default=4, help="sweep trials per cell (6 cells)")
     ap.add_argument("--no-sweep", action="store_true")
+    ap.add_argument("--filter", default="invariant_ekf",
+                    help="estimation.filter of parts 1 and 2 (invariant_ekf, the default; ekf)")
     args = ap.parse_args(argv)
     print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
 
-    scs = {t: bench_ideal.bench_scenario(scenario, round(t / DT_S)) for t in LENGTHS_S}
+    scs = {t: bench_ideal.bench_scenario(scenario, round(t / DT_S), filter_name=args.filter)
+           for t in LENGTHS_S}
     runner.run(bench_ideal.bench_scenario(scenario, 200))  # warm imports
     rates: dict[float, list[float]] = {t: [] for t in LENGTHS_S}
     for r in range(args.rounds):
         for t in (LENGTHS_S if r % 2 == 0 else LENGTHS_S[::-1]):
             rates[t].append(steps_per_s(scs[t]))
     base = statistics.median(rates[LENGTHS_S[0]])
-    print("1. control steps/s against run length (ideal world, EKF on; median of "
+    print(f"1. control steps/s against run length (ideal world, filter {args.filter!r}; median of "
           f"{args.rounds} interleaved rounds):")
     for t in LENGTHS_S:
         med = statistics.median(rates[t])
