@@ -90,6 +90,10 @@ def shares(series, dof):
 
 
 def robot_signed(t):
+    """The signed errors the tool's own verdict uses: jointly whitened, in the filter's
+    coordinates (the run's nerr_robot_* columns)."""
+    if "nerr_robot_x" in t:
+        return np.vstack([t["nerr_robot_x"], t["nerr_robot_y"], t["nerr_robot_theta"]])
     eth = np.angle(np.exp(1j * (t["robot_theta_rad"] - t["est_robot_theta_rad"])))
     return np.vstack([(t["robot_x_m"] - t["est_robot_x_m"]) / np.sqrt(t["est_robot_cov_xx_m2"]),
                       (t["robot_y_m"] - t["est_robot_y_m"]) / np.sqrt(t["est_robot_cov_yy_m2"]),

@@ -186,7 +186,7 @@ def inconsistent_case(seed: int) -> scenario.Scenario:
 def test_the_plain_ekf_in_the_inconsistent_case_is_called_optimistic_never_pessimistic():
     calls = [run(inconsistent_case(seed)).metrics for seed in range(12)]
     robot = [m["consistency_robot"] for m in calls]
-    # Over 200 seeds (bench/verdicts.py) 70.5 % are called optimistic and none pessimistic
+    # Over 200 seeds (bench/verdicts.py) 70 % are called optimistic and none pessimistic
     # (the rest have too few effective samples in 40 s to be called anything). At that
     # rate 12 runs give at least 6 optimistic with probability 0.96.
     assert robot.count("pessimistic") == 0
@@ -195,7 +195,7 @@ def test_the_plain_ekf_in_the_inconsistent_case_is_called_optimistic_never_pessi
 
 
 def test_the_invariant_ekf_in_the_same_case_is_called_honest():
-    # The consistent filter on the same seeds: over 200 seeds (bench/verdicts.py) 0.995
+    # The consistent filter on the same seeds: over 200 seeds (bench/verdicts.py) all
     # of its runs are called honest (robot); at 0.955 honest 8 runs would still give at
     # most one "not honest" with probability 0.95.
     calls = [run(scenario.with_overrides(inconsistent_case(seed),
@@ -285,3 +285,46 @@ def test_coverage_and_mahalanobis_helpers():
     assert d2[0] == pytest.approx(1.0) and np.isnan(d2[1])
     assert cons.coverage(np.array([1.0, 7.0, np.nan]), 2) == 0.5
     assert cons.coverage(np.array([np.nan]), 2) is None
+
+
+def test_relative_body_covariance_against_monte_carlo_and_both_filters():
+    """q = R(th)^T (p_T - p_R): the first-order covariance against 400k samples of a joint
+    Gaussian with small errors, and the invariant filter's (from its xi blocks) equal to
+    the same formula applied to its first-order Cartesian covariance."""
+    from tracker.estimation.consistency import relative_body_covariance
+
+    rng = np.random.default_rng(4)
+    x = np.array([3.0, -2.0, 0.7, 9.0, 4.0, 0.5, 0.1])
+    a = rng.standard_normal((7, 7))
+    p = 1e-4 * (a @ a.T)
+    s = rng.multivariate_normal(x, p, 400_000)
+    dx, dy = s[:, 3] - s[:, 0], s[:, 4] - s[:, 1]
+    c, sn = np.cos(s[:, 2]), np.sin(s[:, 2])
+    q = np.column_stack([c * dx + sn * dy, -sn * dx + c * dy])
+    want = relative_body_covariance(p[None], x[None])[0]
+    np.testing.assert_allclose(np.cov(q.T), want, rtol=0.02, atol=1e-3 * np.abs(want).max())
+
+    # The invariant filter's, from its xi blocks, is the same first-order map as the
+    # formula on its first-order Cartesian covariance (the rotation error cancels).
+    from tracker.core.state import Pose2D
+    from tracker.estimation.invariant import InvariantEstimator
+    from tracker.models.sensing import Observation
+
+    sc = scenario.from_dict({"sensor": {"bearing_frame": "robot"}})
+    est = InvariantEstimator(sc, Pose2D(1.0, 2.0, 0.5), Pose2D(8.0, 5.0, 1.0), 0.7,
+                             np.random.default_rng(0))
+    for i in range(30):
+        est.predict(0.05, 0.052)
+        if i % 3 == 0:
+            est.update(Observation(range_m=7.4, bearing_rad=0.1, landmark=None))
+    xr, pr = est.x[None].copy(), est.P[None].copy()
+    truth = np.array([[1.0, 2.0, 0.5]])
+    cols, _ = est.estimate_rows(xr, pr, truth, np.array([[8.0, 5.0, 1.0]]), np.array([0.7]),
+                                np.array([0.0]))
+    want = relative_body_covariance(est.cartesian_cov()[None], xr)[0]
+    got = np.array([[cols["est_rel_body_cov_xx_m2"][0], cols["est_rel_body_cov_xy_m2"][0]],
+                    [cols["est_rel_body_cov_xy_m2"][0], cols["est_rel_body_cov_yy_m2"][0]]])
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+    # ...and a run reports its coverage (robot-frame study, 8 s)
+    m = run(short_scenario(8.0, 3, name="consistency_robot_frame")).metrics
+    assert 0.8 <= m["ellipse95_coverage_relative_body"] <= 1.0

@@ -47,6 +47,9 @@ COLUMNS = (
     # covariance of p_T - p_R from the joint covariance, cross terms included
     # (tracker.estimation.consistency.relative_covariance)
     "est_rel_cov_xx_m2", "est_rel_cov_xy_m2", "est_rel_cov_yy_m2",
+    # the same offset as the robot sees it, q = R(theta)^T (p_T - p_R), in the robot's
+    # axes (forward, left): what robot-frame bearings observe, free of the heading's drift
+    "est_rel_body_cov_xx_m2", "est_rel_body_cov_xy_m2", "est_rel_body_cov_yy_m2",
     # obstacles (tracker.core.outcome): contacts the world reported at the row, the
     # guidance's mode (0 tracking, 1 avoiding) and c at the row's command, and, filled in
     # after the loop from the truth columns, footprint clearances and the occlusion flag

@@ -16,19 +16,23 @@ not that of chi2(d) (non-Gaussian errors give 2.5-4x its variance). The test the
 1. estimates the spread of the samples from the series itself (its coefficient of
    variation CV = s / m), and the effective sample size n_eff = n / tau with the
    integrated autocorrelation time tau = 1 + 2 sum_k rho_k of the NEES;
-2. takes rho_k from the *signed* errors when they are given, whitened jointly in the
-   filter's own error coordinates (w = L^-1 e with P = L L^T, so that NEES = |w|^2):
-   for a zero-mean Gaussian process corr(|w_t|^2, |w_{t+k}|^2) = ||C(k)||_F^2 /
-   ||C(0)||_F^2 with C(k) = E[w_t w_{t+k}^T], every pair of components included, and
-   because an honest filter's errors have mean zero, C is estimated about that known
-   mean. (The autocorrelation of the NEES series itself must be taken about its
-   sample mean, which on a series only a few correlation times long removes most of the
-   slow fluctuation and makes tau far too small. Errors normalised one component at a
-   time, without the cross terms, were worse where the components are strongly
-   correlated, as the invariant filter's position and heading errors are: on the
-   landmark study they called 85 % of the honest runs optimistic or pessimistic; jointly
-   whitened, 0 of 100.) The sum is truncated by Geyer's initial positive sequence on
-   tr C(k) / tr C(0). Without signed errors (NIS, nearly white for an honest filter) the
+2. takes the autocorrelation from the *signed* errors when they are given, whitened
+   jointly in the filter's own error coordinates (w = L^-1 e with P = L L^T, so that
+   NEES = |w|^2): for a zero-mean Gaussian component corr(w_t^2, w_{t+k}^2) =
+   rho_w(k)^2, and because an honest filter's errors have mean zero, rho_w is estimated
+   about that known mean. (The autocorrelation of the NEES series itself must be taken
+   about its sample mean, which on a series only a few correlation times long removes
+   most of the slow fluctuation and makes tau far too small.) Each component's sum is
+   truncated by Geyer's initial positive sequence on its rho_w, and tau is the largest
+   of the components' taus: the slowest component is the NEES's memory, and on a series
+   a few correlation times long the truncation lag of any estimate is noisy and biased
+   short, so the largest is the guard against calling a random walk's excursion
+   significant. Measured on seeded runs of the invariant filter (share called honest):
+   robot-frame study 150 s 0.86, world-frame 0.98, landmarks 1.00, issue 14's 40 s case
+   1.00, against 0.79 / 0.88 / 0.95 / 0.99 with one tau from the joint ||C(k)||_F^2 and
+   0.15 on the landmark study with components normalised one at a time without joint
+   whitening (the invariant filter's position and heading errors are strongly
+   correlated). Without signed errors (NIS, nearly white for an honest filter) the
    NEES-like series' own autocorrelation is used with the same truncation;
 3. tests H0: E[NEES] = d with the spread the samples would have *at the honest level*:
    z = (m - d) / (CV d / sqrt(n_eff)), against Student's t with n_eff - 1 degrees of
@@ -51,23 +55,23 @@ on 200 seeded runs each (share of runs *not* called honest):
 =========================  =======  ============  =============  =====  =========
 honest runs                verdict  own-spread t  batch means 4  ... 10  chi2 band
 =========================  =======  ============  =============  =====  =========
-Kalman, dead reckoning     0.01     0.05          0.345          0.555  0.95
+Kalman, dead reckoning     0.01     0.09          0.345          0.555  0.95
 Kalman, observed           0.025    0.045         0.065          0.08   0.71
-plain EKF, landmarks       0.055    0.18          0.28           0.47   0.94
-invariant EKF, issue 14    0.02     0.105         0.365          0.645  0.965
+plain EKF, landmarks       0.00     0.01          0.28           0.47   0.94
+invariant EKF, issue 14    0.00     0.125         0.36           0.635  0.965
 =========================  =======  ============  =============  =====  =========
 
 (the last: issue 14's inconsistent configuration, robot-frame bearings, no landmarks,
 40 s, run with the consistent filter), and on the plain EKF in that configuration the
-share called optimistic is 0.705 (verdict), 0.005 (own-spread t), 0.065 and 0.69 (batch
+share called optimistic is 0.70 (verdict), 0.00 (own-spread t), 0.065 and 0.69 (batch
 means). Adjacent batch means of a random walk's NEES stay correlated whatever the batch
 length, and few batches leave the spread itself too uncertain to reject anything.
 
 **Limits.** A run whose errors are a random walk has only 2-4 effective samples,
 whatever its length (the plain EKF's inconsistent runs: median n_eff 2.6); then even a
-large excess of NEES is not always significant in one run: 29.5 % of those 40 s runs
+large excess of NEES is not always significant in one run: 30 % of those 40 s runs
 are called honest, although their run means of NEES (10-90 %: 6.4 to 107) sit mostly
-above the honest filter's (1.2 to 4.9). A threshold between the two would separate
+above the honest filter's (1.2 to 5.0). A threshold between the two would separate
 them, but placing it needs the distribution of an honest run's mean, which one run
 cannot supply without assuming it; Monte Carlo over trials (:func:`nees_bounds`, the
 sweep) is the test that can tell.
@@ -181,12 +185,11 @@ def autocorrelation_time(values: np.ndarray, signed: np.ndarray | None = None) -
 
     Args:
       values: (n,) the series (finite).
-      signed: optional (k, n) signed normalised errors of the same rows, best whitened
-        jointly (w = L^-1 e, P = L L^T, so that the NEES is |w|^2); then, for a Gaussian
-        process, corr(|w_t|^2, |w_{t+k}|^2) = ||C(k)||_F^2 / ||C(0)||_F^2 with C(k) =
-        E[w_t w_{t+k}^T] taken about zero (every pair of components, cross terms
-        included; module docstring), truncated where Geyer's sequence on tr C(k) / tr C(0)
-        stops being positive; else the series' own autocorrelation about its mean.
+      signed: optional (k, n) signed errors of the same rows, whitened jointly (w = L^-1 e,
+        P = L L^T, so that the NEES is |w|^2); then tau is the largest of the components'
+        1 + 2 sum_k rho_i(k)^2, rho_i taken about zero and truncated by Geyer's initial
+        positive sequence on rho_i (module docstring); else the series' own
+        autocorrelation about its mean.
 
     Returns:
       tau = 1 + 2 sum_{k=1}^{K-1} rho_k, K from Geyer's initial positive sequence.
@@ -196,20 +199,14 @@ def autocorrelation_time(values: np.ndarray, signed: np.ndarray | None = None) -
         k = _initial_positive_lag(rho)
         return max(1.0, 1.0 + 2.0 * float(rho[1:k].sum()))
     w = np.atleast_2d(np.asarray(signed, float))
-    w = w[np.any(w != 0, axis=1)]
-    if w.size == 0:
-        return 1.0
-    n = w.shape[1]
-    f = np.fft.rfft(w, 2 * n, axis=1)
-    # C_ij(k) = sum_t w_i(t) w_j(t + k), every pair (cross terms included), about zero
-    c = np.fft.irfft(np.conj(f)[:, None, :] * f[None, :, :], 2 * n, axis=2)[:, :, :n]
-    diag = np.einsum("iik->k", c)
-    if not diag[0] > 0:
-        return 1.0
-    k = _initial_positive_lag(diag / diag[0])
-    sq = np.einsum("ijk,ijk->k", c, c)
-    rho = sq / sq[0]
-    return max(1.0, 1.0 + 2.0 * float(rho[1:k].sum()))
+    taus = []
+    for c in w:
+        if not np.any(c != 0):
+            continue
+        rho = _autocorrelation(c, demean=False)  # about the known mean 0
+        k = _initial_positive_lag(rho)
+        taus.append(1.0 + 2.0 * float((rho[1:k] ** 2).sum()))
+    return max([1.0, *taus])
 
 
 @dataclass(frozen=True, slots=True)
@@ -345,6 +342,56 @@ def relative_cov_elements(p: np.ndarray) -> tuple[float, float, float]:
             p[4, 4] + p[1, 1] - 2.0 * p[4, 1])
 
 
+def relative_body_covariance(p: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Covariance of q = R(theta)^T (p_T - p_R) from a joint Cartesian covariance, first order.
+
+    delta q = R(th)^T (delta p_T - delta p_R - delta th J d), d = p_T - p_R, so
+    Sigma_q = R^T (Sigma_rel + P_thth u u^T - c u^T - u c^T) R with u = J d and
+    c = Cov(delta p_T - delta p_R, delta th).
+
+    Args:
+      p: (m, n, n) Cartesian covariances [x, y, theta, target x, y, ...].
+      x: (m, n) the estimates they belong to.
+
+    Returns:
+      (m, 2, 2).
+    """
+    rel = relative_covariance(p)
+    ux, uy = -(x[:, 4] - x[:, 1]), x[:, 3] - x[:, 0]
+    cx, cy = p[:, 3, 2] - p[:, 0, 2], p[:, 4, 2] - p[:, 1, 2]
+    pth = p[:, 2, 2]
+    s = rel.copy()
+    s[:, 0, 0] += pth * ux * ux - 2.0 * cx * ux
+    s[:, 1, 1] += pth * uy * uy - 2.0 * cy * uy
+    s[:, 0, 1] += pth * ux * uy - cx * uy - ux * cy
+    s[:, 1, 0] = s[:, 0, 1]
+    return rotate_to_body(s, x[:, 2])
+
+
+def rotate_to_body(s: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """R(theta)^T S R(theta) for stacks (m, 2, 2) and (m,)."""
+    c, sn = np.cos(theta), np.sin(theta)
+    r = np.empty(s.shape)
+    r[:, 0, 0], r[:, 0, 1], r[:, 1, 0], r[:, 1, 1] = c, -sn, sn, c
+    return r.transpose(0, 2, 1) @ s @ r
+
+
+def relative_body_d2(table) -> np.ndarray | None:
+    """Per-row squared Mahalanobis distance of q - q_hat, q = R(theta)^T (p_T - p_R) (2 dof),
+    against ``est_rel_body_cov_*``; None when the table has no such columns."""
+    t = table
+    if "est_rel_body_cov_xx_m2" not in t:
+        return None
+    dx, dy = t["target_x_m"] - t["robot_x_m"], t["target_y_m"] - t["robot_y_m"]
+    ex_, ey_ = t["est_target_x_m"] - t["est_robot_x_m"], t["est_target_y_m"] - t["est_robot_y_m"]
+    c, s = np.cos(t["robot_theta_rad"]), np.sin(t["robot_theta_rad"])
+    ce, se = np.cos(t["est_robot_theta_rad"]), np.sin(t["est_robot_theta_rad"])
+    qx, qy = c * dx + s * dy, -s * dx + c * dy
+    qex, qey = ce * ex_ + se * ey_, -se * ex_ + ce * ey_
+    return mahalanobis2_2d(qx - qex, qy - qey, t["est_rel_body_cov_xx_m2"],
+                           t["est_rel_body_cov_xy_m2"], t["est_rel_body_cov_yy_m2"])
+
+
 def run_consistency(table, *, target_dof: int, probability: float = PROBABILITY) -> dict:
     """The consistency metrics of one run, from its trajectory table.
 
@@ -354,7 +401,8 @@ def run_consistency(table, *, target_dof: int, probability: float = PROBABILITY)
     with ``*_p`` (p-values) and ``*_n_eff``; the per-component NEES means
     ``nees_robot_position_mean`` (2 dof), ``nees_robot_heading_mean`` (1 dof),
     ``nees_target_position_mean`` (2 dof), ``nees_relative_mean`` (2 dof); and
-    ``ellipse95_coverage_relative``.
+    ``ellipse95_coverage_relative``; the same two for the offset in the robot's axes
+    (``nees_relative_body_mean``, ``ellipse95_coverage_relative_body``).
     """
     t = table
     out: dict = {}
@@ -394,6 +442,10 @@ def run_consistency(table, *, target_dof: int, probability: float = PROBABILITY)
     out["nees_relative_mean"] = _finite_mean(rel) if rel is not None else None
     out["ellipse95_coverage_relative"] = (coverage(rel, 2, probability) if rel is not None
                                           else None)
+    relb = relative_body_d2(t)
+    out["nees_relative_body_mean"] = _finite_mean(relb) if relb is not None else None
+    out["ellipse95_coverage_relative_body"] = (coverage(relb, 2, probability)
+                                               if relb is not None else None)
     return out
 
 

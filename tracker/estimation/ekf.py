@@ -43,6 +43,7 @@ from scipy.stats import chi2
 
 from tracker.core.scenario import Scenario
 from tracker.core.state import Pose2D, wrap_angle, wrap_angle_array
+from tracker.estimation.consistency import relative_body_covariance
 from tracker.models import odometry
 from tracker.models.sensing import Observation
 
@@ -483,6 +484,10 @@ class JointEstimator:
             "est_target_cov_xx_m2": p[:, 3, 3], "est_target_cov_xy_m2": p[:, 3, 4],
             "est_target_cov_yy_m2": p[:, 4, 4],
         }
+        body = relative_body_covariance(p, x)
+        columns["est_rel_body_cov_xx_m2"] = body[:, 0, 0]
+        columns["est_rel_body_cov_xy_m2"] = body[:, 0, 1]
+        columns["est_rel_body_cov_yy_m2"] = body[:, 1, 1]
         return columns, errors
 
     def errors(self, robot: Pose2D, target_truth: np.ndarray) -> np.ndarray:

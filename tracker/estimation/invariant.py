@@ -96,6 +96,7 @@ from scipy.stats import chi2
 
 from tracker.core.scenario import Scenario
 from tracker.core.state import Pose2D, wrap_angle
+from tracker.estimation.consistency import relative_covariance, rotate_to_body
 from tracker.estimation.ekf import (
     ctrv_jacobian,
     ctrv_process_noise,
@@ -394,6 +395,13 @@ class InvariantEstimator:
             "est_rel_cov_xy_m2": p[:, 3, 4] + p[:, 0, 1] - p[:, 3, 1] - p[:, 0, 4],
             "est_rel_cov_yy_m2": p[:, 4, 4] + p[:, 1, 1] - 2.0 * p[:, 4, 1],
         }
+        # q = R(th)^T (p_T - p_R): to first order delta q = R(th_hat)^T (xi_T - xi_p), the
+        # rotation error cancels (it turns robot and offset alike), so its covariance is
+        # the xi blocks' relative one turned into the robot's axes
+        body = rotate_to_body(relative_covariance(p_rows), x[:, 2])
+        columns["est_rel_body_cov_xx_m2"] = body[:, 0, 0]
+        columns["est_rel_body_cov_xy_m2"] = body[:, 0, 1]
+        columns["est_rel_body_cov_yy_m2"] = body[:, 1, 1]
         return columns, err
 
     @property
