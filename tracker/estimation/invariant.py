@@ -118,6 +118,15 @@ def _v_matrix(th: float) -> tuple[float, float]:
     return math.sin(th) / th, (1.0 - math.cos(th)) / th
 
 
+def _frozen_array(value, n: int | None) -> np.ndarray:
+    """A read-only float copy of ``value``, reshaped to (n, n) when n is given."""
+    a = np.array(value, dtype=float)
+    if n is not None:
+        a = a.reshape(n, n)
+    a.setflags(write=False)
+    return a
+
+
 class RightInvariantEKF(ExtendedKalmanFilter):
     """filterpy's ExtendedKalmanFilter with a right-invariant error and a retraction.
 
@@ -134,11 +143,59 @@ class RightInvariantEKF(ExtendedKalmanFilter):
     """
 
     def __init__(self, dim_x: int, vectors: tuple[int, ...], ctrv_heading: int | None):
+        self._pf = self._prior_pf = self._post_pf = ()
+        self._p_array = self._prior_array = self._post_array = None
         super().__init__(dim_x=dim_x, dim_z=2)
         self.vectors = vectors
         self.ctrv_heading = ctrv_heading
         self.x = np.zeros(dim_x)
         self._operator = se2.second_order_operator(dim_x, ROTATION, tuple(vectors))
+
+    # P is kept as a flat tuple of floats (row-major, n * n): the cv predict works on it in
+    # floats (:func:`_cv_covariance_step`), the recorder keeps it per row as is, and the
+    # (read-only) array filterpy's name gives is formed only when something reads it.
+
+    @property
+    def P(self) -> np.ndarray:
+        """(n, n) the covariance of xi, read-only (assign a new array to change it)."""
+        a = self._p_array
+        if a is None:
+            a = self._p_array = _frozen_array(self._pf, self.dim_x)
+        return a
+
+    @P.setter
+    def P(self, value) -> None:
+        self._p_array = a = _frozen_array(value, None)
+        self._pf = tuple(a.ravel().tolist())
+
+    @property
+    def P_prior(self) -> np.ndarray:
+        a = self._prior_array
+        if a is None:
+            a = self._prior_array = _frozen_array(self._prior_pf, self.dim_x)
+        return a
+
+    @P_prior.setter
+    def P_prior(self, value) -> None:
+        self._prior_array = a = _frozen_array(value, None)
+        self._prior_pf = tuple(a.ravel().tolist())
+
+    @property
+    def P_post(self) -> np.ndarray:
+        a = self._post_array
+        if a is None:
+            a = self._post_array = _frozen_array(self._post_pf, self.dim_x)
+        return a
+
+    @P_post.setter
+    def P_post(self, value) -> None:
+        self._post_array = a = _frozen_array(value, None)
+        self._post_pf = tuple(a.ravel().tolist())
+
+    def set_prior_flat(self, pf: tuple[float, ...]) -> None:
+        """P = P_prior = ``pf`` (n * n floats, row-major), without forming the array."""
+        self._pf = self._prior_pf = pf
+        self._p_array = self._prior_array = None
 
     def retract(self, delta) -> None:
         """X_hat <- exp(delta) X_hat, ``delta`` in xi coordinates (n,)."""
@@ -189,7 +246,8 @@ class RightInvariantEKF(ExtendedKalmanFilter):
         p -= inner
         p += p.T
         p *= 0.5
-        self.P = self.P_prior = p
+        self.P = p
+        self._prior_pf, self._prior_array = self._pf, self._p_array
 
     def update_invariant(self, y0: float, y1: float, ht: np.ndarray, s: tuple[float, ...],
                          gate: float) -> tuple[bool, float]:
@@ -225,9 +283,136 @@ class RightInvariantEKF(ExtendedKalmanFilter):
         if not nis <= gate:
             return False, nis
         w = np.dot(pht, np.array(((1.0 / l00, -l10 / (l00 * l11)), (0.0, 1.0 / l11))))
-        self.P = self.P_post = p - np.dot(w, w.T)
+        self.P = p - np.dot(w, w.T)
+        self._post_pf, self._post_array = self._pf, self._p_array
         self.retract(np.dot(w, (z0, z1)))
         return True, nis
+
+
+def _cv_covariance_step(pf: tuple[float, ...], z: tuple[float, ...], dt: float, qa: float,
+                        qb: float, qc: float) -> tuple[float, ...]:
+    """One cv predict of the error covariance in floats: P' = S + M + second-order terms.
+
+    The same matrix as :meth:`RightInvariantEKF.predict_invariant` (and so as
+    :func:`tracker.models.se2.second_order_noise`) for the 7-state cv layout
+    (xi_p 0-1, xi_th 2, xi_T 3-4, xi_v 5-6), written out on the upper triangle:
+
+    - S = F P F^T with F = I + dt on (3, 5) and (4, 6): only the entries on rows or
+      columns 3-4 change;
+    - M = Z Z^T + Q_cv, Q_cv = qa, qb, qc on (position, position), (position, velocity),
+      (velocity, velocity) of each axis;
+    - inner = S_rr M + M_rr S - M_r S_r^T - S_r M_r^T (r = 2, the rotation) on the vector
+      rows and columns (its row and column r vanish identically: S_rr M_rb + M_rr S_rb -
+      M_rr S_rb - S_rr M_rb), and P' = S + M + 1/4 JJ inner JJ^T - (mask_a + mask_b) / 12
+      inner, i.e. on two vector indices a, b: S_ab + M_ab + 1/4 sign_a sign_b
+      inner[perm a, perm b] - inner_ab / 6, and S + M on row and column r.
+
+    Args:
+      pf: P, n * n floats row-major (only the upper triangle is read).
+      z: Z (7, 2) row-major, the body noise's square root in xi coordinates.
+      dt: the control step (s); qa, qb, qc: the target noise's entries.
+
+    Returns:
+      P' as 49 floats, row-major, exactly symmetric.
+    """
+    (z00, z01, z10, z11, z20, z21, z30, z31, z40, z41, z50, z51, z60, z61) = z
+    (p00, p01, p02, p03, p04, p05, p06, _, p11, p12, p13, p14, p15, p16, _, _, p22, p23,
+     p24, p25, p26, _, _, _, p33, p34, p35, p36, _, _, _, _, p44, p45, p46, _, _, _, _, _,
+     p55, p56, _, _, _, _, _, _, p66) = pf
+    s03 = p03 + dt * p05
+    s04 = p04 + dt * p06
+    s13 = p13 + dt * p15
+    s14 = p14 + dt * p16
+    s23 = p23 + dt * p25
+    s24 = p24 + dt * p26
+    s33 = (p33 + dt * p35) + dt * (p35 + dt * p55)
+    s34 = (p34 + dt * p45) + dt * (p36 + dt * p56)
+    s35 = (p35 + dt * p55)
+    s36 = (p36 + dt * p56)
+    s44 = (p44 + dt * p46) + dt * (p46 + dt * p66)
+    s45 = (p45 + dt * p56)
+    s46 = (p46 + dt * p66)
+    m00 = z00 * z00 + z01 * z01
+    m01 = z00 * z10 + z01 * z11
+    m02 = z00 * z20 + z01 * z21
+    m03 = z00 * z30 + z01 * z31
+    m04 = z00 * z40 + z01 * z41
+    m05 = z00 * z50 + z01 * z51
+    m06 = z00 * z60 + z01 * z61
+    m11 = z10 * z10 + z11 * z11
+    m12 = z10 * z20 + z11 * z21
+    m13 = z10 * z30 + z11 * z31
+    m14 = z10 * z40 + z11 * z41
+    m15 = z10 * z50 + z11 * z51
+    m16 = z10 * z60 + z11 * z61
+    m22 = z20 * z20 + z21 * z21
+    m23 = z20 * z30 + z21 * z31
+    m24 = z20 * z40 + z21 * z41
+    m25 = z20 * z50 + z21 * z51
+    m26 = z20 * z60 + z21 * z61
+    m33 = z30 * z30 + z31 * z31 + qa
+    m34 = z30 * z40 + z31 * z41
+    m35 = z30 * z50 + z31 * z51 + qb
+    m36 = z30 * z60 + z31 * z61
+    m44 = z40 * z40 + z41 * z41 + qa
+    m45 = z40 * z50 + z41 * z51
+    m46 = z40 * z60 + z41 * z61 + qb
+    m55 = z50 * z50 + z51 * z51 + qc
+    m56 = z50 * z60 + z51 * z61
+    m66 = z60 * z60 + z61 * z61 + qc
+    i00 = p22 * m00 + m22 * p00 - m02 * p02 - p02 * m02
+    i01 = p22 * m01 + m22 * p01 - m02 * p12 - p02 * m12
+    i03 = p22 * m03 + m22 * s03 - m02 * s23 - p02 * m23
+    i04 = p22 * m04 + m22 * s04 - m02 * s24 - p02 * m24
+    i05 = p22 * m05 + m22 * p05 - m02 * p25 - p02 * m25
+    i06 = p22 * m06 + m22 * p06 - m02 * p26 - p02 * m26
+    i11 = p22 * m11 + m22 * p11 - m12 * p12 - p12 * m12
+    i13 = p22 * m13 + m22 * s13 - m12 * s23 - p12 * m23
+    i14 = p22 * m14 + m22 * s14 - m12 * s24 - p12 * m24
+    i15 = p22 * m15 + m22 * p15 - m12 * p25 - p12 * m25
+    i16 = p22 * m16 + m22 * p16 - m12 * p26 - p12 * m26
+    i33 = p22 * m33 + m22 * s33 - m23 * s23 - s23 * m23
+    i34 = p22 * m34 + m22 * s34 - m23 * s24 - s23 * m24
+    i35 = p22 * m35 + m22 * s35 - m23 * p25 - s23 * m25
+    i36 = p22 * m36 + m22 * s36 - m23 * p26 - s23 * m26
+    i44 = p22 * m44 + m22 * s44 - m24 * s24 - s24 * m24
+    i45 = p22 * m45 + m22 * s45 - m24 * p25 - s24 * m25
+    i46 = p22 * m46 + m22 * s46 - m24 * p26 - s24 * m26
+    i55 = p22 * m55 + m22 * p55 - m25 * p25 - p25 * m25
+    i56 = p22 * m56 + m22 * p56 - m25 * p26 - p25 * m26
+    i66 = p22 * m66 + m22 * p66 - m26 * p26 - p26 * m26
+    o00 = p00 + m00 + 0.25 * i11 - i00 / 6.0
+    o01 = p01 + m01 - 0.25 * i01 - i01 / 6.0
+    o02 = p02 + m02
+    o03 = s03 + m03 + 0.25 * i14 - i03 / 6.0
+    o04 = s04 + m04 - 0.25 * i13 - i04 / 6.0
+    o05 = p05 + m05 + 0.25 * i16 - i05 / 6.0
+    o06 = p06 + m06 - 0.25 * i15 - i06 / 6.0
+    o11 = p11 + m11 + 0.25 * i00 - i11 / 6.0
+    o12 = p12 + m12
+    o13 = s13 + m13 - 0.25 * i04 - i13 / 6.0
+    o14 = s14 + m14 + 0.25 * i03 - i14 / 6.0
+    o15 = p15 + m15 - 0.25 * i06 - i15 / 6.0
+    o16 = p16 + m16 + 0.25 * i05 - i16 / 6.0
+    o22 = p22 + m22
+    o23 = s23 + m23
+    o24 = s24 + m24
+    o25 = p25 + m25
+    o26 = p26 + m26
+    o33 = s33 + m33 + 0.25 * i44 - i33 / 6.0
+    o34 = s34 + m34 - 0.25 * i34 - i34 / 6.0
+    o35 = s35 + m35 + 0.25 * i46 - i35 / 6.0
+    o36 = s36 + m36 - 0.25 * i45 - i36 / 6.0
+    o44 = s44 + m44 + 0.25 * i33 - i44 / 6.0
+    o45 = s45 + m45 - 0.25 * i36 - i45 / 6.0
+    o46 = s46 + m46 + 0.25 * i35 - i46 / 6.0
+    o55 = p55 + m55 + 0.25 * i66 - i55 / 6.0
+    o56 = p56 + m56 - 0.25 * i56 - i56 / 6.0
+    o66 = p66 + m66 + 0.25 * i55 - i66 / 6.0
+    return (o00, o01, o02, o03, o04, o05, o06, o01, o11, o12, o13, o14, o15, o16, o02, o12,
+            o22, o23, o24, o25, o26, o03, o13, o23, o33, o34, o35, o36, o04, o14, o24, o34,
+            o44, o45, o46, o05, o15, o25, o35, o45, o55, o56, o06, o16, o26, o36, o46, o56,
+            o66)
 
 
 class InvariantEstimator:
@@ -271,13 +456,10 @@ class InvariantEstimator:
         self._q_cv = cv_process_noise(self._dt, self._accel) if not self.ctrv else None
         self._f = RightInvariantEKF(n, self._vectors, 5 if self.ctrv else None)
         self._eye = np.eye(n)
-        self._F = np.eye(n)
-        if not self.ctrv:  # the cv target: F = I + dt (position <- velocity), constant
-            self._F[3, 5] = self._F[4, 6] = self._dt
-        self._F_T = self._F.T.copy()
-        self._q_full = np.zeros((n, n))
-        if self._q_cv is not None:
-            self._q_full[3:, 3:] = self._q_cv
+        # (qa, qb, qc): the cv noise's (position, position), (position, velocity) and
+        # (velocity, velocity) entries of each axis
+        self._q_cv_entries = ((float(self._q_cv[0, 0]), float(self._q_cv[0, 2]),
+                               float(self._q_cv[2, 2])) if self._q_cv is not None else None)
         self._ht = np.zeros((n, 2))  # H^T of the observation being applied
         self._r_diag = (float(self._R[0, 0]), float(self._R[1, 1]))
         self._f.x = x0
@@ -324,12 +506,15 @@ class InvariantEstimator:
     # -- state access ----------------------------------------------------------------
 
     def covariance_finite(self) -> bool:
-        return bool(np.isfinite(self._f.P).all())
+        pf = self._f._pf
+        # a sum of floats is finite only if every one is (an overflow of the sum itself
+        # falls back to the element check)
+        return math.isfinite(sum(pf)) or all(map(math.isfinite, pf))
 
     def keep_covariance_row(self) -> None:
-        """Keep this instant's P for :meth:`covariance_rows` (a reference: every predict,
-        update and restart makes a new array)."""
-        self._kept.append(self._f.P)
+        """Keep this instant's P for :meth:`covariance_rows` (a reference to the filter's
+        flat tuple: every predict, update and restart makes a new one)."""
+        self._kept.append(self._f._pf)
 
     def covariance_rows(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """The kept covariances of rows ``start:stop`` (n, dim_x, dim_x), in the filter's
@@ -337,7 +522,7 @@ class InvariantEstimator:
         kept = self._kept[start:stop]
         if not kept:
             return np.empty((0, self.dim_x, self.dim_x))
-        return np.array(kept)
+        return np.array(kept).reshape(len(kept), self.dim_x, self.dim_x)
 
     def estimate_rows(self, x_rows: np.ndarray, p_rows: np.ndarray, robot: np.ndarray,
                       target: np.ndarray, speed_mps: np.ndarray, turn_rate_radps: np.ndarray
@@ -491,7 +676,6 @@ class InvariantEstimator:
             xs[3] += dt * xs[5]
             xs[4] += dt * xs[6]
             f.x = np.array(xs)
-            s = np.dot(np.dot(self._F, f.P), self._F_T)
         # Z = Ad G sqrt(w): G the twist Jacobian of se2.twist_noise, columns (dR, dL)
         h = 0.5 * (d_right_m - d_left_m) / b
         ch, sh = math.cos(h), math.sin(h)
@@ -509,17 +693,15 @@ class InvariantEstimator:
         rows = [c * g0r - sn * g1r + x1 * gr, c * g0l - sn * g1l + x1 * gl,
                 sn * g0r + c * g1r - x0 * gr, sn * g0l + c * g1l - x0 * gl,
                 gr, gl, x4 * gr, x4 * gl, -x3 * gr, -x3 * gl]
-        if self.ctrv:
-            rows += [-gr, -gl, 0.0, 0.0, 0.0, 0.0]
-        else:
+        if not self.ctrv:
             x5, x6 = xs[5], xs[6]
             rows += [x6 * gr, x6 * gl, -x5 * gr, -x5 * gl]
+            f.set_prior_flat(_cv_covariance_step(f._pf, rows, dt, *self._q_cv_entries))
+            return
+        rows += [-gr, -gl, 0.0, 0.0, 0.0, 0.0]
         z = np.array(rows).reshape(self.dim_x, 2)
         m = np.dot(z, z.T)
-        if self.ctrv:
-            m[3:, 3:] += q_target
-        else:
-            m += self._q_full
+        m[3:, 3:] += q_target
         f.predict_invariant(s, m)
 
     # -- update ---------------------------------------------------------------------
