@@ -105,6 +105,7 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
         target_wheels = twist_to_wheel_speeds(target_twist, wheel_radius_m=r_w, wheelbase_m=base,
                                               max_wheel_speed_radps=world.max_wheel_speed_radps)
         rec.command(k, twist, wheels)
+        before = step
         try:
             step, d_left, d_right = step_world(world, WheelCommand(wheels, target_wheels), encoders)
         except SimulationError as exc:
@@ -126,7 +127,7 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
         if failure is not None or (step.collided and scenario.sim.stop_on_collision):
             break
         if captured_at is None:
-            captured_at = _capture_time(rec.cols, k, scenario.sim.capture_radius_m, dt)
+            captured_at = _capture_time(before, step, k, scenario.sim.capture_radius_m, dt)
             if captured_at is not None and scenario.sim.stop_on_capture:
                 break
 
@@ -223,14 +224,13 @@ def _observe(i: int, s: BackendStep, sensor: RangeBearingSensor, landmarks, esti
             estimator.update(lobs)
 
 
-def _capture_time(cols: dict[str, np.ndarray], k: int, capture_radius_m: float,
+def _capture_time(before: BackendStep, after: BackendStep, k: int, capture_radius_m: float,
                   dt: float) -> float | None:
-    """When, within the step from row k to k + 1, the range first fell to the capture radius."""
-    i = k + 1
-    frac = kinematics.capture_fraction(
-        (cols["target_x_m"][k] - cols["robot_x_m"][k], cols["target_y_m"][k] - cols["robot_y_m"][k]),
-        (cols["target_x_m"][i] - cols["robot_x_m"][i], cols["target_y_m"][i] - cols["robot_y_m"][i]),
-        capture_radius_m)
+    """When, within the step from row k (``before``) to k + 1 (``after``), the range first
+    fell to the capture radius (the rows' own poses, the same floats the table holds)."""
+    r0, g0, r1, g1 = before.robot, before.target, after.robot, after.target
+    frac = kinematics.capture_fraction((g0.x_m - r0.x_m, g0.y_m - r0.y_m),
+                                       (g1.x_m - r1.x_m, g1.y_m - r1.y_m), capture_radius_m)
     return None if frac is None else (k + frac) * dt
 
 
