@@ -249,37 +249,31 @@ class RightInvariantEKF(ExtendedKalmanFilter):
         self.P = p
         self._prior_pf, self._prior_array = self._pf, self._p_array
 
-    def update_invariant(self, y0: float, y1: float, h0: list[float], h1: list[float],
-                         s: tuple[float, ...], gate: float) -> tuple[bool, float]:
+    def update_invariant(self, y0: float, y1: float, ht: np.ndarray, s: tuple[float, ...],
+                         gate: float) -> tuple[bool, float]:
         """Gate, then the update and the retraction. Returns (accepted, NIS).
 
-        With M = P H^T (on floats: H is non-zero on the first five coordinates only) and
-        S = H M + R + the second-order term as 2 x 2 scalars, its Cholesky factor L:
-        NIS = |L^-1 y|^2; then W = M L^-T, the correction W L^-1 y = K y and P - W W^T,
-        which is the Joseph form's (I - K H) P (I - K H)^T + K R K^T for this (optimal)
-        gain K = M S^-1, exactly symmetric.
+        With M = P H^T (one product) and S = H M + R + the second-order term as 2 x 2
+        scalars, its Cholesky factor L: NIS = |L^-1 y|^2; then W = M L^-T, the
+        correction W L^-1 y = K y and P - W W^T, which is the Joseph form's
+        (I - K H) P (I - K H)^T + K R K^T for this (optimal) gain K = M S^-1, exactly
+        symmetric, in three products.
 
         Args:
           y0, y1: the innovation (range, wrapped bearing).
-          h0, h1: (n,) the rows of H (range, bearing), H the Jacobian of h in xi; entries
-            past the fifth are 0.
+          ht: (n, 2) H^T, H the Jacobian of h with respect to xi.
           s: (s00, s01, s11) of S without the product H P H^T, i.e. R + the
             second-order term.
           gate: chi-square threshold on y^T S^-1 y.
         """
-        pf, n = self._pf, self.dim_x
-        g0, g1, g2, g3, g4 = h0[:5]
-        k0, k1, k2, k3, k4 = h1[:5]
-        m0s, m1s = [], []
-        for i in range(0, n * n, n):
-            r0, r1, r2, r3, r4 = pf[i:i + 5]
-            m0s.append(r0 * g0 + r1 * g1 + r2 * g2 + r3 * g3 + r4 * g4)
-            m1s.append(r0 * k0 + r1 * k1 + r2 * k2 + r3 * k3 + r4 * k4)
+        p = self.P
+        pht = np.dot(p, ht)
         s00, s01, s11 = s
-        for m0, m1, a0, a1 in zip(m0s[:5], m1s[:5], h0[:5], h1[:5], strict=True):
-            s00 += a0 * m0
-            s01 += a0 * m1
-            s11 += a1 * m1
+        for (m0, m1), h0, h1 in zip(pht.tolist()[:5], ht[:5, 0].tolist(), ht[:5, 1].tolist(),
+                                    strict=True):
+            s00 += h0 * m0
+            s01 += h0 * m1
+            s11 += h1 * m1
         l00 = math.sqrt(s00)
         l10 = s01 / l00
         l11 = math.sqrt(s11 - l10 * l10)
@@ -288,17 +282,10 @@ class RightInvariantEKF(ExtendedKalmanFilter):
         nis = z0 * z0 + z1 * z1
         if not nis <= gate:
             return False, nis
-        # W = M L^-T, L^-T = [[1/l00, -l10/(l00 l11)], [0, 1/l11]]
-        c00, c01, c11 = 1.0 / l00, -l10 / (l00 * l11), 1.0 / l11
-        w0 = [m0 * c00 for m0 in m0s]
-        w1 = [m0 * c01 + m1 * c11 for m0, m1 in zip(m0s, m1s, strict=True)]
-        out = []
-        for i in range(n):
-            a0, a1, row = w0[i], w1[i], pf[i * n:i * n + n]
-            out += [p - (a0 * b0 + a1 * b1) for p, b0, b1 in zip(row, w0, w1, strict=True)]
-        self._pf = self._post_pf = tuple(out)
-        self._p_array = self._post_array = None
-        self.retract([a0 * z0 + a1 * z1 for a0, a1 in zip(w0, w1, strict=True)])
+        w = np.dot(pht, np.array(((1.0 / l00, -l10 / (l00 * l11)), (0.0, 1.0 / l11))))
+        self.P = p - np.dot(w, w.T)
+        self._post_pf, self._post_array = self._pf, self._p_array
+        self.retract(np.dot(w, (z0, z1)))
         return True, nis
 
 
@@ -473,7 +460,7 @@ class InvariantEstimator:
         # (velocity, velocity) entries of each axis
         self._q_cv_entries = ((float(self._q_cv[0, 0]), float(self._q_cv[0, 2]),
                                float(self._q_cv[2, 2])) if self._q_cv is not None else None)
-        self._h = ([0.0] * n, [0.0] * n)  # the rows of H of the observation being applied
+        self._ht = np.zeros((n, 2))  # H^T of the observation being applied
         self._r_diag = (float(self._R[0, 0]), float(self._R[1, 1]))
         self._f.x = x0
         self._f.R = self._R
@@ -744,11 +731,11 @@ class InvariantEstimator:
         R(xi_th) p_hat - V(xi_th) xi_p, the same with p_hat and xi_p.
         """
         hx0, hx1, (m0, m1, e00, e01, e11) = self._measurement(point_xy)
-        return (np.array([hx0, hx1]), np.array(self._h), np.array([m0, m1]),
+        return (np.array([hx0, hx1]), self._ht.T.copy(), np.array([m0, m1]),
                 np.array([[e00, e01], [e01, e11]]))
 
     def _measurement(self, point_xy) -> tuple[float, float, tuple[float, ...]]:
-        """h, H (its two rows written into ``self._h``) and the second-order terms on floats.
+        """h, H (written into ``self._ht`` as H^T) and the second-order terms on floats.
 
         :meth:`_jacobian`'s terms in closed form. The Hessians H2_i are non-zero on
         (xi_p, xi_th, xi_T) only, through z = (e, xi_th) with e = xi_T - xi_p (target) or
@@ -763,8 +750,8 @@ class InvariantEstimator:
           (h_range, h_bearing, (mean_r, mean_b, extra_rr, extra_rb, extra_bb)).
         """
         xs = self._f.x.tolist()
-        pf = self._f._pf
-        h0, h1 = self._h
+        p = self._f.P
+        ht = self._ht
         target = point_xy is None
         if target:
             dx, dy = xs[3] - xs[0], xs[4] - xs[1]
@@ -777,29 +764,28 @@ class InvariantEstimator:
         psi = math.atan2(dy, dx)
         hx1 = wrap_angle(psi - xs[2]) if self._robot_frame else psi
         # first order (H^T): range d^T delta d / r; bearing (J d)^T delta d / r^2
-        h0[0], h0[1] = -dx / r, -dy / r
-        h1[0], h1[1] = dy / r2, -dx / r2
+        ht[0, 0], ht[1, 0] = -dx / r, -dy / r
+        ht[0, 1], ht[1, 1] = dy / r2, -dx / r2
         if target:
-            h0[3], h0[4] = dx / r, dy / r
-            h1[3], h1[4] = -dy / r2, dx / r2
-            h0[2] = 0.0
-            h1[2] = 0.0 if self._robot_frame else 1.0
+            ht[3, 0], ht[4, 0] = dx / r, dy / r
+            ht[3, 1], ht[4, 1] = -dy / r2, dx / r2
+            ht[2, 0] = 0.0
+            ht[2, 1] = 0.0 if self._robot_frame else 1.0
         else:
             px, py = xs[0], xs[1]
-            h0[3] = h0[4] = h1[3] = h1[4] = 0.0
-            h0[2] = -(dx * -py + dy * px) / r
-            h1[2] = -(dx * px + dy * py) / r2 - (1.0 if self._robot_frame else 0.0)
+            ht[3, 0] = ht[4, 0] = ht[3, 1] = ht[4, 1] = 0.0
+            ht[2, 0] = -(dx * -py + dy * px) / r
+            ht[2, 1] = -(dx * px + dy * py) / r2 - (1.0 if self._robot_frame else 0.0)
         # Pz = cov(e_x, e_y, xi_th)
-        n = self.dim_x
         if target:
-            b = [pf[i:i + 5] for i in range(0, 5 * n, n)]
+            b = p[:5, :5].tolist()
             exx = b[3][3] + b[0][0] - b[3][0] - b[0][3]
             exy = b[3][4] + b[0][1] - b[3][1] - b[0][4]
             eyy = b[4][4] + b[1][1] - b[4][1] - b[1][4]
             ext = b[3][2] - b[0][2]
             eyt = b[4][2] - b[1][2]
         else:
-            b = [pf[i:i + 3] for i in range(0, 3 * n, n)]
+            b = p[:3, :3].tolist()
             exx, exy, eyy = b[0][0], b[0][1], b[1][1]
             ext, eyt = -b[0][2], -b[1][2]
         ttt = b[2][2]
@@ -889,7 +875,7 @@ class InvariantEstimator:
         hx0, hx1, (m0, m1, e00, e01, e11) = self._measurement(point)
         r0, r1 = self._r_diag
         ok, nis = self._f.update_invariant(
-            obs.range_m - (hx0 + m0), wrap_angle(obs.bearing_rad - (hx1 + m1)), *self._h,
+            obs.range_m - (hx0 + m0), wrap_angle(obs.bearing_rad - (hx1 + m1)), self._ht,
             (r0 + e00, e01, r1 + e11), self.gate)
         if obs.landmark is None:
             if ok:
