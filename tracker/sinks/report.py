@@ -136,7 +136,7 @@ def consistency_checks(result: RunResult, probability: float = PROBABILITY) -> d
                          note=f"{dofs[key]} dof; p = {p:.2g}, {n_eff:.1f} effective samples")
     pct = f"{100 * probability:.0f} %"
     for key in ("ellipse95_coverage_robot", "ellipse95_coverage_target",
-                "ellipse95_coverage_relative"):
+                "ellipse95_coverage_relative", "ellipse95_coverage_relative_body"):
         out[key] = Check(expected=probability, note=f"expected about {pct}")
     return out
 
@@ -1208,7 +1208,8 @@ METRICS = (
     MetricInfo("consistency_nis_p", "Consistency", "NIS verdict, p-value", "", ""),
     MetricInfo("consistency_nis_n_eff", "Consistency", "NIS, effective samples", "", ""),
     MetricInfo("nees_robot_position_mean", "Consistency", "Robot NEES, position", "",
-               "eᵀP⁻¹e over x, y alone (marginal 2×2 block); averages 2"),
+               "eᵀP⁻¹e over the position block alone, in the filter's own error coordinates "
+               "(those of the total); averages 2"),
     MetricInfo("nees_robot_heading_mean", "Consistency", "Robot NEES, heading", "",
                "e_θ²/P_θθ; averages 1"),
     MetricInfo("nees_target_position_mean", "Consistency", "Target NEES, position", "",
@@ -1223,6 +1224,12 @@ METRICS = (
                "Relative position inside its 95 % ellipse", "",
                "share of steps whose true p_T − p_R lies in the ellipse of Σ_rel = P_TT + P_RR "
                "− P_TR − P_RT (what interception depends on)", "share"),
+    MetricInfo("ellipse95_coverage_relative_body", "Consistency",
+               "Relative position in the robot's axes inside its 95 % ellipse", "",
+               "the same for q = R(θ)ᵀ(p_T − p_R), the offset as the robot sees it (what "
+               "robot-frame bearings observe; free of the heading's drift)", "share"),
+    MetricInfo("nees_relative_body_mean", "Consistency", "Relative NEES, robot's axes", "",
+               "over q = R(θ)ᵀ(p_T − p_R); averages 2"),
     MetricInfo("n_target_accepted", "Gate counts", "Target observations accepted", "",
                "inside the χ² gate, used to update", "int"),
     MetricInfo("n_target_rejected", "Gate counts", "Target observations rejected", "",

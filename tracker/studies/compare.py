@@ -270,6 +270,7 @@ def consistency_summary(result: RunResult) -> dict:
            "consistency_robot_p": m.get("consistency_robot_p"),
            "consistency_robot_n_eff": m.get("consistency_robot_n_eff"),
            "ellipse95_coverage_relative": m.get("ellipse95_coverage_relative"),
+           "ellipse95_coverage_relative_body": m.get("ellipse95_coverage_relative_body"),
            "n_target_rejected": m.get("n_target_rejected"),
            "filter": result.scenario.estimation.filter,
            "pose95_coverage_robot": m.get("pose95_coverage_robot"),
@@ -844,7 +845,8 @@ def filter_table(data: dict) -> str:
     """Both filters, both worlds: robot and target consistency side by side."""
     rows = ["<tr><th>world</th><th>filter</th><th>robot NEES mean (3)</th><th>95 % pose "
             "region holds the truth</th><th>95 % ellipse coverage</th><th>target NEES mean"
-            "</th><th>95 % target region</th><th>robot RMSE</th></tr>"]
+            "</th><th>95 % target region</th><th>relative 95 % ellipse, world axes</th>"
+            "<th>relative, robot's axes</th><th>robot RMSE</th></tr>"]
     for world, pair in data.get("filters", {}).items():
         for name in FILTERS:
             if name not in pair:
@@ -857,6 +859,8 @@ def filter_table(data: dict) -> str:
                 f"<td class='val'>{_pct(s['ellipse95_coverage_robot'])}</td>"
                 f"<td class='val'>{_cell(s.get('nees_target_mean'))}</td>"
                 f"<td class='val'>{_pct(s.get('state95_coverage_target'))}</td>"
+                f"<td class='val'>{_pct(s.get('ellipse95_coverage_relative'))}</td>"
+                f"<td class='val'>{_pct(s.get('ellipse95_coverage_relative_body'))}</td>"
                 f"<td class='val'>{_cell(s['robot_pos_rmse_m'], 'm')}</td></tr>")
     return "<table class='metrics'>" + "".join(rows) + "</table>"
 
