@@ -22,6 +22,18 @@ from tracker.core.state import BackendStep
 from tracker.models import kinematics
 
 _BLOCK_ROWS = 8192  # rows of estimate columns formed at a time at the end of a run
+# The columns :meth:`Recorder.state` writes, in its row's order (then the backend's own).
+_STATE_COLUMNS = (
+    "t_s", "robot_x_m", "robot_y_m", "robot_theta_rad", "target_x_m", "target_y_m",
+    "target_theta_rad", "range_m", "los_rad", "odo_x_m", "odo_y_m", "odo_theta_rad",
+    "odo_cov_xx_m2", "odo_cov_xy_m2", "odo_cov_yy_m2", "odo_cov_xt_mrad", "odo_cov_yt_mrad",
+    "odo_cov_tt_rad2", "wheel_speed_left_radps", "wheel_speed_right_radps", "gyro_z_radps",
+    "encoder_left_ticks", "encoder_right_ticks", "collided", "target_collided")
+_RANGE = _STATE_COLUMNS.index("range_m")
+# Without a filter the estimate columns hold dead reckoning (x, y, theta, xx, xy, yy, tt).
+_ODO_AS_ESTIMATE = ("est_robot_x_m", "est_robot_y_m", "est_robot_theta_rad",
+                    "est_robot_cov_xx_m2", "est_robot_cov_xy_m2", "est_robot_cov_yy_m2",
+                    "est_robot_cov_thth_rad2")
 
 
 class Recorder:
@@ -38,12 +50,18 @@ class Recorder:
     def __init__(self, n_rows: int, control_dt_s: float, extra_columns: tuple[str, ...] = (),
                  estimator=None):
         self.columns = COLUMNS + tuple(extra_columns)
-        self.cols = {c: np.full(n_rows, np.nan) for c in self.columns}
+        self._extra = tuple(extra_columns)
+        self._est = estimator
+        # What :meth:`state` writes, one row of a 2-D block per call (one numpy call a
+        # step instead of one per column); split into columns by :meth:`table`.
+        self._state_names = _STATE_COLUMNS + self._extra + (
+            () if estimator is not None else _ODO_AS_ESTIMATE)
+        self._block = np.full((n_rows, len(self._state_names)), np.nan)
+        state_names = set(self._state_names)
+        self.cols = {c: np.full(n_rows, np.nan) for c in self.columns if c not in state_names}
         self.n = 0
         self._dt = control_dt_s
-        self._extra = tuple(extra_columns)
         self._extra_values = operator.attrgetter(*self._extra) if self._extra else None
-        self._est = estimator
         if estimator is not None:
             d = estimator.dim_x
             self._x = np.empty((n_rows, d))
@@ -51,7 +69,7 @@ class Recorder:
 
     def line_of_sight(self, i: int) -> tuple[float, float]:
         """Range (m) and line-of-sight angle (rad) of row i (truth)."""
-        return float(self.cols["range_m"][i]), float(self.cols["los_rad"][i])
+        return float(self._block[i, _RANGE]), float(self._block[i, _RANGE + 1])
 
     def command(self, i: int, twist, wheels) -> None:
         """The command decided at row i (it acts over the step from i to i + 1)."""
@@ -78,44 +96,23 @@ class Recorder:
 
     def state(self, i: int, s: BackendStep, dead_reckoning, target_twist) -> None:
         """Row i's truth, sensors, dead reckoning and estimate; the table then has i + 1 rows."""
-        c = self.cols
         r, g = s.robot, s.target
-        c["t_s"][i] = i * self._dt
-        c["robot_x_m"][i], c["robot_y_m"][i], c["robot_theta_rad"][i] = r.x_m, r.y_m, r.theta_rad
-        c["target_x_m"][i], c["target_y_m"][i], c["target_theta_rad"][i] = (
-            g.x_m, g.y_m, g.theta_rad)
         rng_m, psi = kinematics.line_of_sight(r, g)
-        c["range_m"][i], c["los_rad"][i] = rng_m, psi
-        odo_pose, odo_cov = dead_reckoning.pose, dead_reckoning.cov
-        # (element by element: unpacking a numpy array costs ten times as much)
-        c["odo_x_m"][i], c["odo_y_m"][i], c["odo_theta_rad"][i] = (
-            odo_pose[0], odo_pose[1], odo_pose[2])
-        c["odo_cov_xx_m2"][i], c["odo_cov_xy_m2"][i], c["odo_cov_yy_m2"][i] = (
-            odo_cov[0, 0], odo_cov[0, 1], odo_cov[1, 1])
-        c["odo_cov_xt_mrad"][i], c["odo_cov_yt_mrad"][i], c["odo_cov_tt_rad2"][i] = (
-            odo_cov[0, 2], odo_cov[1, 2], odo_cov[2, 2])
-        c["wheel_speed_left_radps"][i] = s.wheel_speed_left_radps
-        c["wheel_speed_right_radps"][i] = s.wheel_speed_right_radps
-        c["gyro_z_radps"][i] = s.gyro_z_radps
-        c["encoder_left_ticks"][i] = s.encoder_left_ticks
-        c["encoder_right_ticks"][i] = s.encoder_right_ticks
-        c["collided"][i], c["target_collided"][i] = s.collided, s.target_collided
+        odo = dead_reckoning.values()  # x, y, theta, cov xx, xy, yy, xt, yt, tt
+        row = (i * self._dt, r.x_m, r.y_m, r.theta_rad, g.x_m, g.y_m, g.theta_rad, rng_m, psi,
+               *odo, s.wheel_speed_left_radps, s.wheel_speed_right_radps, s.gyro_z_radps,
+               s.encoder_left_ticks, s.encoder_right_ticks, s.collided, s.target_collided)
         if self._extra_values is not None:
             values = self._extra_values(s)
-            if len(self._extra) == 1:
-                values = (values,)
-            for name, v in zip(self._extra, values, strict=True):
-                c[name][i] = v
+            row += (values,) if len(self._extra) == 1 else values
         est = self._est
         if est is not None:
             self._x[i] = est.x
             est.keep_covariance_row()
             self._target_twist[i] = (target_twist.v_mps, target_twist.omega_radps)
         else:
-            c["est_robot_x_m"][i], c["est_robot_y_m"][i], c["est_robot_theta_rad"][i] = odo_pose
-            c["est_robot_cov_xx_m2"][i], c["est_robot_cov_xy_m2"][i] = odo_cov[0, 0], odo_cov[0, 1]
-            c["est_robot_cov_yy_m2"][i] = odo_cov[1, 1]
-            c["est_robot_cov_thth_rad2"][i] = odo_cov[2, 2]
+            row += odo[:6] + odo[8:]  # x, y, theta, cov xx, xy, yy, tt
+        self._block[i] = row
         self.n = i + 1
 
     def _estimate_block(self, lo: int, hi: int) -> None:
@@ -154,6 +151,11 @@ class Recorder:
     def table(self) -> dict[str, np.ndarray]:
         """The finished table: NEES filled in, every column trimmed to the rows written."""
         n = self.n
+        if self._block is not None:  # the state block, split into its columns (once)
+            for j, name in enumerate(self._state_names):
+                self.cols[name] = self._block[:n, j].copy()
+            self._block = None
+            self.cols = {c: self.cols[c] for c in self.columns}
         if self._est is not None:
             # In blocks of rows, so that a long run's temporaries stay small.
             for lo in range(0, n, _BLOCK_ROWS):

@@ -180,25 +180,90 @@ class DeadReckoning:
       uncertainty: "chong_kleeman" (Cartesian, first order: :func:`propagate`) or "se2"
         (body exponential coordinates of SE(2), second order: :func:`tracker.models.se2.propagate`);
         ``cov`` is held in the coordinates it names.
+
+    With "chong_kleeman" the step is :func:`propagate`'s arithmetic on plain floats (the
+    same operations in the same order, so the same bits); ``pose`` and ``cov`` are formed
+    as arrays only when read, and :meth:`values` gives the recorder's nine numbers.
     """
 
-    __slots__ = ("pose", "cov", "_b", "_k", "_propagate")
+    __slots__ = ("_pose", "_cov", "_b", "_k", "_propagate", "_f", "_arrays")
 
     def __init__(self, pose, cov, *, wheelbase_m: float, k_left_m: float, k_right_m: float,
                  uncertainty: str = "chong_kleeman"):
-        self.pose = np.array(pose, dtype=float)
-        self.cov = np.array(cov, dtype=float)
+        self._pose = np.array(pose, dtype=float)
+        self._cov = np.array(cov, dtype=float)
         self._b = wheelbase_m
         self._k = (k_left_m, k_right_m)
-        self._propagate = propagate
+        self._propagate = None
+        self._f = None  # (x, y, th, xx, xy, xt, yy, yt, tt): the chong_kleeman state
+        self._arrays = True  # _pose and _cov are current
         if uncertainty == "se2":
             self._propagate = se2.propagate
-            self.cov = se2.cartesian_to_body_cov(self.pose, self.cov)
-        elif uncertainty != "chong_kleeman":
+            self._cov = se2.cartesian_to_body_cov(self._pose, self._cov)
+        elif uncertainty == "chong_kleeman":
+            (pxx, pxy, pxt), (_, pyy, pyt), (_, _, ptt) = self._cov.tolist()
+            x, y, th = self._pose.tolist()
+            self._f = (x, y, th, pxx, pxy, pxt, pyy, pyt, ptt)
+        else:
             raise ValueError(f"uncertainty must be 'chong_kleeman' or 'se2', got {uncertainty!r}")
+
+    def _form_arrays(self) -> None:
+        x, y, th, xx, xy, xt, yy, yt, tt = self._f
+        self._pose = np.array([x, y, th])
+        self._cov = np.array([[xx, xy, xt], [xy, yy, yt], [xt, yt, tt]])
+        self._arrays = True
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(3,) [x_m, y_m, theta_rad]."""
+        if not self._arrays:
+            self._form_arrays()
+        return self._pose
+
+    @property
+    def cov(self) -> np.ndarray:
+        """(3, 3) pose covariance, in the coordinates ``uncertainty`` names."""
+        if not self._arrays:
+            self._form_arrays()
+        return self._cov
+
+    def values(self) -> tuple[float, ...]:
+        """(x, y, theta, cov xx, xy, yy, xt, yt, tt): the pose and the covariance's upper
+        triangle as floats, in the order of the table's odo_* columns."""
+        f = self._f
+        if f is None or self._arrays:
+            p, c = self._pose, self._cov
+            return (p[0], p[1], p[2], c[0, 0], c[0, 1], c[1, 1], c[0, 2], c[1, 2], c[2, 2])
+        return (f[0], f[1], f[2], f[3], f[4], f[6], f[5], f[7], f[8])
 
     def advance(self, d_left_m: float, d_right_m: float) -> None:
         """One step of wheel travel (m)."""
-        self.pose, self.cov = self._propagate(self.pose, self.cov, d_left_m, d_right_m,
-                                              wheelbase_m=self._b, k_left_m=self._k[0],
-                                              k_right_m=self._k[1])
+        if self._propagate is not None:
+            self._pose, self._cov = self._propagate(self._pose, self._cov, d_left_m, d_right_m,
+                                                    wheelbase_m=self._b, k_left_m=self._k[0],
+                                                    k_right_m=self._k[1])
+            return
+        # :func:`propagate` and :func:`_wheel_noise_terms`, written out on the float state
+        x, y, th, pxx, pxy, pxt, pyy, pyt, ptt = self._f
+        b = self._b
+        k_left_m, k_right_m = self._k
+        ds = 0.5 * (d_right_m + d_left_m)
+        dth = (d_right_m - d_left_m) / b
+        thm = th + 0.5 * dth
+        c, s = math.cos(thm), math.sin(thm)
+        fa, fb = -ds * s, ds * c
+        r00, r01, r02 = pxx + fa * pxt, pxy + fa * pyt, pxt + fa * ptt
+        r11, r12 = pyy + fb * pyt, pyt + fb * ptt
+        h = ds / (2.0 * b)
+        ux, vx = 0.5 * c - h * s, 0.5 * c + h * s
+        uy, vy = 0.5 * s + h * c, 0.5 * s - h * c
+        ut, vt = 1.0 / b, -1.0 / b
+        n_r, n_l = k_right_m * abs(d_right_m), k_left_m * abs(d_left_m)
+        self._f = (x + ds * c, y + ds * s, wrap_angle(th + dth),
+                   r00 + fa * r02 + (ux * ux * n_r + vx * vx * n_l),
+                   r01 + fb * r02 + (ux * uy * n_r + vx * vy * n_l),
+                   r02 + (ux * ut * n_r + vx * vt * n_l),
+                   r11 + fb * r12 + (uy * uy * n_r + vy * vy * n_l),
+                   r12 + (uy * ut * n_r + vy * vt * n_l),
+                   ptt + (ut * ut * n_r + vt * vt * n_l))
+        self._arrays = False
