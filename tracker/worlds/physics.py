@@ -515,6 +515,7 @@ class MujocoBackend:
         self._obstacle_geoms = np.array(
             [i for i in range(m.ngeom) if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i)
                                            or "").startswith(OBSTACLE_GEOM_PREFIX)], dtype=int)
+        self._has_obstacles = bool(self._obstacle_geoms.size)
         self._geom_root = m.body_rootid[m.geom_bodyid]
 
     def _obstacle_contacts(self) -> tuple[bool, bool]:
@@ -556,12 +557,7 @@ class MujocoBackend:
         left, right = self._encoders.advance((angle[0] - self._wheel_angle[0]) * r,
                                              (angle[1] - self._wheel_angle[1]) * r)
         self._wheel_angle = list(angle)
-        report = self._report(left, right, self._n_sub, sensors)
-        if self._obstacle_geoms.size:
-            hits = self._obstacle_contacts()
-            if any(hits):
-                report = dataclasses.replace(report, collided=hits[0], target_collided=hits[1])
-        return report
+        return self._report(left, right, self._n_sub, sensors)
 
     # -- internals ------------------------------------------------------------------
 
@@ -632,36 +628,38 @@ class MujocoBackend:
 
     def _report(self, left_ticks: int, right_ticks: int, n_steps: int,
                 sensors: list[float]) -> BackendStep:
-        # Plain lists: indexing numpy arrays one scalar at a time costs more than this.
+        # Plain lists, read once a control step: indexing numpy arrays one scalar at a
+        # time costs more than this. The step record is built once, positionally (a
+        # frozen dataclass's keyword call costs more), with the collision flags in it.
+        q, v, force = self._qpos.tolist(), self._qvel.tolist(), self._force.tolist()
         ids = self._robot
-        qpos = self._qpos
-        q, v, force = qpos.tolist(), self._qvel.tolist(), self._force.tolist()
-        slips, skids, speeds = [], [], []
+        r_left, r_right = self.true_wheel_radii_m
+        hub_l, hub_r = ids.hub_velocity
         roll_rate = sensors[ids.gyro]  # chassis x, rad/s (the hub sites share its frame)
-        for k in range(2):
-            # Sensor pair of one instant: jointvel and the hub's velocimeter (body x, y).
-            speed = sensors[ids.wheel_speed[k]]
-            rim = speed * self.true_wheel_radii_m[k]
-            hub = sensors[ids.hub_velocity[k]]
-            scale = max(abs(rim), abs(hub))
-            slip = 0.0 if scale < SLIP_SPEED_FLOOR_MPS else (rim - hub) / scale
-            slips.append(min(1.0, max(-1.0, slip)))
-            skids.append(sensors[ids.hub_velocity[k] + 1]
-                         + roll_rate * self.true_wheel_radii_m[k])
-            speeds.append(speed)
-        v_long = 0.5 * (sensors[ids.hub_velocity[0]] + sensors[ids.hub_velocity[1]])
-        v_lat = 0.5 * (sensors[ids.hub_velocity[0] + 1] + sensors[ids.hub_velocity[1] + 1])
+        # Sensor pairs of one instant: jointvel and the hub's velocimeter (body x, y).
+        speed_l, speed_r = sensors[ids.wheel_speed[0]], sensors[ids.wheel_speed[1]]
+        long_l, lat_l, long_r, lat_r = (sensors[hub_l], sensors[hub_l + 1], sensors[hub_r],
+                                        sensors[hub_r + 1])
+        rim = speed_l * r_left
+        scale = max(abs(rim), abs(long_l))
+        slip_l = 0.0 if scale < SLIP_SPEED_FLOOR_MPS else (rim - long_l) / scale
+        rim = speed_r * r_right
+        scale = max(abs(rim), abs(long_r))
+        slip_r = 0.0 if scale < SLIP_SPEED_FLOOR_MPS else (rim - long_r) / scale
+        v_long = 0.5 * (long_l + long_r)
+        v_lat = 0.5 * (lat_l + lat_r)
         sideslip = (0.0 if math.hypot(v_long, v_lat) < SIDESLIP_SPEED_FLOOR_MPS
                     else math.atan2(v_lat, abs(v_long)))
-        robot = self._pose(q, ids)
+        a = ids.qpos_root
+        theta = yaw_from_quat(q[a + 3], q[a + 4], q[a + 5], q[a + 6])
         vx, vy = v[ids.dof_root], v[ids.dof_root + 1]  # world frame
-        lateral = -vx * math.sin(robot.theta_rad) + vy * math.cos(robot.theta_rad)
+        lateral = -vx * math.sin(theta) + vy * math.cos(theta)
+        hits = (self._obstacle_contacts() if self._has_obstacles and n_steps
+                else (False, False))
         return BackendStep(
-            robot=robot, target=self._pose(q, self._target),
-            encoder_left_ticks=left_ticks, encoder_right_ticks=right_ticks,
-            gyro_z_radps=sensors[ids.gyro + 2],
-            slip_left=slips[0], slip_right=slips[1],
-            torque_left_Nm=force[ids.actuators[0]], torque_right_Nm=force[ids.actuators[1]],
-            wheel_speed_left_radps=speeds[0], wheel_speed_right_radps=speeds[1],
-            n_physics_steps=n_steps, qpos=qpos.copy(), lateral_velocity_mps=lateral,
-            skid_left_mps=skids[0], skid_right_mps=skids[1], sideslip_rad=sideslip)
+            Pose2D(q[a], q[a + 1], theta), self._pose(q, self._target),
+            left_ticks, right_ticks, sensors[ids.gyro + 2],
+            min(1.0, max(-1.0, slip_l)), min(1.0, max(-1.0, slip_r)),
+            force[ids.actuators[0]], force[ids.actuators[1]], speed_l, speed_r,
+            n_steps, self._qpos.copy(), lateral,
+            lat_l + roll_rate * r_left, lat_r + roll_rate * r_right, sideslip, *hits)
