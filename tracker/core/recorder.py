@@ -30,6 +30,9 @@ _STATE_COLUMNS = (
     "odo_cov_tt_rad2", "wheel_speed_left_radps", "wheel_speed_right_radps", "gyro_z_radps",
     "encoder_left_ticks", "encoder_right_ticks", "collided", "target_collided")
 _RANGE = _STATE_COLUMNS.index("range_m")
+# The columns :meth:`Recorder.decision` writes, in its row's order.
+_DECISION_COLUMNS = ("cmd_v_mps", "cmd_omega_radps", "cmd_wheel_left_radps",
+                     "cmd_wheel_right_radps", "guidance_mode", "guidance_c_rad")
 # Without a filter the estimate columns hold dead reckoning (x, y, theta, xx, xy, yy, tt).
 _ODO_AS_ESTIMATE = ("est_robot_x_m", "est_robot_y_m", "est_robot_theta_rad",
                     "est_robot_cov_xx_m2", "est_robot_cov_xy_m2", "est_robot_cov_yy_m2",
@@ -57,7 +60,8 @@ class Recorder:
         self._state_names = _STATE_COLUMNS + self._extra + (
             () if estimator is not None else _ODO_AS_ESTIMATE)
         self._block = np.full((n_rows, len(self._state_names)), np.nan)
-        state_names = set(self._state_names)
+        self._decisions = np.full((n_rows, len(_DECISION_COLUMNS)), np.nan)  # :meth:`decision`
+        state_names = set(self._state_names) | set(_DECISION_COLUMNS)
         self.cols = {c: np.full(n_rows, np.nan) for c in self.columns if c not in state_names}
         self.n = 0
         self._dt = control_dt_s
@@ -71,16 +75,21 @@ class Recorder:
         """Range (m) and line-of-sight angle (rad) of row i (truth)."""
         return float(self._block[i, _RANGE]), float(self._block[i, _RANGE + 1])
 
+    def decision(self, i: int, twist, wheels, mode: int, c_rad: float) -> None:
+        """What was decided at row i (it acts over the step from i to i + 1): the command's
+        twist and wheel speeds, the guidance's mode (0 tracking, 1 avoiding) and deviation
+        constant."""
+        self._decisions[i] = (twist.v_mps, twist.omega_radps, wheels.left_radps,
+                              wheels.right_radps, mode, c_rad)
+
     def command(self, i: int, twist, wheels) -> None:
         """The command decided at row i (it acts over the step from i to i + 1)."""
-        c = self.cols
-        c["cmd_v_mps"][i], c["cmd_omega_radps"][i] = twist.v_mps, twist.omega_radps
-        c["cmd_wheel_left_radps"][i] = wheels.left_radps
-        c["cmd_wheel_right_radps"][i] = wheels.right_radps
+        self._decisions[i, :4] = (twist.v_mps, twist.omega_radps, wheels.left_radps,
+                                  wheels.right_radps)
 
     def guidance(self, i: int, mode: int, c_rad: float) -> None:
         """The guidance's mode (0 tracking, 1 avoiding) and deviation constant at row i."""
-        self.cols["guidance_mode"][i], self.cols["guidance_c_rad"][i] = mode, c_rad
+        self._decisions[i, 4:] = (mode, c_rad)
 
     def k_scale(self, i: int, scale: float) -> None:
         self.cols["odo_k_scale"][i] = scale
@@ -154,7 +163,9 @@ class Recorder:
         if self._block is not None:  # the state block, split into its columns (once)
             for j, name in enumerate(self._state_names):
                 self.cols[name] = self._block[:n, j].copy()
-            self._block = None
+            for j, name in enumerate(_DECISION_COLUMNS):
+                self.cols[name] = self._decisions[:n, j].copy()
+            self._block = self._decisions = None
             self.cols = {c: self.cols[c] for c in self.columns}
         if self._est is not None:
             # In blocks of rows, so that a long run's temporaries stay small.

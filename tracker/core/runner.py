@@ -99,12 +99,11 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
         target_twist = steer_clear(step.target, maneuver.twist(k * dt), shapes,
                                    grow_m=target_grow_m, control_dt_s=dt)
         twist = _guide(scenario, guidance, estimator, step, target_twist, rec, k)
-        rec.guidance(k, guidance.mode, guidance.c_rad)
         wheels = twist_to_wheel_speeds(twist, wheel_radius_m=r_w, wheelbase_m=base,
                                        max_wheel_speed_radps=world.max_wheel_speed_radps)
         target_wheels = twist_to_wheel_speeds(target_twist, wheel_radius_m=r_w, wheelbase_m=base,
                                               max_wheel_speed_radps=world.max_wheel_speed_radps)
-        rec.command(k, twist, wheels)
+        rec.decision(k, twist, wheels, guidance.mode, guidance.c_rad)
         before = step
         try:
             step, d_left, d_right = step_world(world, WheelCommand(wheels, target_wheels), encoders)

@@ -587,9 +587,9 @@ class MujocoBackend:
         ratio = kp / ki
         old, integral, period = self._reference, self._integral, self._period
         out, rates = [], []
-        for i in range(4):
-            angle, target = q[self._qpos_adr[i]], reference[i]
-            speed = v[self._dofs[i]]
+        for i, qa, dof, target in zip(range(4), self._qpos_adr, self._dofs, reference,
+                                      strict=True):
+            angle, speed = q[qa], v[dof]
             e = target - speed
             # The integral the state holds, with the last physics step's error
             # period * (old - w) taken under the new target, as the sampled PI
