@@ -64,6 +64,7 @@ class Recorder:
         state_names = set(self._state_names) | set(_DECISION_COLUMNS)
         self.cols = {c: np.full(n_rows, np.nan) for c in self.columns if c not in state_names}
         self.n = 0
+        self._los = (-1, 0.0, 0.0)  # (row, range, angle) of the last row written
         self._dt = control_dt_s
         self._extra_values = operator.attrgetter(*self._extra) if self._extra else None
         if estimator is not None:
@@ -73,6 +74,8 @@ class Recorder:
 
     def line_of_sight(self, i: int) -> tuple[float, float]:
         """Range (m) and line-of-sight angle (rad) of row i (truth)."""
+        if i == self._los[0]:  # the row just written, as the loop asks
+            return self._los[1], self._los[2]
         return float(self._block[i, _RANGE]), float(self._block[i, _RANGE + 1])
 
     def decision(self, i: int, twist, wheels, mode: int, c_rad: float) -> None:
@@ -107,6 +110,7 @@ class Recorder:
         """Row i's truth, sensors, dead reckoning and estimate; the table then has i + 1 rows."""
         r, g = s.robot, s.target
         rng_m, psi = kinematics.line_of_sight(r, g)
+        self._los = (i, rng_m, psi)
         odo = dead_reckoning.values()  # x, y, theta, cov xx, xy, yy, xt, yt, tt
         row = (i * self._dt, r.x_m, r.y_m, r.theta_rad, g.x_m, g.y_m, g.theta_rad, rng_m, psi,
                *odo, s.wheel_speed_left_radps, s.wheel_speed_right_radps, s.gyro_z_radps,
