@@ -193,3 +193,23 @@ def test_wheel_travel_noise_is_fd_n_fd_transpose():
 def test_pose_jacobian_is_the_fp_of_jacobians():
     fp, _ = odometry.jacobians(-2.1, 0.031, 0.012, 0.3)
     np.testing.assert_array_equal(odometry.pose_jacobian(-2.1, 0.031, 0.012, 0.3), fp)
+
+
+def test_dead_reckoning_float_step_is_propagate_bit_for_bit():
+    """DeadReckoning's chong_kleeman step on floats gives propagate's bits, step after step."""
+    rng = np.random.default_rng(3)
+    pose = np.array([0.3, -1.2, 2.9])
+    a = rng.normal(size=(3, 3))
+    cov = a @ a.T * 1e-3
+    dr = odometry.DeadReckoning(pose, cov, wheelbase_m=0.31, k_left_m=2e-4, k_right_m=3e-4)
+    assert dr.values() == (pose[0], pose[1], pose[2], cov[0, 0], cov[0, 1], cov[1, 1],
+                           cov[0, 2], cov[1, 2], cov[2, 2])
+    for _ in range(500):
+        d_left, d_right = rng.normal(0.02, 0.01, size=2).tolist()
+        pose, cov = odometry.propagate(pose, cov, d_left, d_right, wheelbase_m=0.31,
+                                       k_left_m=2e-4, k_right_m=3e-4)
+        dr.advance(d_left, d_right)
+        assert dr.values() == (pose[0], pose[1], pose[2], cov[0, 0], cov[0, 1], cov[1, 1],
+                               cov[0, 2], cov[1, 2], cov[2, 2])
+    np.testing.assert_array_equal(dr.pose, pose)
+    np.testing.assert_array_equal(dr.cov, cov)
