@@ -55,10 +55,10 @@ COLUMNS = (
     # after the loop from the truth columns, footprint clearances and the occlusion flag
     "collided", "target_collided", "guidance_mode", "guidance_c_rad",
     "clearance_m", "target_clearance_m", "target_occluded",
-    # NEES of blocks and normalised errors e_i / sigma_i, all in the filter's own error
-    # coordinates (Cartesian for estimation.filter = "ekf", the right-invariant xi for
-    # "invariant_ekf"; the same coordinates as nees_robot): the robot's position (2 dof)
-    # and heading (1 dof), the target's position (2 dof)
+    # NEES of blocks, and the errors whitened jointly per block (w = L^-1 e, P = L L^T), in
+    # the filter's own error coordinates (Cartesian for estimation.filter = "ekf", the
+    # right-invariant xi for "invariant_ekf"; those of nees_robot): the robot's position
+    # (2 dof) and heading (1 dof), the target's position (2 dof)
     "nees_robot_position", "nees_robot_heading", "nees_target_position",
     "nerr_robot_x", "nerr_robot_y", "nerr_robot_theta", "nerr_target_x", "nerr_target_y",
 )

@@ -95,9 +95,10 @@ MIN_SAMPLES = 20
 ASSUMPTION = ("Single-run verdict: the run's mean NEES (or NIS) is tested against its "
               "dimension with a spread estimated from the run itself (its coefficient of "
               "variation) and an effective sample size from the autocorrelation of the "
-              "normalised errors (Student's t; p < 0.05 gives optimistic or pessimistic); it "
-              "assumes zero-mean errors whose dependence over time is roughly Gaussian, not "
-              "that the values are chi-square distributed.")
+              "jointly whitened errors, the slowest component's (Student's t; p < 0.05 "
+              "gives optimistic or pessimistic); it assumes zero-mean errors whose "
+              "dependence over time is roughly Gaussian, not that the values are "
+              "chi-square distributed.")
 
 
 def _check_probability(probability: float) -> None:
@@ -244,8 +245,9 @@ def mean_test(values, expected: float, *, signed=None,
     Args:
       values: (n,) NEES or NIS values; NaN rows are dropped (also from ``signed``).
       expected: the dimension d (E[value] of an honest filter), > 0.
-      signed: optional (k, n) signed normalised errors of the same rows, whose
-        autocorrelation gives the effective sample size.
+      signed: optional (k, n) signed errors of the same rows, whitened jointly (w =
+        L^-1 e), whose autocorrelation gives the effective sample size
+        (:func:`autocorrelation_time`).
       probability: confidence; p < 1 - probability gives a verdict other than honest.
 
     Returns:
