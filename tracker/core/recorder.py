@@ -85,15 +85,6 @@ class Recorder:
         self._decisions[i] = (twist.v_mps, twist.omega_radps, wheels.left_radps,
                               wheels.right_radps, mode, c_rad)
 
-    def command(self, i: int, twist, wheels) -> None:
-        """The command decided at row i (it acts over the step from i to i + 1)."""
-        self._decisions[i, :4] = (twist.v_mps, twist.omega_radps, wheels.left_radps,
-                                  wheels.right_radps)
-
-    def guidance(self, i: int, mode: int, c_rad: float) -> None:
-        """The guidance's mode (0 tracking, 1 avoiding) and deviation constant at row i."""
-        self._decisions[i, 4:] = (mode, c_rad)
-
     def k_scale(self, i: int, scale: float) -> None:
         self.cols["odo_k_scale"][i] = scale
 

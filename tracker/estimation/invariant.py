@@ -795,10 +795,9 @@ class InvariantEstimator:
                ((2 * dx * dy / r4, (dy * dy - dx * dx) / r4),
                 ((dy * dy - dx * dx) / r4, -2 * dx * dy / r4)))
         grads = ((dx / r, dy / r), (-dy / r2, dx / r2))
-        out = []
-        for (h00, h01), (_, h11) in hds:
-            gx, gy = grads[len(out) // 2]
-            # Gz^T Hd Gz: columns e_x, e_y, th with the th column (-cy, cx); A = Hz Pz
+        out = []  # A = Hz Pz for range, then bearing
+        for ((h00, h01), (_, h11)), (gx, gy) in zip(hds, grads, strict=True):
+            # Gz^T Hd Gz: columns e_x, e_y, th with the th column (-cy, cx)
             a02 = -cy * h00 + cx * h01
             a12 = -cy * h01 + cx * h11
             a22 = -cy * a02 + cx * a12
@@ -812,9 +811,8 @@ class InvariantEstimator:
                         (k02 * exx + k12 * exy + k22 * ext,
                          k02 * exy + k12 * eyy + k22 * eyt,
                          k02 * ext + k12 * eyt + k22 * ttt)))
-            out.append(None)
         ((a00, a01, a02), (a10, a11, a12), (a20, a21, a22)) = out[0]
-        ((b00, b01, b02), (b10, b11, b12), (b20, b21, b22)) = out[2]
+        ((b00, b01, b02), (b10, b11, b12), (b20, b21, b22)) = out[1]
         m0 = 0.5 * (a00 + a11 + a22)
         m1 = 0.5 * (b00 + b11 + b22)
         # tr(A B) = sum_ij A_ij B_ji

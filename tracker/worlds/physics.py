@@ -587,8 +587,8 @@ class MujocoBackend:
         ratio = kp / ki
         old, integral, period = self._reference, self._integral, self._period
         out, rates = [], []
-        for i, qa, dof, target in zip(range(4), self._qpos_adr, self._dofs, reference,
-                                      strict=True):
+        for i, (qa, dof, target) in enumerate(zip(self._qpos_adr, self._dofs, reference,
+                                                  strict=True)):
             angle, speed = q[qa], v[dof]
             e = target - speed
             # The integral the state holds, with the last physics step's error
