@@ -48,7 +48,8 @@ STAGES = (
     ("guidance", [("guidance.py", "command"), ("wheel_control.py", "twist_to_wheel_speeds")]),
     ("backend", [("backend.py", "step")]),
     ("odometry", [("odometry.py", "advance")]),
-    ("filter", [("ekf.py", "predict"), ("ekf.py", "update")]),
+    ("filter", [("ekf.py", "predict"), ("ekf.py", "update"), ("invariant.py", "predict"),
+                ("invariant.py", "update")]),
     ("sensing", [("sensing.py", "measure"), ("sensing.py", "due")]),
     ("recording", [("recorder.py", "state"), ("recorder.py", "observation"),
                    ("recorder.py", "command")]),
@@ -95,7 +96,8 @@ def cpu_rate(runner, sc) -> tuple[float, object]:
 def measure(runner, scenario, n_steps: int, pairs: int, filter_name: str = "ekf") -> dict:
     on_sc = bench_scenario(scenario, n_steps, filter_on=True, filter_name=filter_name)
     off_sc = bench_scenario(scenario, n_steps, filter_on=False)
-    runner.run(bench_scenario(scenario, 200))  # warm imports (filterpy, scipy)
+    # warm imports (filterpy, scipy) and, for the invariant filter, load its compiled kernels
+    runner.run(bench_scenario(scenario, 200, filter_name=filter_name))
     on, off = [], []
     for k in range(pairs):
         order = ((on, on_sc), (off, off_sc)) if k % 2 == 0 else ((off, off_sc), (on, on_sc))

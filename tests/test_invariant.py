@@ -360,3 +360,56 @@ def test_fast_invariant_filter_gives_the_frozen_filters_estimates(model, frame):
     np.testing.assert_allclose(fast.errors(Pose2D(*robot), truth),
                                frozen.errors(Pose2D(*robot), truth), rtol=0, atol=1e-9)
     _assert_close_per_element(fast.cartesian_cov(), frozen.cartesian_cov(), 1e-9)
+
+
+def test_compiled_kernels_repeat_the_python_and_numpy_operations_bit_for_bit():
+    # tracker.estimation.kernels' premise: its primitives give the very bits of the
+    # Python float code and the numpy (OpenBLAS) products they replaced, so that every
+    # output stays the same (the frozen-filter test above checks the whole filter).
+    from tracker.estimation import invariant, kernels
+
+    rng = np.random.default_rng(11)
+    for _ in range(3000):
+        a = float(rng.standard_normal() * 10.0)
+        assert kernels.wrap_angle(a) == wrap_angle(a)
+        th = float(rng.standard_normal() * 10.0 ** rng.integers(-9, 1))
+        assert kernels.v_matrix(th) == invariant._v_matrix(th)
+    for n in (7, 8):
+        for _ in range(300):
+            p = rng.standard_normal((n, n))
+            ht = rng.standard_normal((n, 2))
+            pht = np.empty((n, 2))
+            kernels.gemm_fma(p, ht, pht)
+            assert np.array_equal(pht, np.dot(p, ht))
+            li = np.array([[rng.standard_normal(), rng.standard_normal()],
+                           [0.0, rng.standard_normal()]])
+            w = np.empty((n, 2))
+            kernels.gemm_fma(pht, li, w)
+            assert np.array_equal(w, np.dot(pht, li))
+            wwt = np.empty((n, n))
+            kernels.gemm_fma(w, np.ascontiguousarray(w.T), wwt)
+            assert np.array_equal(wwt, np.dot(w, w.T))
+            z0, z1 = (float(v) for v in rng.standard_normal(2))
+            d = np.empty(n)
+            kernels.gemv2_fma(w, z0, z1, d)
+            assert np.array_equal(d, np.dot(w, (z0, z1)))
+
+
+def test_a_covariance_read_stays_what_it_was():
+    # P is a read-only view of one row of the filter's covariance history: later
+    # predicts and updates write new rows, so what was read does not change, and the
+    # history grows past its first allocation.
+    est = _estimator("cv", "robot")
+    p0 = est.P
+    before = p0.copy()
+    with pytest.raises(ValueError):
+        p0[0, 0] = 1.0
+    rows = est._f._buf.shape[0]
+    for _ in range(rows + 10):
+        est.predict(0.02, 0.021)
+        est.keep_covariance_row()
+    est.update(Observation(range_m=7.5, bearing_rad=0.4))
+    assert np.array_equal(p0, before) and not np.array_equal(est.P, before)
+    assert est._f._buf.shape[0] > rows
+    kept = est.covariance_rows()
+    assert kept.shape == (rows + 10, 7, 7) and np.array_equal(kept[-1], est._f.P_prior)

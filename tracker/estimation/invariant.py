@@ -96,6 +96,7 @@ from scipy.stats import chi2
 
 from tracker.core.scenario import Scenario
 from tracker.core.state import Pose2D, wrap_angle
+from tracker.estimation import kernels
 from tracker.estimation.consistency import relative_covariance, rotate_to_body
 from tracker.estimation.ekf import (
     ctrv_jacobian,
@@ -118,12 +119,10 @@ def _v_matrix(th: float) -> tuple[float, float]:
     return math.sin(th) / th, (1.0 - math.cos(th)) / th
 
 
-def _frozen_array(value, n: int | None) -> np.ndarray:
-    """A read-only float copy of ``value``, reshaped to (n, n) when n is given."""
-    a = np.array(value, dtype=float)
-    if n is not None:
-        a = a.reshape(n, n)
-    a.setflags(write=False)
+def _frozen_view(buf: np.ndarray, row: int, n: int) -> np.ndarray:
+    """Row ``row`` of the covariance history as a read-only (n, n) view."""
+    a = buf[row].reshape(n, n)
+    a.flags.writeable = False
     return a
 
 
@@ -132,9 +131,9 @@ class RightInvariantEKF(ExtendedKalmanFilter):
 
     ``x`` holds the estimate in the Cartesian layout of the plain filter ([x, y, th,
     target...]); ``P`` the covariance of the right-invariant error xi (module
-    docstring). :meth:`predict_invariant` and :meth:`update_invariant` replace
-    filterpy's additive ``predict``/``update``; ``F``, ``Q``, ``K``, ``S``, ``SI``, ``y``
-    and ``z`` are kept as filterpy names them, for inspection.
+    docstring). :meth:`predict_cv`, :meth:`predict_invariant` and :meth:`update_invariant`
+    replace filterpy's additive ``predict``/``update``; ``x`` and ``P`` (and ``P_prior``,
+    ``P_post``) are valid after each of them, as filterpy names them.
 
     Args:
       dim_x: 7 (cv target) or 8 (ctrv target).
@@ -142,82 +141,101 @@ class RightInvariantEKF(ExtendedKalmanFilter):
       ctrv_heading: index of the ctrv target heading (relative error), or None.
     """
 
+    # The covariance lives in a history of rows (``_buf``, n * n floats each): every
+    # predict, accepted update or assignment writes a new row and never changes an old
+    # one, so the compiled kernels (:mod:`tracker.estimation.kernels`) read the current
+    # row and write the next in one call, the recorder keeps a row by its index (no copy
+    # a step), and ``P`` (a read-only view of the current row, formed when read) stays
+    # what it was when read. ``x`` is moved in place.
+
+    _INITIAL_ROWS = 1024
+
     def __init__(self, dim_x: int, vectors: tuple[int, ...], ctrv_heading: int | None):
-        self._pf = self._prior_pf = self._post_pf = ()
-        self._p_array = self._prior_array = self._post_array = None
+        self._buf = np.empty((self._INITIAL_ROWS, dim_x * dim_x))
+        self._next = 0  # the first unwritten row
+        self._row = self._prior_row = self._post_row = -1
+        self._p_array = None  # the view of row _row, once formed
+        self._n = dim_x
         super().__init__(dim_x=dim_x, dim_z=2)
         self.vectors = vectors
         self.ctrv_heading = ctrv_heading
+        self._vector_index = np.array(vectors, dtype=np.int64)
+        self._heading_index = -1 if ctrv_heading is None else ctrv_heading
         self.x = np.zeros(dim_x)
         self._operator = se2.second_order_operator(dim_x, ROTATION, tuple(vectors))
 
-    # P is kept as a flat tuple of floats (row-major, n * n): the cv predict works on it in
-    # floats (:func:`_cv_covariance_step`), the recorder keeps it per row as is, and the
-    # (read-only) array filterpy's name gives is formed only when something reads it.
+    def _grow(self) -> None:
+        """Double ``_buf`` (views of the old rows keep the old buffer alive)."""
+        r = self._buf.shape[0]
+        grown = np.empty((2 * r, self._buf.shape[1]))
+        grown[:r] = self._buf
+        self._buf = grown
+
+    def _new_row(self) -> int:
+        """The index of a fresh row of ``_buf``."""
+        r = self._next
+        if r == self._buf.shape[0]:
+            self._grow()
+        self._next = r + 1
+        return r
+
+    def _write_row(self, value) -> int:
+        a = np.asarray(value, dtype=float)
+        r = self._new_row()
+        self._buf[r] = a.reshape(-1)
+        return r
 
     @property
     def P(self) -> np.ndarray:
         """(n, n) the covariance of xi, read-only (assign a new array to change it)."""
         a = self._p_array
         if a is None:
-            a = self._p_array = _frozen_array(self._pf, self.dim_x)
+            a = self._p_array = _frozen_view(self._buf, self._row, self._n)
         return a
 
     @P.setter
     def P(self, value) -> None:
-        self._p_array = a = _frozen_array(value, None)
-        self._pf = tuple(a.ravel().tolist())
+        self._row = self._write_row(value)
+        self._p_array = None
 
     @property
     def P_prior(self) -> np.ndarray:
-        a = self._prior_array
-        if a is None:
-            a = self._prior_array = _frozen_array(self._prior_pf, self.dim_x)
-        return a
+        return _frozen_view(self._buf, self._prior_row, self._n)
 
     @P_prior.setter
     def P_prior(self, value) -> None:
-        self._prior_array = a = _frozen_array(value, None)
-        self._prior_pf = tuple(a.ravel().tolist())
+        self._prior_row = self._write_row(value)
 
     @property
     def P_post(self) -> np.ndarray:
-        a = self._post_array
-        if a is None:
-            a = self._post_array = _frozen_array(self._post_pf, self.dim_x)
-        return a
+        return _frozen_view(self._buf, self._post_row, self._n)
 
     @P_post.setter
     def P_post(self, value) -> None:
-        self._post_array = a = _frozen_array(value, None)
-        self._post_pf = tuple(a.ravel().tolist())
+        self._post_row = self._write_row(value)
 
-    def set_prior_flat(self, pf: tuple[float, ...]) -> None:
-        """P = P_prior = ``pf`` (n * n floats, row-major), without forming the array."""
-        self._pf = self._prior_pf = pf
-        self._p_array = self._prior_array = None
+    def covariance_history(self, rows) -> np.ndarray:
+        """The covariances of the given history rows (len(rows), n, n), a copy."""
+        return self._buf[rows].reshape(len(rows), self._n, self._n)
+
+    def covariance_row_finite(self) -> bool:
+        return bool(np.isfinite(self._buf[self._row]).all())
 
     def retract(self, delta) -> None:
-        """X_hat <- exp(delta) X_hat, ``delta`` in xi coordinates (n,)."""
-        x = self.x.tolist()
-        d = delta.tolist() if isinstance(delta, np.ndarray) else list(delta)
-        dth = d[ROTATION]
-        c, s = math.cos(dth), math.sin(dth)
-        a, b = _v_matrix(dth)
-        v = self.vectors
-        for i in range(0, len(v), 2):
-            ix, iy = v[i], v[i + 1]
-            px, py = x[ix], x[iy]
-            ex, ey = d[ix], d[iy]
-            x[ix] = c * px - s * py + a * ex - b * ey
-            x[iy] = s * px + c * py + b * ex + a * ey
-        x[ROTATION] = wrap_angle(x[ROTATION] + dth)
-        if self.ctrv_heading is not None:
-            h = self.ctrv_heading
-            x[h] = wrap_angle(x[h] + dth + d[h])
-            x[h + 1] += d[h + 1]
-            x[h + 2] += d[h + 2]
-        self.x = np.array(x)
+        """X_hat <- exp(delta) X_hat in place, ``delta`` in xi coordinates (n,)."""
+        kernels.retract(self.x, np.asarray(delta, dtype=float), self._vector_index,
+                        self._heading_index)
+
+    def predict_cv(self, cfg: np.ndarray, d_left_m: float, d_right_m: float,
+                   k_scale: float) -> bool:
+        """The cv predict of mean and covariance (:func:`kernels.cv_predict`, whose
+        docstring gives the algebra). Returns whether P is still finite."""
+        dst = self._new_row()
+        finite = kernels.cv_predict(self.x, self._buf, self._row, dst, cfg, d_left_m,
+                                    d_right_m, k_scale)
+        self._row = self._prior_row = dst
+        self._p_array = None
+        return finite
 
     def predict_invariant(self, s: np.ndarray, m: np.ndarray) -> None:
         """P <- S + second-order noise of M (the mean is moved by the caller).
@@ -225,7 +243,7 @@ class RightInvariantEKF(ExtendedKalmanFilter):
         :func:`tracker.models.se2.second_order_noise` as the operator of
         :func:`tracker.models.se2.second_order_operator`: the bracket once, its signed
         permutation by one ``take`` (the same matrix, a dozen numpy calls instead of
-        thirty).
+        thirty). (The ctrv predict; the cv one is :meth:`predict_cv`.)
 
         Args:
           s: (n, n) F P F^T, the error covariance carried through the step's dynamics.
@@ -247,172 +265,40 @@ class RightInvariantEKF(ExtendedKalmanFilter):
         p += p.T
         p *= 0.5
         self.P = p
-        self._prior_pf, self._prior_array = self._pf, self._p_array
+        self._prior_row = self._row
 
-    def update_invariant(self, y0: float, y1: float, ht: np.ndarray, s: tuple[float, ...],
-                         gate: float) -> tuple[bool, float]:
-        """Gate, then the update and the retraction. Returns (accepted, NIS).
+    def update_invariant(self, ht: np.ndarray, cfg: np.ndarray, point_xy, range_m: float,
+                         bearing_rad: float) -> tuple[bool, float]:
+        """Gate, then the update and the retraction of one observation; (accepted, NIS).
 
-        With M = P H^T (one product) and S = H M + R + the second-order term as 2 x 2
-        scalars, its Cholesky factor L: NIS = |L^-1 y|^2; then W = M L^-T, the
-        correction W L^-1 y = K y and P - W W^T, which is the Joseph form's
-        (I - K H) P (I - K H)^T + K R K^T for this (optimal) gain K = M S^-1, exactly
-        symmetric, in three products.
+        :func:`kernels.update`: h and the second-order terms (:func:`kernels.measurement`),
+        M = P H^T, S = H M + R + the second-order term as 2 x 2 scalars and its Cholesky
+        factor L: NIS = |L^-1 y|^2; then W = M L^-T, the correction W L^-1 y = K y and
+        P - W W^T, which is the Joseph form's (I - K H) P (I - K H)^T + K R K^T for this
+        (optimal) gain K = M S^-1, exactly symmetric, in three products.
 
         Args:
-          y0, y1: the innovation (range, wrapped bearing).
-          ht: (n, 2) H^T, H the Jacobian of h with respect to xi.
-          s: (s00, s01, s11) of S without the product H P H^T, i.e. R + the
-            second-order term.
-          gate: chi-square threshold on y^T S^-1 y.
+          ht: (n, 2) scratch, left holding H^T (H the Jacobian of h in xi).
+          cfg: (R_rr, R_bb, gate, 1.0 for robot-frame bearings else 0.0).
+          point_xy: a landmark's (x, y), or None for the target.
+          range_m, bearing_rad: the observation.
         """
-        p = self.P
-        pht = np.dot(p, ht)
-        s00, s01, s11 = s
-        for (m0, m1), h0, h1 in zip(pht.tolist()[:5], ht[:5, 0].tolist(), ht[:5, 1].tolist(),
-                                    strict=True):
-            s00 += h0 * m0
-            s01 += h0 * m1
-            s11 += h1 * m1
-        l00 = math.sqrt(s00)
-        l10 = s01 / l00
-        l11 = math.sqrt(s11 - l10 * l10)
-        z0 = y0 / l00
-        z1 = (y1 - l10 * z0) / l11
-        nis = z0 * z0 + z1 * z1
-        if not nis <= gate:
-            return False, nis
-        w = np.dot(pht, np.array(((1.0 / l00, -l10 / (l00 * l11)), (0.0, 1.0 / l11))))
-        self.P = p - np.dot(w, w.T)
-        self._post_pf, self._post_array = self._pf, self._p_array
-        self.retract(np.dot(w, (z0, z1)))
-        return True, nis
-
-
-def _cv_covariance_step(pf: tuple[float, ...], z: tuple[float, ...], dt: float, qa: float,
-                        qb: float, qc: float) -> tuple[float, ...]:
-    """One cv predict of the error covariance in floats: P' = S + M + second-order terms.
-
-    The same matrix as :meth:`RightInvariantEKF.predict_invariant` (and so as
-    :func:`tracker.models.se2.second_order_noise`) for the 7-state cv layout
-    (xi_p 0-1, xi_th 2, xi_T 3-4, xi_v 5-6), written out on the upper triangle:
-
-    - S = F P F^T with F = I + dt on (3, 5) and (4, 6): only the entries on rows or
-      columns 3-4 change;
-    - M = Z Z^T + Q_cv, Q_cv = qa, qb, qc on (position, position), (position, velocity),
-      (velocity, velocity) of each axis;
-    - inner = S_rr M + M_rr S - M_r S_r^T - S_r M_r^T (r = 2, the rotation) on the vector
-      rows and columns (its row and column r vanish identically: S_rr M_rb + M_rr S_rb -
-      M_rr S_rb - S_rr M_rb), and P' = S + M + 1/4 JJ inner JJ^T - (mask_a + mask_b) / 12
-      inner, i.e. on two vector indices a, b: S_ab + M_ab + 1/4 sign_a sign_b
-      inner[perm a, perm b] - inner_ab / 6, and S + M on row and column r.
-
-    Args:
-      pf: P, n * n floats row-major (only the upper triangle is read).
-      z: Z (7, 2) row-major, the body noise's square root in xi coordinates.
-      dt: the control step (s); qa, qb, qc: the target noise's entries.
-
-    Returns:
-      P' as 49 floats, row-major, exactly symmetric.
-    """
-    (z00, z01, z10, z11, z20, z21, z30, z31, z40, z41, z50, z51, z60, z61) = z
-    (p00, p01, p02, p03, p04, p05, p06, _, p11, p12, p13, p14, p15, p16, _, _, p22, p23,
-     p24, p25, p26, _, _, _, p33, p34, p35, p36, _, _, _, _, p44, p45, p46, _, _, _, _, _,
-     p55, p56, _, _, _, _, _, _, p66) = pf
-    s03 = p03 + dt * p05
-    s04 = p04 + dt * p06
-    s13 = p13 + dt * p15
-    s14 = p14 + dt * p16
-    s23 = p23 + dt * p25
-    s24 = p24 + dt * p26
-    s33 = (p33 + dt * p35) + dt * (p35 + dt * p55)
-    s34 = (p34 + dt * p45) + dt * (p36 + dt * p56)
-    s35 = (p35 + dt * p55)
-    s36 = (p36 + dt * p56)
-    s44 = (p44 + dt * p46) + dt * (p46 + dt * p66)
-    s45 = (p45 + dt * p56)
-    s46 = (p46 + dt * p66)
-    m00 = z00 * z00 + z01 * z01
-    m01 = z00 * z10 + z01 * z11
-    m02 = z00 * z20 + z01 * z21
-    m03 = z00 * z30 + z01 * z31
-    m04 = z00 * z40 + z01 * z41
-    m05 = z00 * z50 + z01 * z51
-    m06 = z00 * z60 + z01 * z61
-    m11 = z10 * z10 + z11 * z11
-    m12 = z10 * z20 + z11 * z21
-    m13 = z10 * z30 + z11 * z31
-    m14 = z10 * z40 + z11 * z41
-    m15 = z10 * z50 + z11 * z51
-    m16 = z10 * z60 + z11 * z61
-    m22 = z20 * z20 + z21 * z21
-    m23 = z20 * z30 + z21 * z31
-    m24 = z20 * z40 + z21 * z41
-    m25 = z20 * z50 + z21 * z51
-    m26 = z20 * z60 + z21 * z61
-    m33 = z30 * z30 + z31 * z31 + qa
-    m34 = z30 * z40 + z31 * z41
-    m35 = z30 * z50 + z31 * z51 + qb
-    m36 = z30 * z60 + z31 * z61
-    m44 = z40 * z40 + z41 * z41 + qa
-    m45 = z40 * z50 + z41 * z51
-    m46 = z40 * z60 + z41 * z61 + qb
-    m55 = z50 * z50 + z51 * z51 + qc
-    m56 = z50 * z60 + z51 * z61
-    m66 = z60 * z60 + z61 * z61 + qc
-    i00 = p22 * m00 + m22 * p00 - m02 * p02 - p02 * m02
-    i01 = p22 * m01 + m22 * p01 - m02 * p12 - p02 * m12
-    i03 = p22 * m03 + m22 * s03 - m02 * s23 - p02 * m23
-    i04 = p22 * m04 + m22 * s04 - m02 * s24 - p02 * m24
-    i05 = p22 * m05 + m22 * p05 - m02 * p25 - p02 * m25
-    i06 = p22 * m06 + m22 * p06 - m02 * p26 - p02 * m26
-    i11 = p22 * m11 + m22 * p11 - m12 * p12 - p12 * m12
-    i13 = p22 * m13 + m22 * s13 - m12 * s23 - p12 * m23
-    i14 = p22 * m14 + m22 * s14 - m12 * s24 - p12 * m24
-    i15 = p22 * m15 + m22 * p15 - m12 * p25 - p12 * m25
-    i16 = p22 * m16 + m22 * p16 - m12 * p26 - p12 * m26
-    i33 = p22 * m33 + m22 * s33 - m23 * s23 - s23 * m23
-    i34 = p22 * m34 + m22 * s34 - m23 * s24 - s23 * m24
-    i35 = p22 * m35 + m22 * s35 - m23 * p25 - s23 * m25
-    i36 = p22 * m36 + m22 * s36 - m23 * p26 - s23 * m26
-    i44 = p22 * m44 + m22 * s44 - m24 * s24 - s24 * m24
-    i45 = p22 * m45 + m22 * s45 - m24 * p25 - s24 * m25
-    i46 = p22 * m46 + m22 * s46 - m24 * p26 - s24 * m26
-    i55 = p22 * m55 + m22 * p55 - m25 * p25 - p25 * m25
-    i56 = p22 * m56 + m22 * p56 - m25 * p26 - p25 * m26
-    i66 = p22 * m66 + m22 * p66 - m26 * p26 - p26 * m26
-    o00 = p00 + m00 + 0.25 * i11 - i00 / 6.0
-    o01 = p01 + m01 - 0.25 * i01 - i01 / 6.0
-    o02 = p02 + m02
-    o03 = s03 + m03 + 0.25 * i14 - i03 / 6.0
-    o04 = s04 + m04 - 0.25 * i13 - i04 / 6.0
-    o05 = p05 + m05 + 0.25 * i16 - i05 / 6.0
-    o06 = p06 + m06 - 0.25 * i15 - i06 / 6.0
-    o11 = p11 + m11 + 0.25 * i00 - i11 / 6.0
-    o12 = p12 + m12
-    o13 = s13 + m13 - 0.25 * i04 - i13 / 6.0
-    o14 = s14 + m14 + 0.25 * i03 - i14 / 6.0
-    o15 = p15 + m15 - 0.25 * i06 - i15 / 6.0
-    o16 = p16 + m16 + 0.25 * i05 - i16 / 6.0
-    o22 = p22 + m22
-    o23 = s23 + m23
-    o24 = s24 + m24
-    o25 = p25 + m25
-    o26 = p26 + m26
-    o33 = s33 + m33 + 0.25 * i44 - i33 / 6.0
-    o34 = s34 + m34 - 0.25 * i34 - i34 / 6.0
-    o35 = s35 + m35 + 0.25 * i46 - i35 / 6.0
-    o36 = s36 + m36 - 0.25 * i45 - i36 / 6.0
-    o44 = s44 + m44 + 0.25 * i33 - i44 / 6.0
-    o45 = s45 + m45 - 0.25 * i36 - i45 / 6.0
-    o46 = s46 + m46 + 0.25 * i35 - i46 / 6.0
-    o55 = p55 + m55 + 0.25 * i66 - i55 / 6.0
-    o56 = p56 + m56 - 0.25 * i56 - i56 / 6.0
-    o66 = p66 + m66 + 0.25 * i55 - i66 / 6.0
-    return (o00, o01, o02, o03, o04, o05, o06, o01, o11, o12, o13, o14, o15, o16, o02, o12,
-            o22, o23, o24, o25, o26, o03, o13, o23, o33, o34, o35, o36, o04, o14, o24, o34,
-            o44, o45, o46, o05, o15, o25, o35, o45, o55, o56, o06, o16, o26, o36, o46, o56,
-            o66)
+        dst = self._next  # (taken only if the observation is accepted)
+        if dst == self._buf.shape[0]:
+            self._grow()
+        if point_xy is None:
+            ok, nis = kernels.update(self.x, self._buf, self._row, dst, ht, self._vector_index,
+                                     self._heading_index, cfg, True, 0.0, 0.0, range_m,
+                                     bearing_rad)
+        else:
+            ok, nis = kernels.update(self.x, self._buf, self._row, dst, ht, self._vector_index,
+                                     self._heading_index, cfg, False, point_xy[0], point_xy[1],
+                                     range_m, bearing_rad)
+        if ok:
+            self._next = dst + 1
+            self._row = self._post_row = dst
+            self._p_array = None
+        return ok, nis
 
 
 class InvariantEstimator:
@@ -439,7 +325,7 @@ class InvariantEstimator:
         self._b = scenario.robot.wheelbase_m
         self._k = (scenario.odometry.k_left_m, scenario.odometry.k_right_m)
         self._robot_frame = scenario.sensor.bearing_frame == "robot"
-        self._landmarks = tuple((lm.x_m, lm.y_m) for lm in est.landmarks)
+        self._landmarks = tuple((float(lm.x_m), float(lm.y_m)) for lm in est.landmarks)
         self._R = measurement_noise(scenario)
         self.gate = float(chi2.ppf(est.gate_probability, 2))
         self.ctrv = est.target_model == "ctrv"
@@ -462,6 +348,13 @@ class InvariantEstimator:
                                float(self._q_cv[2, 2])) if self._q_cv is not None else None)
         self._ht = np.zeros((n, 2))  # H^T of the observation being applied
         self._r_diag = (float(self._R[0, 0]), float(self._R[1, 1]))
+        # the compiled kernels' constants (tracker.estimation.kernels)
+        self._cv_cfg = (np.array([self._b, self._k[0], self._k[1], self._dt,
+                                  *self._q_cv_entries]) if not self.ctrv else None)
+        self._update_cfg = np.array([*self._r_diag, self.gate,
+                                     1.0 if self._robot_frame else 0.0])
+        self._finite_row = -1  # the covariance row the last predict checked
+        self._finite = True
         self._f.x = x0
         self._f.R = self._R
         t = self._cartesian_to_xi(x0)
@@ -474,7 +367,7 @@ class InvariantEstimator:
         self.n_reinitialised = 0
         self.n_landmark_accepted = 0
         self.n_landmark_rejected = 0
-        self._kept: list[np.ndarray] = []
+        self._kept: list[int] = []  # covariance rows of the filter (keep_covariance_row)
 
     # -- coordinates ----------------------------------------------------------------
 
@@ -506,15 +399,15 @@ class InvariantEstimator:
     # -- state access ----------------------------------------------------------------
 
     def covariance_finite(self) -> bool:
-        pf = self._f._pf
-        # a sum of floats is finite only if every one is (an overflow of the sum itself
-        # falls back to the element check)
-        return math.isfinite(sum(pf)) or all(map(math.isfinite, pf))
+        f = self._f
+        if f._row == self._finite_row:  # (the cv predict checked it as it wrote it)
+            return self._finite
+        return f.covariance_row_finite()
 
     def keep_covariance_row(self) -> None:
-        """Keep this instant's P for :meth:`covariance_rows` (a reference to the filter's
-        flat tuple: every predict, update and restart makes a new one)."""
-        self._kept.append(self._f._pf)
+        """Keep this instant's P for :meth:`covariance_rows`: the index of the filter's
+        current covariance row (every predict, update and restart writes a new one)."""
+        self._kept.append(self._f._row)
 
     def covariance_rows(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """The kept covariances of rows ``start:stop`` (n, dim_x, dim_x), in the filter's
@@ -522,7 +415,7 @@ class InvariantEstimator:
         kept = self._kept[start:stop]
         if not kept:
             return np.empty((0, self.dim_x, self.dim_x))
-        return np.array(kept).reshape(len(kept), self.dim_x, self.dim_x)
+        return self._f.covariance_history(kept)
 
     def estimate_rows(self, x_rows: np.ndarray, p_rows: np.ndarray, robot: np.ndarray,
                       target: np.ndarray, speed_mps: np.ndarray, turn_rate_radps: np.ndarray
@@ -652,8 +545,17 @@ class InvariantEstimator:
         rank 2, so Ad Q_b Ad^T = Z Z^T with Z = Ad G diag(kR |dR|, kL |dL|)^(1/2) (n, 2),
         written on floats: Ad's rows are the SE(2) adjoint on the robot and
         -n_th J x_i on each world vector x_i (ctrv heading -n_th).
+
+        The cv target's predict, mean and covariance, is one compiled call
+        (:meth:`RightInvariantEKF.predict_cv`, the same expressions as below and as the
+        closed-form covariance step described there, which also reports whether P is
+        finite); the ctrv one stays here, in numpy.
         """
         f = self._f
+        if not self.ctrv:
+            self._finite = f.predict_cv(self._cv_cfg, d_left_m, d_right_m, k_scale)
+            self._finite_row = f._row
+            return
         x, dt, b = f.x, self._dt, self._b
         # mean: the midpoint odometry step and the target model (on floats: the same
         # operations as on the array's elements, the same bits)
@@ -664,18 +566,13 @@ class InvariantEstimator:
         xs[0] += ds * math.cos(thm)
         xs[1] += ds * math.sin(thm)
         xs[2] = wrap_angle(xs[2] + dth)
-        if self.ctrv:
-            x[:3] = xs[:3]
-            fj = self._eye.copy()
-            fj[3:, 3:] = ctrv_jacobian(x[3:], dt)
-            q_target = ctrv_process_noise(x[3:], dt, self._accel, self._yaw_accel)
-            x[3:] = ctrv_step(x[3:], dt)
-            xs = x.tolist()
-            s = np.dot(np.dot(fj, f.P), fj.T)
-        else:
-            xs[3] += dt * xs[5]
-            xs[4] += dt * xs[6]
-            f.x = np.array(xs)
+        x[:3] = xs[:3]
+        fj = self._eye.copy()
+        fj[3:, 3:] = ctrv_jacobian(x[3:], dt)
+        q_target = ctrv_process_noise(x[3:], dt, self._accel, self._yaw_accel)
+        x[3:] = ctrv_step(x[3:], dt)
+        xs = x.tolist()
+        s = np.dot(np.dot(fj, f.P), fj.T)
         # Z = Ad G sqrt(w): G the twist Jacobian of se2.twist_noise, columns (dR, dL)
         h = 0.5 * (d_right_m - d_left_m) / b
         ch, sh = math.cos(h), math.sin(h)
@@ -692,13 +589,7 @@ class InvariantEstimator:
         x0, x1, x3, x4 = xs[0], xs[1], xs[3], xs[4]
         rows = [c * g0r - sn * g1r + x1 * gr, c * g0l - sn * g1l + x1 * gl,
                 sn * g0r + c * g1r - x0 * gr, sn * g0l + c * g1l - x0 * gl,
-                gr, gl, x4 * gr, x4 * gl, -x3 * gr, -x3 * gl]
-        if not self.ctrv:
-            x5, x6 = xs[5], xs[6]
-            rows += [x6 * gr, x6 * gl, -x5 * gr, -x5 * gl]
-            f.set_prior_flat(_cv_covariance_step(f._pf, rows, dt, *self._q_cv_entries))
-            return
-        rows += [-gr, -gl, 0.0, 0.0, 0.0, 0.0]
+                gr, gl, x4 * gr, x4 * gl, -x3 * gr, -x3 * gl, -gr, -gl, 0.0, 0.0, 0.0, 0.0]
         z = np.array(rows).reshape(self.dim_x, 2)
         m = np.dot(z, z.T)
         m[3:, 3:] += q_target
@@ -744,85 +635,23 @@ class InvariantEstimator:
         d = d_hat + e + z_th J c - z_th^2 / 2 c + z_th / 2 J e with c = d_hat (target)
         or -p_hat (landmark), so Hz_i = Gz^T Hd_i Gz + sum_k (dh_i/dd_k) Bz_k,
         Gz = [I, J c], Bz_x = -c_x at (th, th) and -1/2 at (th, e_y); Bz_y = -c_y at
-        (th, th) and +1/2 at (th, e_x).
+        (th, th) and +1/2 at (th, e_x). Written out on floats in
+        :func:`tracker.estimation.kernels.measurement` (compiled; the update calls it from
+        :func:`tracker.estimation.kernels.update` without coming back to Python).
 
         Returns:
           (h_range, h_bearing, (mean_r, mean_b, extra_rr, extra_rb, extra_bb)).
         """
-        xs = self._f.x.tolist()
-        p = self._f.P
-        ht = self._ht
-        target = point_xy is None
-        if target:
-            dx, dy = xs[3] - xs[0], xs[4] - xs[1]
-            cx, cy = dx, dy
+        f = self._f
+        p = f._buf[f._row].reshape(self.dim_x, self.dim_x)
+        if point_xy is None:
+            r, hx1, m0, m1, e00, e01, e11 = kernels.measurement(f.x, p, self._ht, True, 0.0, 0.0,
+                                                                self._robot_frame)
         else:
-            dx, dy = point_xy[0] - xs[0], point_xy[1] - xs[1]
-            cx, cy = -xs[0], -xs[1]
-        r2 = dx * dx + dy * dy
-        r = math.sqrt(r2)
-        psi = math.atan2(dy, dx)
-        hx1 = wrap_angle(psi - xs[2]) if self._robot_frame else psi
-        # first order (H^T): range d^T delta d / r; bearing (J d)^T delta d / r^2
-        ht[0, 0], ht[1, 0] = -dx / r, -dy / r
-        ht[0, 1], ht[1, 1] = dy / r2, -dx / r2
-        if target:
-            ht[3, 0], ht[4, 0] = dx / r, dy / r
-            ht[3, 1], ht[4, 1] = -dy / r2, dx / r2
-            ht[2, 0] = 0.0
-            ht[2, 1] = 0.0 if self._robot_frame else 1.0
-        else:
-            px, py = xs[0], xs[1]
-            ht[3, 0] = ht[4, 0] = ht[3, 1] = ht[4, 1] = 0.0
-            ht[2, 0] = -(dx * -py + dy * px) / r
-            ht[2, 1] = -(dx * px + dy * py) / r2 - (1.0 if self._robot_frame else 0.0)
-        # Pz = cov(e_x, e_y, xi_th)
-        if target:
-            b = p[:5, :5].tolist()
-            exx = b[3][3] + b[0][0] - b[3][0] - b[0][3]
-            exy = b[3][4] + b[0][1] - b[3][1] - b[0][4]
-            eyy = b[4][4] + b[1][1] - b[4][1] - b[1][4]
-            ext = b[3][2] - b[0][2]
-            eyt = b[4][2] - b[1][2]
-        else:
-            b = p[:3, :3].tolist()
-            exx, exy, eyy = b[0][0], b[0][1], b[1][1]
-            ext, eyt = -b[0][2], -b[1][2]
-        ttt = b[2][2]
-        # Hz_i = Gz^T Hd_i Gz + g_ix Bz_x + g_iy Bz_y, Gz = [[1, 0, -cy], [0, 1, cx]]
-        r3, r4 = r2 * r, r2 * r2
-        hds = (((dy * dy / r3, -dx * dy / r3), (-dx * dy / r3, dx * dx / r3)),
-               ((2 * dx * dy / r4, (dy * dy - dx * dx) / r4),
-                ((dy * dy - dx * dx) / r4, -2 * dx * dy / r4)))
-        grads = ((dx / r, dy / r), (-dy / r2, dx / r2))
-        out = []  # A = Hz Pz for range, then bearing
-        for ((h00, h01), (_, h11)), (gx, gy) in zip(hds, grads, strict=True):
-            # Gz^T Hd Gz: columns e_x, e_y, th with the th column (-cy, cx)
-            a02 = -cy * h00 + cx * h01
-            a12 = -cy * h01 + cx * h11
-            a22 = -cy * a02 + cx * a12
-            k02, k12, k22 = a02 + 0.5 * gy, a12 - 0.5 * gx, a22 - gx * cx - gy * cy
-            out.append(((h00 * exx + h01 * exy + k02 * ext,
-                         h00 * exy + h01 * eyy + k02 * eyt,
-                         h00 * ext + h01 * eyt + k02 * ttt),
-                        (h01 * exx + h11 * exy + k12 * ext,
-                         h01 * exy + h11 * eyy + k12 * eyt,
-                         h01 * ext + h11 * eyt + k12 * ttt),
-                        (k02 * exx + k12 * exy + k22 * ext,
-                         k02 * exy + k12 * eyy + k22 * eyt,
-                         k02 * ext + k12 * eyt + k22 * ttt)))
-        ((a00, a01, a02), (a10, a11, a12), (a20, a21, a22)) = out[0]
-        ((b00, b01, b02), (b10, b11, b12), (b20, b21, b22)) = out[1]
-        m0 = 0.5 * (a00 + a11 + a22)
-        m1 = 0.5 * (b00 + b11 + b22)
-        # tr(A B) = sum_ij A_ij B_ji
-        e00 = (a00 * a00 + a11 * a11 + a22 * a22
-               + 2.0 * (a01 * a10 + a02 * a20 + a12 * a21))
-        e11 = (b00 * b00 + b11 * b11 + b22 * b22
-               + 2.0 * (b01 * b10 + b02 * b20 + b12 * b21))
-        e01 = (a00 * b00 + a01 * b10 + a02 * b20 + a10 * b01 + a11 * b11 + a12 * b21
-               + a20 * b02 + a21 * b12 + a22 * b22)
-        return r, hx1, (m0, m1, 0.5 * e00, 0.5 * e01, 0.5 * e11)
+            r, hx1, m0, m1, e00, e01, e11 = kernels.measurement(
+                f.x, p, self._ht, False, float(point_xy[0]), float(point_xy[1]),
+                self._robot_frame)
+        return r, hx1, (m0, m1, e00, e01, e11)
 
     def reinitialise_target(self, z: np.ndarray) -> None:
         """Restart a lost target track from one range/bearing observation.
@@ -870,11 +699,8 @@ class InvariantEstimator:
     def update(self, obs: Observation) -> tuple[bool, float]:
         """Gate and apply one observation; returns (accepted, NIS before the update)."""
         point = None if obs.landmark is None else self._landmarks[obs.landmark]
-        hx0, hx1, (m0, m1, e00, e01, e11) = self._measurement(point)
-        r0, r1 = self._r_diag
-        ok, nis = self._f.update_invariant(
-            obs.range_m - (hx0 + m0), wrap_angle(obs.bearing_rad - (hx1 + m1)), self._ht,
-            (r0 + e00, e01, r1 + e11), self.gate)
+        ok, nis = self._f.update_invariant(self._ht, self._update_cfg, point, obs.range_m,
+                                           obs.bearing_rad)
         if obs.landmark is None:
             if ok:
                 self.n_accepted += 1
