@@ -17,8 +17,10 @@ For N seeded runs (default 200) of each of
 it prints the share of runs each test calls honest / optimistic / pessimistic (robot
 NEES; for the EKF cases also target NEES and NIS with the verdict):
   verdict        consistency.mean_test (spread at the honest level, n_eff from the
-                 signed errors, Student's t): what the tool reports;
-  own_spread_t   the same n_eff, but the run's own spread (the plain t-test);
+                 signed errors, Student's t with the spread's degrees of freedom): what
+                 the tool reports;
+  own_spread_t   the same n_eff and degrees of freedom, but the run's own spread
+                 (the plain t-test);
   batch_means_B  Student's t on B batch means of the NEES (B = 4, 10);
   chi2_band      the mean against the chi-square band of n independent samples (what
                  the reports showed before).
@@ -54,7 +56,7 @@ def call(p: float, above: bool) -> str:
 def own_spread_t(x, dof, signed):
     r = cons.mean_test(x, dof, signed=signed)
     z = (r.mean - dof) / (r.cv * r.mean / math.sqrt(r.n_eff))
-    return call(2 * student_t.sf(abs(z), max(r.n_eff - 1, 1)), r.mean > dof)
+    return call(2 * student_t.sf(abs(z), r.dof), r.mean > dof)
 
 
 def batch_means(x, dof, n_batches):

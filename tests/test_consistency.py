@@ -116,6 +116,14 @@ def test_autocorrelation_time_of_white_noise_is_one_and_of_ar1_its_closed_form()
     for k in range(1, e.shape[1]):
         e[:, k] = a * e[:, k - 1] + noise[:, k]
     assert cons.autocorrelation_time(np.sum(e * e, axis=0), e) == pytest.approx(9.0, rel=0.1)
+    # The spread's time (Bartlett): rho_k^2 = a^4k, so 1 + 2 sum a^4k = (1 + a^4) / (1 - a^4).
+    tau, tau_spread = cons.autocorrelation_times(np.sum(e * e, axis=0), e)
+    assert tau_spread == pytest.approx(1.64 / 0.36, rel=0.1)
+    # without signed errors, from the series' own rho (about its mean): the same closed forms
+    tau, tau_spread = cons.autocorrelation_times(np.sum(e * e, axis=0))
+    assert (tau, tau_spread) == pytest.approx((9.0, 1.64 / 0.36), rel=0.15)
+    white = cons.autocorrelation_times(nees, w)
+    assert white == pytest.approx((1.0, 1.0), abs=0.05)
 
 
 @pytest.mark.parametrize("measured, n_steps", [(True, 1000), (False, 1000)],
@@ -158,6 +166,7 @@ def test_mean_test_result_fields_and_edge_cases():
     calls = [cons.mean_test(np.random.default_rng(s).chisquare(3, 500), 3) for s in range(200)]
     assert all(c.n == 500 and 0.0 < c.p_value <= 1.0 for c in calls)
     assert np.median([c.n_eff for c in calls]) == pytest.approx(500, rel=0.2)
+    assert np.median([c.dof for c in calls]) == pytest.approx(499, rel=0.2)
     wolf = sum(c.verdict != "honest" for c in calls)
     assert binom.ppf(0.005, 200, 0.05) <= wolf <= binom.isf(0.005, 200, 0.05)
     # The interval holds exactly the values the test does not reject.

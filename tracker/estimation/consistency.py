@@ -35,15 +35,22 @@ not that of chi2(d) (non-Gaussian errors give 2.5-4x its variance). The test the
    correlated). Without signed errors (NIS, nearly white for an honest filter) the
    NEES-like series' own autocorrelation is used with the same truncation;
 3. tests H0: E[NEES] = d with the spread the samples would have *at the honest level*:
-   z = (m - d) / (CV d / sqrt(n_eff)), against Student's t with n_eff - 1 degrees of
-   freedom (the spread is estimated). NEES is a scale family (a filter whose
+   z = (m - d) / (CV d / sqrt(n_eff)), against Student's t whose degrees of freedom are
+   those of the spread estimate, n / tau_spread - 1 with tau_spread = 1 + 2 sum_k
+   rho_x(k)^2 (Bartlett: the variance of a sample variance from a series with
+   autocorrelation rho_x is 2 sigma^4 tau_spread / n, as for n / tau_spread independent
+   samples; for the NEES rho_x = rho_w^2, so tau_spread = 1 + 2 sum_k rho_w(k)^4, the
+   largest over components like tau). The spread forgets faster than the mean: on a
+   random walk's NEES n / tau_spread is about 3.3 where n_eff = n / tau is 1.9, and
+   Student's t with 1 degree of freedom (the n_eff - 1 this test used before, floored at
+   1) needs z > 12.7 where t with 2.3 needs 4.0. NEES is a scale family (a filter whose
    covariance is c times too small multiplies every sample by c, and its spread with
    it), so the series' CV carries over to the hypothesised level d; a score-type test
    evaluates the variance under H0. With the run's own spread s instead
    ((m - d) / (s / sqrt(n_eff)), the plain t-test) a run that happens to sit low
    gets a small spread and a confident "pessimistic", an optimistic run a large one and
-   no verdict: on pure dead reckoning it called 20 % of honest runs pessimistic, and
-   it found 0.5 % of the plain EKF's inconsistent runs optimistic.
+   no verdict: on pure dead reckoning it called 9 % of honest runs pessimistic, and
+   none of the plain EKF's inconsistent runs optimistic.
 
 Verdict: "honest" when p >= 1 - probability, else "optimistic" (NEES above d: the
 covariance is too small) or "pessimistic". The assumption, in one sentence, is
@@ -55,26 +62,33 @@ on 200 seeded runs each (share of runs *not* called honest):
 =========================  =======  ============  =============  =====  =========
 honest runs                verdict  own-spread t  batch means 4  ... 10  chi2 band
 =========================  =======  ============  =============  =====  =========
-Kalman, dead reckoning     0.01     0.09          0.345          0.555  0.95
+Kalman, dead reckoning     0.05     0.09          0.345          0.555  0.95
 Kalman, observed           0.025    0.045         0.065          0.08   0.71
-plain EKF, landmarks       0.00     0.01          0.28           0.47   0.94
-invariant EKF, issue 14    0.00     0.125         0.36           0.635  0.965
+plain EKF, landmarks       0.015    0.01          0.28           0.47   0.94
+invariant EKF, issue 14    0.065    0.135         0.365          0.645  0.96
 =========================  =======  ============  =============  =====  =========
 
 (the last: issue 14's inconsistent configuration, robot-frame bearings, no landmarks,
 40 s, run with the consistent filter), and on the plain EKF in that configuration the
-share called optimistic is 0.70 (verdict), 0.00 (own-spread t), 0.065 and 0.69 (batch
-means). Adjacent batch means of a random walk's NEES stay correlated whatever the batch
-length, and few batches leave the spread itself too uncertain to reject anything.
+share called optimistic is 0.835 (verdict; 0.70 with n_eff - 1 degrees of freedom),
+0.00 (own-spread t), 0.065 and 0.69 (batch means). Adjacent batch means of a random
+walk's NEES stay correlated whatever the batch length, and few batches leave the spread
+itself too uncertain to reject anything. Two more powerful variants were measured and
+not taken, because they call too many honest runs inconsistent: tau and tau_spread from
+the components' mean instead of their largest (0.905 optimistic, but 0.165 of the
+invariant filter's runs and 0.13 of honest dead reckoning not honest), and a test per
+whitened component with Bonferroni's correction (0.93, but 0.155 and 0.125).
 
 **Limits.** A run whose errors are a random walk has only 2-4 effective samples,
-whatever its length (the plain EKF's inconsistent runs: median n_eff 2.6); then even a
-large excess of NEES is not always significant in one run: 30 % of those 40 s runs
-are called honest, although their run means of NEES (10-90 %: 6.4 to 107) sit mostly
-above the honest filter's (1.2 to 5.0). A threshold between the two would separate
-them, but placing it needs the distribution of an honest run's mean, which one run
-cannot supply without assuming it; Monte Carlo over trials (:func:`nees_bounds`, the
-sweep) is the test that can tell.
+whatever its length (the plain EKF's inconsistent runs: median n_eff 2.7); then even a
+large excess of NEES is not always significant in one run: 16.5 % of those 40 s runs
+are called honest. Their run means of NEES (10-90 %: 6.4 to 107) sit mostly above the
+honest filter's (1.2 to 5.0), but 5 % of them are below 4.3, where no test can tell
+them from an honest run, and the rest carry too few effective samples for the spread
+the run shows. A threshold between the two would separate more of them, but placing it
+needs the distribution of an honest run's mean, which one run cannot supply without
+assuming it; Monte Carlo over trials (:func:`nees_bounds`, the sweep) is the test that
+can tell.
 """
 
 from __future__ import annotations
@@ -95,10 +109,10 @@ MIN_SAMPLES = 20
 ASSUMPTION = ("Single-run verdict: the run's mean NEES (or NIS) is tested against its "
               "dimension with a spread estimated from the run itself (its coefficient of "
               "variation) and an effective sample size from the autocorrelation of the "
-              "jointly whitened errors, the slowest component's (Student's t; p < 0.05 "
-              "gives optimistic or pessimistic); it assumes zero-mean errors whose "
-              "dependence over time is roughly Gaussian, not that the values are "
-              "chi-square distributed.")
+              "jointly whitened errors, the slowest component's (Student's t with the "
+              "spread's degrees of freedom; p < 0.05 gives optimistic or pessimistic); "
+              "it assumes zero-mean errors whose dependence over time is roughly "
+              "Gaussian, not that the values are chi-square distributed.")
 
 
 def _check_probability(probability: float) -> None:
@@ -181,33 +195,49 @@ def _initial_positive_lag(rho: np.ndarray) -> int:
     return 2 * (int(bad[0]) if bad.size else pairs.size)
 
 
-def autocorrelation_time(values: np.ndarray, signed: np.ndarray | None = None) -> float:
-    """Integrated autocorrelation time tau >= 1 of a NEES-like series (n / tau = n_eff).
+def autocorrelation_times(values: np.ndarray,
+                          signed: np.ndarray | None = None) -> tuple[float, float]:
+    """The integrated autocorrelation times of a NEES-like series: of its mean and of its
+    spread (n / tau and n / tau_spread are the effective sample sizes of the mean and of
+    the sample variance).
 
     Args:
       values: (n,) the series (finite).
       signed: optional (k, n) signed errors of the same rows, whitened jointly (w = L^-1 e,
-        P = L L^T, so that the NEES is |w|^2); then tau is the largest of the components'
-        1 + 2 sum_k rho_i(k)^2, rho_i taken about zero and truncated by Geyer's initial
-        positive sequence on rho_i (module docstring); else the series' own
-        autocorrelation about its mean.
+        P = L L^T, so that the NEES is |w|^2); then rho_x(k) = rho_i(k)^2 for each
+        component i (rho_i taken about zero, truncated by Geyer's initial positive
+        sequence on rho_i; module docstring), tau = max_i 1 + 2 sum_k rho_i(k)^2 and
+        tau_spread = max_i 1 + 2 sum_k rho_i(k)^4; else the series' own autocorrelation
+        rho_x about its mean, with the same truncation.
 
     Returns:
-      tau = 1 + 2 sum_{k=1}^{K-1} rho_k, K from Geyer's initial positive sequence.
+      (tau, tau_spread), both >= 1: tau = 1 + 2 sum_k rho_x(k) (the variance of the mean
+      is Var(x) tau / n) and tau_spread = 1 + 2 sum_k rho_x(k)^2 (Bartlett: the variance
+      of the sample variance is 2 Var(x)^2 tau_spread / n).
     """
     if signed is None:
         rho = _autocorrelation(np.asarray(values, float), demean=True)
         k = _initial_positive_lag(rho)
-        return max(1.0, 1.0 + 2.0 * float(rho[1:k].sum()))
+        head = rho[1:k]
+        return (max(1.0, 1.0 + 2.0 * float(head.sum())),
+                max(1.0, 1.0 + 2.0 * float((head * head).sum())))
     w = np.atleast_2d(np.asarray(signed, float))
-    taus = []
+    taus, spreads = [1.0], [1.0]
     for c in w:
         if not np.any(c != 0):
             continue
         rho = _autocorrelation(c, demean=False)  # about the known mean 0
         k = _initial_positive_lag(rho)
-        taus.append(1.0 + 2.0 * float((rho[1:k] ** 2).sum()))
-    return max([1.0, *taus])
+        r2 = rho[1:k] ** 2
+        taus.append(1.0 + 2.0 * float(r2.sum()))
+        spreads.append(1.0 + 2.0 * float((r2 * r2).sum()))
+    return max(taus), max(spreads)
+
+
+def autocorrelation_time(values: np.ndarray, signed: np.ndarray | None = None) -> float:
+    """Integrated autocorrelation time tau >= 1 of a NEES-like series (n / tau = n_eff):
+    the first of :func:`autocorrelation_times`."""
+    return autocorrelation_times(values, signed)[0]
 
 
 @dataclass(frozen=True, slots=True)
@@ -218,8 +248,10 @@ class MeanTest:
       verdict: "honest", "optimistic" (mean above ``expected``) or "pessimistic".
       p_value: two-sided p-value of H0: E[value] = expected.
       mean: the run's mean; expected: the dimension it is tested against.
-      n: finite samples; n_eff: effective sample size n / tau.
+      n: finite samples; n_eff: effective sample size of the mean, n / tau.
       cv: coefficient of variation of the samples (s / mean).
+      dof: the degrees of freedom of Student's t, n / tau_spread - 1 (those of the
+        spread: :func:`autocorrelation_times`).
       interval: the ``probability`` confidence interval of E[value] (lo, hi).
     """
 
@@ -231,11 +263,12 @@ class MeanTest:
     n_eff: float
     cv: float
     interval: tuple[float, float]
+    dof: float
 
     def to_json(self) -> dict:
         return {"verdict": self.verdict, "p_value": self.p_value, "mean": self.mean,
                 "expected": self.expected, "n": self.n, "n_eff": self.n_eff, "cv": self.cv,
-                "interval": list(self.interval)}
+                "interval": list(self.interval), "dof": self.dof}
 
 
 def mean_test(values, expected: float, *, signed=None,
@@ -273,9 +306,9 @@ def mean_test(values, expected: float, *, signed=None,
     if not m > 0:
         return None
     cv = float(x.std(ddof=1)) / m
-    tau = autocorrelation_time(x, w)
+    tau, tau_spread = autocorrelation_times(x, w)
     n_eff = x.size / tau
-    dof = max(n_eff - 1.0, 1.0)
+    dof = max(x.size / tau_spread - 1.0, 1.0)
     rel_se = max(cv, 1e-12) / math.sqrt(n_eff)  # sd of the mean over the level (scale family)
     z = (m - expected) / (expected * rel_se)
     p = float(min(1.0, 2.0 * student_t.sf(abs(z), dof)))
@@ -287,7 +320,7 @@ def mean_test(values, expected: float, *, signed=None,
     else:
         verdict = "optimistic" if m > expected else "pessimistic"
     return MeanTest(verdict=verdict, p_value=p, mean=m, expected=float(expected), n=int(x.size),
-                    n_eff=float(n_eff), cv=cv, interval=interval)
+                    n_eff=float(n_eff), cv=cv, interval=interval, dof=float(dof))
 
 
 # ---- quadratic forms, relative covariance, coverage ------------------------------
