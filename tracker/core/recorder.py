@@ -146,10 +146,13 @@ class Recorder:
         with np.errstate(invalid="ignore", divide="ignore"):
             c["nees_robot_heading"][rows] = np.where(var[:, 2] > 0, errors[:, 2] ** 2 / var[:, 2],
                                                      np.nan)
+        # the target block whitened as a whole: its first two components are the position
+        # block's own (L is lower triangular), the rest its motion's
         w = np.column_stack([whiten(errors[:, :3], p[:, :3, :3]),
-                             whiten(errors[:, 3:5], p[:, 3:5, 3:5])])
+                             whiten(errors[:, 3:], p[:, 3:, 3:])])
         for j, name in enumerate(("nerr_robot_x", "nerr_robot_y", "nerr_robot_theta",
-                                  "nerr_target_x", "nerr_target_y")):
+                                  "nerr_target_x", "nerr_target_y", "nerr_target_v1",
+                                  "nerr_target_v2", "nerr_target_v3")[:w.shape[1]]):
             c[name][rows] = w[:, j]
 
     def table(self) -> dict[str, np.ndarray]:

@@ -58,9 +58,13 @@ COLUMNS = (
     # NEES of blocks, and the errors whitened jointly per block (w = L^-1 e, P = L L^T), in
     # the filter's own error coordinates (Cartesian for estimation.filter = "ekf", the
     # right-invariant xi for "invariant_ekf"; those of nees_robot): the robot's position
-    # (2 dof) and heading (1 dof), the target's position (2 dof)
+    # (2 dof) and heading (1 dof), the target's position (2 dof); the whitened target block
+    # goes on after its position with the target's motion (nerr_target_v1..v3: cv velocity
+    # x, y and NaN; ctrv heading, speed, turn rate), so that the target's verdict sees the
+    # memory of every component of its NEES
     "nees_robot_position", "nees_robot_heading", "nees_target_position",
     "nerr_robot_x", "nerr_robot_y", "nerr_robot_theta", "nerr_target_x", "nerr_target_y",
+    "nerr_target_v1", "nerr_target_v2", "nerr_target_v3",
 )
 #: The columns the physics world adds (it declares them: ``MujocoBackend.extra_columns``).
 PHYSICS_COLUMNS = ("slip_left", "slip_right", "torque_left_Nm", "torque_right_Nm",
@@ -105,7 +109,7 @@ def whiten(errors: np.ndarray, covs: np.ndarray) -> np.ndarray:
     whose covariance is not positive definite give NaN. (n, d) errors, (n, d, d)."""
     out = np.full(errors.shape, np.nan)
     d = errors.shape[1]
-    # Cholesky-Banachiewicz over all rows at once (d is 2 or 3 here)
+    # Cholesky-Banachiewicz over all rows at once (d is 2 to 5 here)
     ell = np.zeros(covs.shape)
     ok = np.ones(errors.shape[0], dtype=bool)
     for j in range(d):

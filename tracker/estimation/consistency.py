@@ -453,7 +453,11 @@ def run_consistency(table, *, target_dof: int, probability: float = PROBABILITY)
     if "nees_robot_position" in t:
         # the filter's own coordinates (those of nees_robot; a run's table has them)
         w_robot = np.vstack([t["nerr_robot_x"], t["nerr_robot_y"], t["nerr_robot_theta"]])
-        w_target = np.vstack([t["nerr_target_x"], t["nerr_target_y"]])
+        # the whole target block (position and motion), as its NEES; components a
+        # cv run leaves NaN (v3) are not part of it
+        w_target = np.vstack([t[k] for k in ("nerr_target_x", "nerr_target_y", "nerr_target_v1",
+                                             "nerr_target_v2", "nerr_target_v3")
+                              if k in t and not np.all(np.isnan(t[k]))])
         position, heading = t["nees_robot_position"], t["nees_robot_heading"]
         target_position = t["nees_target_position"]
     else:  # a table without them: the Cartesian columns
