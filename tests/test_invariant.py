@@ -413,3 +413,29 @@ def test_a_covariance_read_stays_what_it_was():
     assert est._f._buf.shape[0] > rows
     kept = est.covariance_rows()
     assert kept.shape == (rows + 10, 7, 7) and np.array_equal(kept[-1], est._f.P_prior)
+
+
+@pytest.mark.parametrize("model", ["cv", "ctrv"])
+def test_cartesian_entries_are_numpys_stacked_products_bit_for_bit(model):
+    # estimate_rows' Cartesian covariance columns: kernels.cartesian_entries against the
+    # stacked t_inv @ p_rows @ t_inv^T that it replaces (the same fma chains).
+    from tracker.estimation import kernels
+
+    est = _estimator(model, "world")
+    f, n = est._f, est.dim_x
+    rng = np.random.default_rng(12)
+    rows = 400
+    x = rng.standard_normal((rows, n)) * 20.0
+    a = rng.standard_normal((rows, n, n))
+    p = a @ a.transpose(0, 2, 1)
+    t_inv = np.broadcast_to(np.eye(n), (rows, n, n)).copy()
+    v = est._vectors
+    for i in range(0, len(v), 2):
+        t_inv[:, v[i], 2], t_inv[:, v[i + 1], 2] = -x[:, v[i + 1]], x[:, v[i]]
+    if model == "ctrv":
+        t_inv[:, 5, 2] = 1.0
+    want = t_inv @ p @ t_inv.transpose(0, 2, 1)
+    got = np.empty((rows, len(kernels.CARTESIAN_ENTRIES)))
+    kernels.cartesian_entries(x, p, f._vector_index, f._heading_index, got)
+    for e, (i, j) in enumerate(kernels.CARTESIAN_ENTRIES):
+        assert np.array_equal(got[:, e], want[:, i, j])

@@ -56,10 +56,14 @@ class Recorder:
         self._extra = tuple(extra_columns)
         self._est = estimator
         # What :meth:`state` writes, one row of a 2-D block per call (one numpy call a
-        # step instead of one per column); split into columns by :meth:`table`.
+        # step instead of one per column); split into columns by :meth:`table`. With a
+        # filter the row ends with the filter's state and the target's true twist (speed,
+        # turn rate), kept for the estimate columns formed at the end.
         self._state_names = _STATE_COLUMNS + self._extra + (
             () if estimator is not None else _ODO_AS_ESTIMATE)
-        self._block = np.full((n_rows, len(self._state_names)), np.nan)
+        n_kept = 0 if estimator is None else estimator.dim_x + 2
+        self._kept0 = len(self._state_names)  # where the filter's state starts in a row
+        self._block = np.full((n_rows, self._kept0 + n_kept), np.nan)
         self._decisions = np.full((n_rows, len(_DECISION_COLUMNS)), np.nan)  # :meth:`decision`
         state_names = set(self._state_names) | set(_DECISION_COLUMNS)
         self.cols = {c: np.full(n_rows, np.nan) for c in self.columns if c not in state_names}
@@ -67,10 +71,7 @@ class Recorder:
         self._los = (-1, 0.0, 0.0)  # (row, range, angle) of the last row written
         self._dt = control_dt_s
         self._extra_values = operator.attrgetter(*self._extra) if self._extra else None
-        if estimator is not None:
-            d = estimator.dim_x
-            self._x = np.empty((n_rows, d))
-            self._target_twist = np.empty((n_rows, 2))
+        self._x = self._target_twist = None  # (from the block, at the end)
 
     def line_of_sight(self, i: int) -> tuple[float, float]:
         """Range (m) and line-of-sight angle (rad) of row i (truth)."""
@@ -111,9 +112,8 @@ class Recorder:
             row += (values,) if len(self._extra) == 1 else values
         est = self._est
         if est is not None:
-            self._x[i] = est.x
+            row += (*est.x.tolist(), target_twist.v_mps, target_twist.omega_radps)
             est.keep_covariance_row()
-            self._target_twist[i] = (target_twist.v_mps, target_twist.omega_radps)
         else:
             row += odo[:6] + odo[8:]  # x, y, theta, cov xx, xy, yy, tt
         self._block[i] = row
@@ -163,6 +163,10 @@ class Recorder:
                 self.cols[name] = self._block[:n, j].copy()
             for j, name in enumerate(_DECISION_COLUMNS):
                 self.cols[name] = self._decisions[:n, j].copy()
+            if self._est is not None:
+                k0, d = self._kept0, self._est.dim_x
+                self._x = self._block[:n, k0:k0 + d]
+                self._target_twist = self._block[:n, k0 + d:k0 + d + 2]
             self._block = self._decisions = None
             self.cols = {c: self.cols[c] for c in self.columns}
         if self._est is not None:

@@ -230,7 +230,10 @@ class RightInvariantEKF(ExtendedKalmanFilter):
                    k_scale: float) -> bool:
         """The cv predict of mean and covariance (:func:`kernels.cv_predict`, whose
         docstring gives the algebra). Returns whether P is still finite."""
-        dst = self._new_row()
+        dst = self._next  # (_new_row, inline: this runs every control step)
+        if dst == self._buf.shape[0]:
+            self._grow()
+        self._next = dst + 1
         finite = kernels.cv_predict(self.x, self._buf, self._row, dst, cfg, d_left_m,
                                     d_right_m, k_scale)
         self._row = self._prior_row = dst
@@ -447,31 +450,33 @@ class InvariantEstimator:
         d = a * a + b * b
         err = np.empty_like(x)
         v = self._vectors
-        t_inv = np.broadcast_to(np.eye(self.dim_x), (n, self.dim_x, self.dim_x)).copy()
         for i in range(0, len(v), 2):
             ix, iy = v[i], v[i + 1]
             ex = truth[:, ix] - (c * x[:, ix] - s * x[:, iy])
             ey = truth[:, iy] - (s * x[:, ix] + c * x[:, iy])
             err[:, ix] = (a * ex + b * ey) / d
             err[:, iy] = (-b * ex + a * ey) / d
-            t_inv[:, ix, ROTATION], t_inv[:, iy, ROTATION] = -x[:, iy], x[:, ix]
         err[:, ROTATION] = dth
         if self.ctrv:
             err[:, 5] = (truth[:, 5] - x[:, 5] - dth + math.pi) % (2.0 * math.pi) - math.pi
             err[:, 6:] = truth[:, 6:] - x[:, 6:]
-            t_inv[:, 5, ROTATION] = 1.0
-        p = t_inv @ p_rows @ t_inv.transpose(0, 2, 1)
+        # the Cartesian covariance T^-1 P T^-T, the entries the columns read (compiled: the
+        # same fma chains as numpy's stacked t_inv @ p_rows @ t_inv^T, a tenth of its cost)
+        e = np.empty((n, len(kernels.CARTESIAN_ENTRIES)))
+        kernels.cartesian_entries(np.ascontiguousarray(x), np.ascontiguousarray(p_rows),
+                                  self._f._vector_index, self._f._heading_index, e)
+        (cxx, cxy, cyy, ctt, txx, txy, tyy, tx_rx, tx_ry, rx_ty, ty_ry) = e.T
         columns = {
             "est_robot_x_m": x[:, 0], "est_robot_y_m": x[:, 1], "est_robot_theta_rad": x[:, 2],
             "est_target_x_m": x[:, 3], "est_target_y_m": x[:, 4],
             "est_target_vx_mps": vx, "est_target_vy_mps": vy,
-            "est_robot_cov_xx_m2": p[:, 0, 0], "est_robot_cov_xy_m2": p[:, 0, 1],
-            "est_robot_cov_yy_m2": p[:, 1, 1], "est_robot_cov_thth_rad2": p[:, 2, 2],
-            "est_target_cov_xx_m2": p[:, 3, 3], "est_target_cov_xy_m2": p[:, 3, 4],
-            "est_target_cov_yy_m2": p[:, 4, 4],
-            "est_rel_cov_xx_m2": p[:, 3, 3] + p[:, 0, 0] - 2.0 * p[:, 3, 0],
-            "est_rel_cov_xy_m2": p[:, 3, 4] + p[:, 0, 1] - p[:, 3, 1] - p[:, 0, 4],
-            "est_rel_cov_yy_m2": p[:, 4, 4] + p[:, 1, 1] - 2.0 * p[:, 4, 1],
+            "est_robot_cov_xx_m2": cxx, "est_robot_cov_xy_m2": cxy,
+            "est_robot_cov_yy_m2": cyy, "est_robot_cov_thth_rad2": ctt,
+            "est_target_cov_xx_m2": txx, "est_target_cov_xy_m2": txy,
+            "est_target_cov_yy_m2": tyy,
+            "est_rel_cov_xx_m2": txx + cxx - 2.0 * tx_rx,
+            "est_rel_cov_xy_m2": txy + cxy - tx_ry - rx_ty,
+            "est_rel_cov_yy_m2": tyy + cyy - 2.0 * ty_ry,
         }
         # q = R(th)^T (p_T - p_R): to first order delta q = R(th_hat)^T (xi_T - xi_p), the
         # rotation error cancels (it turns robot and offset alike), so its covariance is

@@ -418,3 +418,54 @@ def update(x, buf, src: int, dst: int, ht, vectors, ctrv_heading: int, cfg, targ
     gemv2_fma(w, z0, z1, d)
     retract(x, d, vectors, ctrv_heading)
     return True, nis
+
+
+# (row, column) of the first-order Cartesian covariance that the estimate columns read
+# (InvariantEstimator.estimate_rows), in the order cartesian_entries writes them.
+CARTESIAN_ENTRIES = ((0, 0), (0, 1), (1, 1), (2, 2), (3, 3), (3, 4), (4, 4), (3, 0), (3, 1),
+                     (0, 4), (4, 1))
+
+
+@_jit
+def cartesian_entries(x_rows, p_rows, vectors, ctrv_heading: int, out) -> None:
+    """The :data:`CARTESIAN_ENTRIES` of T^-1 P T^-T for every row, into ``out`` (rows, 11).
+
+    T^-1 = I with the rotation column (-x_iy, x_ix) on each world vector (and 1 on a ctrv
+    heading): ``InvariantEstimator.estimate_rows`` formed the whole stack as numpy's
+    ``t_inv @ p_rows @ t_inv^T``, whose elements are in-order fma chains (module
+    docstring); these are the same chains, for the entries that are read, without
+    forming T or the full products (rows 0-4 of T P, then 11 dot products).
+
+    Args:
+      x_rows: (rows, n) the states; p_rows: (rows, n, n) the covariances of xi.
+      vectors, ctrv_heading: the state layout (``RightInvariantEKF``'s).
+    """
+    rows, n = x_rows.shape
+    t = np.zeros((5, n))  # rows 0-4 of T^-1 (all that the entries read)
+    tp = np.empty((5, n))
+    for i in range(rows):
+        x = x_rows[i]
+        p = p_rows[i]
+        for a in range(5):
+            for k in range(n):
+                t[a, k] = 1.0 if a == k else 0.0
+        for j in range(0, vectors.size, 2):
+            ix, iy = vectors[j], vectors[j + 1]
+            if ix < 5:
+                t[ix, ROTATION] = -x[iy]
+            if iy < 5:
+                t[iy, ROTATION] = x[ix]
+        if 0 <= ctrv_heading < 5:
+            t[ctrv_heading, ROTATION] = 1.0
+        for a in range(5):
+            for b in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc = fma(t[a, k], p[k, b], acc)
+                tp[a, b] = acc
+        for e in range(len(CARTESIAN_ENTRIES)):
+            a, b = CARTESIAN_ENTRIES[e]
+            acc = 0.0
+            for k in range(n):
+                acc = fma(tp[a, k], t[b, k], acc)
+            out[i, e] = acc
