@@ -162,7 +162,7 @@ def _make_estimator(scenario: Scenario, s0: BackendStep, rng: np.random.Generato
     if scenario.estimation.filter == "ekf":
         from tracker.estimation.ekf import JointEstimator as estimator_class
     else:
-        from tracker.estimation.invariant import InvariantEstimator as estimator_class
+        from tracker.estimation.aligned import make_estimator as estimator_class
     return estimator_class(scenario, s0.robot, s0.target, scenario.target.speed_mps, rng)
 
 

@@ -321,6 +321,8 @@ class InvariantEstimator:
       rng: the estimator's own random stream (initial-estimate draw only).
     """
 
+    _filter_class = RightInvariantEKF  # (a subclass changes the chart: tracker.estimation.aligned)
+
     def __init__(self, scenario: Scenario, robot0: Pose2D, target0: Pose2D,
                  target_speed0_mps: float, rng: np.random.Generator):
         est = scenario.estimation
@@ -343,7 +345,7 @@ class InvariantEstimator:
         self._accel = est.target_accel_sigma_mps2
         self._yaw_accel = est.target_turn_accel_sigma_radps2
         self._q_cv = cv_process_noise(self._dt, self._accel) if not self.ctrv else None
-        self._f = RightInvariantEKF(n, self._vectors, 5 if self.ctrv else None)
+        self._f = self._filter_class(n, self._vectors, 5 if self.ctrv else None)
         self._eye = np.eye(n)
         # (qa, qb, qc): the cv noise's (position, position), (position, velocity) and
         # (velocity, velocity) entries of each axis
