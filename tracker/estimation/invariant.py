@@ -83,6 +83,16 @@ the plain EKF (chi-square gate on y^T S^-1 y, Joseph-form covariance, 2x2 invers
 closed form); the correction delta = K y is applied on the group,
 X_hat <- exp(delta) X_hat (the retraction), not added to the Cartesian state.
 
+Robot-frame bearings to a cv target without landmarks
+-----------------------------------------------------
+There nothing observes the robot's heading, whose error grows to about a radian, and in xi
+the target's coordinates are turned by it about the world origin: the sensor sees them
+through a rotation by about xi_th / 2 that the linearised update cannot follow, and the
+filter was pessimistic on the target (NEES 3.12 of 4 over 100 trials). That configuration
+(the default sensor) takes the target's errors in the robot's estimated axes instead
+(:mod:`tracker.estimation.aligned`, chosen by :func:`tracker.estimation.aligned.make_estimator`);
+every other configuration keeps xi.
+
 Only this module and :mod:`tracker.estimation.ekf` import filterpy.
 """
 

@@ -469,3 +469,133 @@ def cartesian_entries(x_rows, p_rows, vectors, ctrv_heading: int, out) -> None:
             for k in range(n):
                 acc = fma(tp[a, k], t[b, k], acc)
             out[i, e] = acc
+
+
+# ---- the aligned chart's predict (tracker.estimation.aligned) ----------------------
+
+
+@_jit
+def aligned_predict(x, buf, src: int, dst: int, cfg, d_left_m: float, d_right_m: float,
+                    k_scale: float) -> bool:
+    """The aligned chart's predict (:mod:`tracker.estimation.aligned`): the mean in place
+    in ``x``, ``buf[dst]`` = P' from ``buf[src]``; ``AlignedEstimator._covariance_step``'s
+    algebra in loops, equal to its numpy to rounding (tests/test_aligned.py). ``cfg`` =
+    (wheelbase, k_left, k_right, dt, qa, qb, qc). Returns whether P' is finite."""
+    b, k_left, k_right, dt, qa, qb, qc = (cfg[0], cfg[1], cfg[2], cfg[3], cfg[4], cfg[5],
+                                          cfg[6])
+    ds = 0.5 * (d_right_m + d_left_m)
+    dth = (d_right_m - d_left_m) / b
+    thm = x[2] + 0.5 * dth
+    x[0] += ds * math.cos(thm)
+    x[1] += ds * math.sin(thm)
+    x[2] = wrap_angle(x[2] + dth)
+    x[3] += dt * x[5]
+    x[4] += dt * x[6]
+    h = 0.5 * (d_right_m - d_left_m) / b
+    ch, sh = math.cos(h), math.sin(h)
+    a = ds / (2.0 * b)
+    tr0, tr1 = 0.5 * ch - a * sh, 0.5 * sh + a * ch
+    tl0, tl1 = 0.5 * ch + a * sh, 0.5 * sh - a * ch
+    c2, s2 = math.cos(2.0 * h), math.sin(2.0 * h)
+    wr = math.sqrt(k_right * k_scale * abs(d_right_m))
+    wl = math.sqrt(k_left * k_scale * abs(d_left_m))
+    g0r, g1r = (c2 * tr0 + s2 * tr1) * wr, (-s2 * tr0 + c2 * tr1) * wr
+    g0l, g1l = (c2 * tl0 + s2 * tl1) * wl, (-s2 * tl0 + c2 * tl1) * wl
+    c, sn = math.cos(x[2]), math.sin(x[2])
+    gx0, gx1 = c * g0r - sn * g1r, c * g0l - sn * g1l
+    gy0, gy1 = sn * g0r + c * g1r, sn * g0l + c * g1l
+    gt0, gt1 = wr / b, -wl / b
+    dx, dy = x[3] - x[0], x[4] - x[1]
+    z = np.empty((7, 2))
+    z[0, 0], z[0, 1] = gx0 + x[1] * gt0, gx1 + x[1] * gt1
+    z[1, 0], z[1, 1] = gy0 - x[0] * gt0, gy1 - x[0] * gt1
+    z[2, 0], z[2, 1] = gt0, gt1
+    z[3, 0], z[3, 1] = -gx0 + dy * gt0, -gx1 + dy * gt1
+    z[4, 0], z[4, 1] = -gy0 - dx * gt0, -gy1 - dx * gt1
+    z[5, 0], z[5, 1] = x[6] * gt0, x[6] * gt1
+    z[6, 0], z[6, 1] = -x[5] * gt0, -x[5] * gt1
+    m = np.empty((7, 7))
+    for i in range(7):
+        for j in range(7):
+            m[i, j] = z[i, 0] * z[j, 0] + z[i, 1] * z[j, 1]
+    for i in (3, 4):
+        m[i, i] += qa
+        m[i, i + 2] += qb
+        m[i + 2, i] += qb
+        m[i + 2, i + 2] += qc
+    mth = m[2, 2]
+    ex, ey = gt0 * gx0 + gt1 * gx1, gt0 * gy0 + gt1 * gy1
+    x[3] += -0.5 * mth * dx - ey
+    x[4] += -0.5 * mth * dy + ex
+    x[5] -= 0.5 * mth * x[5]
+    x[6] -= 0.5 * mth * x[6]
+    # S = F P F^T
+    s = buf[src].reshape(7, 7).copy()
+    for j in range(7):
+        s[3, j] += dt * s[5, j]
+        s[4, j] += dt * s[6, j]
+    for i in range(7):
+        s[i, 3] += dt * s[i, 5]
+        s[i, 4] += dt * s[i, 6]
+    p = np.empty((7, 7))
+    # robot block: S_rr + M_rr + se2 second-order terms (vectors (0, 1), rotation 2)
+    inner = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            inner[i, j] = (s[2, 2] * m[i, j] + m[2, 2] * s[i, j] - m[i, 2] * s[j, 2]
+                           - s[i, 2] * m[j, 2])
+    perm = (1, 0, 2)
+    sign = (-1.0, 1.0, 0.0)
+    for i in range(3):
+        for j in range(3):
+            e2ij = 0.0
+            if i < 2:
+                e2ij += (s[i, 2] * m[j, 2] + m[i, 2] * s[j, 2] - s[2, 2] * m[i, j]
+                         - m[2, 2] * s[i, j])
+            if j < 2:
+                e2ij += (s[j, 2] * m[i, 2] + m[j, 2] * s[i, 2] - s[2, 2] * m[j, i]
+                         - m[2, 2] * s[j, i])
+            p[i, j] = (s[i, j] + m[i, j] + 0.25 * sign[i] * sign[j] * inner[perm[i], perm[j]]
+                       + e2ij / 12.0)
+    # target block: S_ww + M_ww + M_thth (JJ S_ww JJ^T - S_ww), (J A J^T) = [[a11, -a10],
+    # [-a01, a00]] per 2 x 2 block
+    for bi in (3, 5):
+        for bj in (3, 5):
+            a00, a01 = s[bi, bj], s[bi, bj + 1]
+            a10, a11 = s[bi + 1, bj], s[bi + 1, bj + 1]
+            p[bi, bj] = a00 + m[bi, bj] + mth * (a11 - a00)
+            p[bi, bj + 1] = a01 + m[bi, bj + 1] + mth * (-a10 - a01)
+            p[bi + 1, bj] = a10 + m[bi + 1, bj] + mth * (-a01 - a10)
+            p[bi + 1, bj + 1] = a11 + m[bi + 1, bj + 1] + mth * (a00 - a11)
+    # cross block
+    cpx, cpy, cth = m[0, 2], m[1, 2], m[2, 2]
+    for j in range(3, 7):
+        jp = j + 1 if j in (3, 5) else j - 1  # the other column of j's (x, y) pair
+        a0p = -cth * s[1, jp] + cpy * s[2, jp]
+        a1p = cth * s[0, jp] - cpx * s[2, jp]
+        # (ad) JJ^T: column pair (a, b) -> (-b, a)
+        if j in (3, 5):
+            adj0, adj1 = -a0p, -a1p
+        else:
+            adj0, adj1 = a0p, a1p
+        em0 = -cth * s[0, j] + cpx * s[2, j]
+        em1 = -cth * s[1, j] + cpy * s[2, j]
+        ea0 = -s[2, 2] * m[0, j] + s[0, 2] * m[2, j]
+        ea1 = -s[2, 2] * m[1, j] + s[1, 2] * m[2, j]
+        p[0, j] = (s[0, j] + m[0, j] - 0.5 * mth * s[0, j] + 0.5 * adj0 + em0 / 12.0
+                   + ea0 / 12.0)
+        p[1, j] = (s[1, j] + m[1, j] - 0.5 * mth * s[1, j] + 0.5 * adj1 + em1 / 12.0
+                   + ea1 / 12.0)
+        p[2, j] = s[2, j] + m[2, j] - 0.5 * mth * s[2, j]
+    for i in range(3):
+        for j in range(3, 7):
+            p[j, i] = p[i, j]
+    q = buf[dst]
+    finite = True
+    for i in range(7):
+        for j in range(7):
+            v = 0.5 * (p[i, j] + p[j, i])
+            q[7 * i + j] = v
+            if not math.isfinite(v):
+                finite = False
+    return finite
