@@ -160,6 +160,32 @@ def test_the_compiled_predict_is_the_numpy_one():
         assert a.covariance_finite()
 
 
+def test_the_compiled_update_is_the_numpy_one():
+    a, b = _estimator(), _estimator()
+    rng = np.random.default_rng(9)
+    accepted = 0
+    for trial in range(30):
+        x = X_HAT + rng.normal(size=7) * [3, 3, 3, 3, 3, 1, 1]
+        p = _covariance(trial) * 0.05
+        d = x[3:5] - x[:2]
+        spread = 0.05 if trial % 3 else 3.0  # a third far outside the gate
+        obs = Observation(range_m=float(np.hypot(*d) + spread * rng.normal()),
+                          bearing_rad=float(math.atan2(d[1], d[0]) - x[2]
+                                            + spread * rng.normal()), landmark=None)
+        for e in (a, b):
+            e._f.x[:] = x
+            e._f.P = p
+        oka, nisa = a.update(obs)
+        okb, nisb = b.update_numpy(obs)
+        assert oka == okb and nisa == pytest.approx(nisb, rel=1e-10)
+        accepted += oka
+        assert a._f.x == pytest.approx(b._f.x, rel=1e-12, abs=1e-12)
+        pa, pb = np.array(a._f.P), np.array(b._f.P)
+        assert np.max(np.abs(pa - pb)) <= 1e-12 * np.max(np.abs(pb))
+        assert a.n_accepted == b.n_accepted and a.n_rejected == b.n_rejected
+    assert 5 <= accepted <= 25  # both branches of the gate were taken
+
+
 def test_the_observation_sees_the_target_block_only_and_its_jacobian():
     e = _estimator()
     e._f.x[:] = X_HAT

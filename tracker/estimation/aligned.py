@@ -379,12 +379,34 @@ class AlignedEstimator(InvariantEstimator):
                         0.5 * float(np.sum(bb * bb.T)))
 
     def update(self, obs) -> tuple[bool, float]:
-        """Gate and apply one observation of the target; (accepted, NIS before it)."""
+        """Gate and apply one observation of the target; (accepted, NIS before it).
+        :meth:`update_numpy` compiled (:func:`tracker.estimation.kernels.aligned_update`)."""
+        if obs.landmark is not None:
+            raise ValueError("the aligned chart has no landmarks")
+        f = self._f
+        dst = f._next  # (taken only if the observation is accepted)
+        if dst == f._buf.shape[0]:
+            f._grow()
+        ok, nis = kernels.aligned_update(f.x, f._buf, f._row, dst, self._update_cfg,
+                                         obs.range_m, obs.bearing_rad)
+        if ok:
+            f._next = dst + 1
+            f._row = f._post_row = dst
+            f._p_array = None
+        return self._count(ok, nis, obs)
+
+    def update_numpy(self, obs) -> tuple[bool, float]:
+        """:meth:`update` in numpy (the reference the compiled one is checked against):
+        h, H and Gelb's terms (:meth:`_measurement`), then :meth:`AlignedEKF.update_aligned`."""
         hx0, hx1, (m0, m1, e00, e01, e11) = self._measurement(
             None if obs.landmark is None else self._landmarks[obs.landmark])
         y = np.array([obs.range_m - (hx0 + m0), wrap_angle(obs.bearing_rad - (hx1 + m1))])
         extra = self._R + np.array([[e00, e01], [e01, e11]])
         ok, nis = self._f.update_aligned(y, self._ht.T, extra, self.gate)
+        return self._count(ok, nis, obs)
+
+    def _count(self, ok: bool, nis: float, obs) -> tuple[bool, float]:
+        """The counters, and a track restart after too many rejections in a row."""
         if ok:
             self.n_accepted += 1
             self._consecutive_rejections = 0

@@ -599,3 +599,85 @@ def aligned_predict(x, buf, src: int, dst: int, cfg, d_left_m: float, d_right_m:
             if not math.isfinite(v):
                 finite = False
     return finite
+
+
+@_jit
+def aligned_update(x, buf, src: int, dst: int, cfg, range_m: float, bearing_rad: float):
+    """The aligned chart's update of one robot-frame observation of the target:
+    ``AlignedEstimator.update_numpy`` compiled (h, H on w_T, Gelb's second-order terms,
+    the gate, K, P - K S K^T, the retraction and its reset). ``cfg`` = (R_rr, R_bb, gate,
+    -). Writes ``buf[dst]`` and moves ``x`` only if accepted; returns (accepted, NIS)."""
+    r_rr, r_bb, gate = cfg[0], cfg[1], cfg[2]
+    p = buf[src].reshape(7, 7)
+    dx, dy = x[3] - x[0], x[4] - x[1]
+    r2 = dx * dx + dy * dy
+    r = math.sqrt(r2)
+    hb_ = wrap_angle(math.atan2(dy, dx) - x[2])
+    # H on w_T: range (dx, dy) / r, bearing (-dy, dx) / r^2
+    h00, h01, h10, h11 = dx / r, dy / r, -dy / r2, dx / r2
+    w00, w01, w11 = p[3, 3], p[3, 4], p[4, 4]
+    r3, r4 = r2 * r, r2 * r2
+    # Hessians in d: range (I - u u^T) / r, bearing
+    ra, rb, rc = dy * dy / r3, -dx * dy / r3, dx * dx / r3
+    ba, bb, bc = 2 * dx * dy / r4, (dy * dy - dx * dx) / r4, -2 * dx * dy / r4
+    # A = Hr Pw, B = Hb Pw (2 x 2)
+    a00, a01 = ra * w00 + rb * w01, ra * w01 + rb * w11
+    a10, a11 = rb * w00 + rc * w01, rb * w01 + rc * w11
+    b00, b01 = ba * w00 + bb * w01, ba * w01 + bb * w11
+    b10, b11 = bb * w00 + bc * w01, bb * w01 + bc * w11
+    m0, m1 = 0.5 * (a00 + a11), 0.5 * (b00 + b11)
+    e00 = 0.5 * (a00 * a00 + a01 * a10 + a10 * a01 + a11 * a11)
+    e01 = 0.5 * (a00 * b00 + a01 * b10 + a10 * b01 + a11 * b11)
+    e11 = 0.5 * (b00 * b00 + b01 * b10 + b10 * b01 + b11 * b11)
+    y0 = range_m - (r + m0)
+    y1 = wrap_angle(bearing_rad - (hb_ + m1))
+    # M = P H^T (7 x 2), S = H M + R + E
+    mm = np.empty((7, 2))
+    for i in range(7):
+        mm[i, 0] = p[i, 3] * h00 + p[i, 4] * h01
+        mm[i, 1] = p[i, 3] * h10 + p[i, 4] * h11
+    s00 = h00 * mm[3, 0] + h01 * mm[4, 0] + r_rr + e00
+    s01 = h00 * mm[3, 1] + h01 * mm[4, 1] + e01
+    s11 = h10 * mm[3, 1] + h11 * mm[4, 1] + r_bb + e11
+    det = s00 * s11 - s01 * s01
+    i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+    nis = y0 * (i00 * y0 + i01 * y1) + y1 * (i01 * y0 + i11 * y1)
+    if not nis <= gate:
+        return False, nis
+    k = np.empty((7, 2))
+    for i in range(7):
+        k[i, 0] = mm[i, 0] * i00 + mm[i, 1] * i01
+        k[i, 1] = mm[i, 0] * i01 + mm[i, 1] * i11
+    post = np.empty((7, 7))
+    for i in range(7):
+        for j in range(7):
+            # P - K S K^T = P - M K^T (K S = M)
+            post[i, j] = p[i, j] - (mm[i, 0] * k[j, 0] + mm[i, 1] * k[j, 1])
+    d = np.empty(7)
+    for i in range(7):
+        d[i] = k[i, 0] * y0 + k[i, 1] * y1
+    # the retraction: robot exp(d_r) X_hat, target turned with the heading correction
+    dth = d[2]
+    c, s = math.cos(dth), math.sin(dth)
+    va, vb = v_matrix(dth)
+    px, py = x[0], x[1]
+    x0 = c * px - s * py + va * d[0] - vb * d[1]
+    x1 = s * px + c * py + vb * d[0] + va * d[1]
+    rx, ry = x[3] - px + d[3], x[4] - py + d[4]
+    vx, vy = x[5] + d[5], x[6] + d[6]
+    x[0], x[1] = x0, x1
+    x[2] = wrap_angle(x[2] + dth)
+    x[3], x[4] = x0 + c * rx - s * ry, x1 + s * rx + c * ry
+    x[5], x[6] = c * vx - s * vy, s * vx + c * vy
+    # the reset: G turns each w pair by d_th
+    g = np.eye(7)
+    for ix in (3, 5):
+        g[ix, ix], g[ix, ix + 1] = c, -s
+        g[ix + 1, ix], g[ix + 1, ix + 1] = s, c
+    tmp = g @ post
+    out = tmp @ g.T
+    q = buf[dst]
+    for i in range(7):
+        for j in range(7):
+            q[7 * i + j] = 0.5 * (out[i, j] + out[j, i])
+    return True, nis
