@@ -49,8 +49,8 @@ not that of chi2(d) (non-Gaussian errors give 2.5-4x its variance). The test the
    evaluates the variance under H0. With the run's own spread s instead
    ((m - d) / (s / sqrt(n_eff)), the plain t-test) a run that happens to sit low
    gets a small spread and a confident "pessimistic", an optimistic run a large one and
-   no verdict: on pure dead reckoning it called 9 % of honest runs pessimistic, and
-   none of the plain EKF's inconsistent runs optimistic.
+   no verdict: on pure dead reckoning it called 17.5 % of honest runs pessimistic, and
+   1.5 % of the plain EKF's inconsistent runs optimistic.
 
 Verdict: "honest" when p >= 1 - probability, else "optimistic" (NEES above d: the
 covariance is too small) or "pessimistic". The assumption, in one sentence, is
@@ -62,16 +62,16 @@ on 200 seeded runs each (share of runs *not* called honest):
 =========================  =======  ============  =============  =====  =========
 honest runs                verdict  own-spread t  batch means 4  ... 10  chi2 band
 =========================  =======  ============  =============  =====  =========
-Kalman, dead reckoning     0.05     0.09          0.345          0.555  0.95
-Kalman, observed           0.025    0.045         0.065          0.08   0.71
-plain EKF, landmarks       0.015    0.01          0.28           0.47   0.94
-invariant EKF, issue 14    0.065    0.135         0.365          0.645  0.96
+Kalman, dead reckoning     0.05     0.175         0.345          0.555  0.95
+Kalman, observed           0.025    0.05          0.065          0.08   0.71
+plain EKF, landmarks       0.015    0.04          0.28           0.47   0.94
+invariant EKF, issue 14    0.06     0.215         0.375          0.63   0.98
 =========================  =======  ============  =============  =====  =========
 
 (the last: issue 14's inconsistent configuration, robot-frame bearings, no landmarks,
-40 s, run with the consistent filter), and on the plain EKF in that configuration the
-share called optimistic is 0.835 (verdict; 0.70 with n_eff - 1 degrees of freedom),
-0.00 (own-spread t), 0.065 and 0.69 (batch means). Adjacent batch means of a random
+40 s, run with the consistent filter, in its aligned chart), and on the plain EKF in
+that configuration the share called optimistic is 0.835 (verdict; 0.70 with n_eff - 1
+degrees of freedom), 0.015 (own-spread t), 0.065 and 0.69 (batch means). Adjacent batch means of a random
 walk's NEES stay correlated whatever the batch length, and few batches leave the spread
 itself too uncertain to reject anything. Two more powerful variants were measured and
 not taken, because they call too many honest runs inconsistent: tau and tau_spread from
