@@ -281,8 +281,10 @@ class EstimationConfig:
     filter: str = _f(
         "invariant_ekf",
         "'invariant_ekf': right-invariant EKF with second-order odometry propagation "
-        "(consistent: tracker.estimation.invariant); 'ekf': the plain joint EKF (the seed's "
-        "kind, kept for side-by-side studies)", choices=("invariant_ekf", "ekf"))
+        "(consistent: tracker.estimation.invariant; with robot-frame bearings to a cv target "
+        "and no landmarks its target errors are taken in the robot's axes: "
+        "tracker.estimation.aligned); 'ekf': the plain joint EKF (the seed's kind, kept for "
+        "side-by-side studies)", choices=("invariant_ekf", "ekf"))
 
     #: State dimension of the robot block of the filter: x, y, theta.
     ROBOT_STATE_DIM = 3

@@ -88,7 +88,8 @@ def _turn_pairs(a: np.ndarray, c: float, s: float) -> None:
 
 class AlignedEKF(RightInvariantEKF):
     """The right-invariant filter with the target block in the robot's estimated axes:
-    its own update, retraction and reset (module docstring), in numpy."""
+    its own update, retraction and reset (module docstring), in numpy (the reference of
+    :func:`tracker.estimation.kernels.aligned_update`, which the estimator calls)."""
 
     def retract(self, delta) -> None:
         """Robot: X_hat <- exp(delta_r) X_hat; target: d_hat <- R(d_th) (d_hat + d_w),
