@@ -16,6 +16,12 @@ rounds so machine load hits them alike, best round of each reported:
   runner     tracker.core.runner.run(scenario, backend): the full closed loop (guidance,
              odometry, EKF, sensing, the trajectory table).
 
+Then, in the same rounds, the runner's Python alone: the same run with MuJoCo's step
+replaced by writing the recorded state of each control step back into data (qpos, qvel,
+act, sensors, forces), less that copying's own time, in microseconds per control step. It
+follows the recorded run exactly and has no physics to share the machine's noise with, so
+it resolves a change of a few microseconds that the ratios above, under load, do not.
+
 Rates are physics steps per CPU second of this process; ratios are closed-loop /
 raw (issue 12: at least 0.7, goal 0.8).
 The runner line also gives the real-time factor (simulated seconds per
@@ -51,7 +57,7 @@ class _Recording(MujocoBackend):
 
     def __init__(self, *args):
         super().__init__(*args)
-        self.commands, self.controls, self.activations = [], [], []
+        self.commands, self.controls, self.activations, self.states = [], [], [], []
 
     def _carry_integrals(self, reference):
         activations, rates = super()._carry_integrals(reference)
@@ -61,7 +67,50 @@ class _Recording(MujocoBackend):
 
     def step(self, command):
         self.commands.append(command)
-        return super().step(command)
+        out = super().step(command)
+        d = self.data
+        self.states.append(tuple(a.copy() for a in (d.qpos, d.qvel, d.act, d.sensordata,
+                                                    d.actuator_force)))
+        return out
+
+
+class _Replay(MujocoBackend):
+    """A MujocoBackend whose physics steps write the recorded states back instead."""
+
+    def __init__(self, scenario, rng, states):
+        super().__init__(scenario, rng)
+        self._states, self._next = states, 0
+        self._mj_step = self._replay_step
+
+    def reset(self):
+        self._next = 0
+        return super().reset()
+
+    def _replay_step(self):
+        _write(self, self._states[self._next])
+        self._next += 1
+
+
+def _write(backend: MujocoBackend, state) -> None:
+    q, v, act, sensors, force = state
+    backend._qpos[:], backend._qvel[:], backend._act[:] = q, v, act
+    backend._sensordata[:], backend._force[:] = sensors, force
+
+
+def python_alone_us(scenario: scenario_mod.Scenario, backend: _Replay) -> float:
+    """The runner over the replay, less the replay's copying, per control step (us)."""
+    step = mujoco.mj_step  # (a backend that calls mujoco.mj_step itself replays too)
+    mujoco.mj_step = lambda model, data, nstep=1: backend._replay_step()
+    try:
+        t0 = CLOCK()
+        runner.run(scenario, backend)
+        t1 = CLOCK()
+    finally:
+        mujoco.mj_step = step
+    for state in backend._states:
+        _write(backend, state)
+    t2 = CLOCK()
+    return ((t1 - t0) - (t2 - t1)) / len(backend._states) * 1e6
 
 
 def raw_rate(model: mujoco.MjModel, controls: np.ndarray, activations: np.ndarray,
@@ -107,7 +156,8 @@ def main(argv: list[str] | None = None) -> None:
     controls, activations = np.array(recorder.controls), np.array(recorder.activations)
     backend = MujocoBackend(scenario, np.random.default_rng(scenario.seed))
     n_sub = scenario.physics_steps_per_control
-    raw, raw_n, closed, full, rtf = [], [], [], [], []
+    replay = _Replay(scenario, np.random.default_rng(scenario.seed), recorder.states)
+    raw, raw_n, closed, full, rtf, alone = [], [], [], [], [], []
     for _ in range(args.rounds):
         raw.append(raw_rate(backend.model, controls, activations, n_sub))
         raw_n.append(raw_rate(backend.model, controls, activations, n_sub, one_call=True))
@@ -115,6 +165,7 @@ def main(argv: list[str] | None = None) -> None:
         rate, factor = runner_rate(scenario, backend)
         full.append(rate)
         rtf.append(factor)
+        alone.append(python_alone_us(scenario, replay))
     best_raw = max(raw)
     m = backend.model
     print(f"{scenario.name}: nq={m.nq} nv={m.nv} nu={m.nu}, timestep {m.opt.timestep} s, "
@@ -125,6 +176,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"backend closed loop  {max(closed):10.0f} steps/s   ratio {max(closed) / best_raw:.2f}")
     print(f"runner closed loop   {max(full):10.0f} steps/s   ratio {max(full) / best_raw:.2f}"
           f"   real-time factor {max(rtf):.1f}x")
+    print(f"runner Python alone  {min(alone):10.1f} us per control step (MuJoCo replayed; "
+          f"physics {n_sub / best_raw * 1e6:.1f} us at the raw rate)")
 
 
 if __name__ == "__main__":

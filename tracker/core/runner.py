@@ -89,20 +89,39 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
     qpos = [s0.qpos] if s0.qpos is not None else None
     n_physics, failure, captured_at = 0, None, None
     target_twist, step = maneuver.twist(0.0), s0
-    _observe(0, s0, sensor, landmarks, estimator, rec, hook)
+    if sensor.due(0):
+        _observe(0, s0, sensor, landmarks, estimator, rec, hook)
     rec.state(0, s0, odo, target_twist)
+
+    # The loop's constants, read once: a control step of the physics world has ~80 us of
+    # MuJoCo, and each lookup through scenario, world or a frozen dataclass costs as much
+    # as a line of the arithmetic (issue 12 wants the loop's Python within ~20 us).
+    max_wheel = world.max_wheel_speed_radps
+    how = (_ON_ESTIMATE if estimator is not None and scenario.estimation.guidance_uses_estimate
+           else _SEED_GOAL if scenario.sim.integrator == "seed" else _ON_TRUTH)
+    stop_on_collision, stop_on_capture = scenario.sim.stop_on_collision, scenario.sim.stop_on_capture
+    capture_radius_m = scenario.sim.capture_radius_m
+    # The target's wheel speeds are recomputed only when its twist's floats are other
+    # objects than last step's (the same objects are the same bits: a straight or
+    # circling target's maneuver hands the same two floats every step).
+    target_v = target_omega = target_wheels = None
 
     for k in range(n_steps):
         if stop is not None and stop.reason is not None:
             failure = f"t = {k * dt:.3f} s: {stop.reason}"
             break
-        target_twist = steer_clear(step.target, maneuver.twist(k * dt), shapes,
-                                   grow_m=target_grow_m, control_dt_s=dt)
-        twist = _guide(scenario, guidance, estimator, step, target_twist, rec, k)
+        target_twist = maneuver.twist(k * dt)
+        if shapes:
+            target_twist = steer_clear(step.target, target_twist, shapes, grow_m=target_grow_m,
+                                       control_dt_s=dt)
+        twist = _guide(how, guidance, estimator, step, target_twist, rec, k, dt)
         wheels = twist_to_wheel_speeds(twist, wheel_radius_m=r_w, wheelbase_m=base,
-                                       max_wheel_speed_radps=world.max_wheel_speed_radps)
-        target_wheels = twist_to_wheel_speeds(target_twist, wheel_radius_m=r_w, wheelbase_m=base,
-                                              max_wheel_speed_radps=world.max_wheel_speed_radps)
+                                       max_wheel_speed_radps=max_wheel)
+        if target_twist.v_mps is not target_v or target_twist.omega_radps is not target_omega:
+            target_v, target_omega = target_twist.v_mps, target_twist.omega_radps
+            target_wheels = twist_to_wheel_speeds(target_twist, wheel_radius_m=r_w,
+                                                  wheelbase_m=base,
+                                                  max_wheel_speed_radps=max_wheel)
         rec.decision(k, twist, wheels, guidance.mode, guidance.c_rad)
         before = step
         try:
@@ -119,15 +138,16 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
             estimator.predict(d_left, d_right, scale)
             if not estimator.covariance_finite():
                 failure = f"t = {i * dt:.3f} s: the filter's covariance is no longer finite"
-        _observe(i, step, sensor, landmarks, estimator, rec, hook)
+        if sensor.due(i):  # (checked here: 4 rows in 5 have no observation at 10 Hz)
+            _observe(i, step, sensor, landmarks, estimator, rec, hook)
         rec.state(i, step, odo, target_twist)
         if qpos is not None:
             qpos.append(step.qpos)
-        if failure is not None or (step.collided and scenario.sim.stop_on_collision):
+        if failure is not None or (stop_on_collision and step.collided):
             break
         if captured_at is None:
-            captured_at = _capture_time(before, step, k, scenario.sim.capture_radius_m, dt)
-            if captured_at is not None and scenario.sim.stop_on_capture:
+            captured_at = _capture_time(before, step, k, capture_radius_m, dt)
+            if captured_at is not None and stop_on_capture:
                 break
 
     wall = time.perf_counter() - t_wall0
@@ -174,10 +194,15 @@ def _cartesian_cov(estimator) -> np.ndarray:
     return estimator.P if to_cartesian is None else to_cartesian()
 
 
-def _guide(scenario: Scenario, guidance: Guidance, estimator, step: BackendStep, target_twist,
-           rec: Recorder, k: int):
+# How :func:`_guide` steers: on the filter's estimate, on the truth after moving the
+# goal first (the seed's order), or on the truth of row k.
+_ON_ESTIMATE, _SEED_GOAL, _ON_TRUTH = 0, 1, 2
+
+
+def _guide(how: int, guidance: Guidance, estimator, step: BackendStep, target_twist,
+           rec: Recorder, k: int, dt: float):
     """The twist guidance commands at row k, on the estimate or on the truth."""
-    if estimator is not None and scenario.estimation.guidance_uses_estimate:
+    if how == _ON_ESTIMATE:
         x = estimator.x
         robot = Pose2D(float(x[0]), float(x[1]), float(x[2]))
         rng_m, psi = kinematics.line_of_sight(robot, Pose2D(float(x[3]), float(x[4]), 0.0))
@@ -186,15 +211,14 @@ def _guide(scenario: Scenario, guidance: Guidance, estimator, step: BackendStep,
         pos_cov = (float(p[0, 0]), float(p[0, 1]), float(p[1, 1]))  # avoidance grows by it
     else:
         robot, target, pos_cov = step.robot, step.target, None
-        th_t = target.theta_rad
-        if scenario.sim.integrator == "seed":
+        if how == _SEED_GOAL:
             # The seed moves the goal first and aims at where it now is.
-            target = kinematics.integrate_euler(target, target_twist, scenario.sim.control_dt_s)
-            th_t = target.theta_rad
+            target = kinematics.integrate_euler(target, target_twist, dt)
             rng_m, psi = kinematics.line_of_sight(robot, target)
         else:
             rng_m, psi = rec.line_of_sight(k)  # row k already holds the true line of sight
-        target_vel = (target_twist.v_mps * math.cos(th_t), target_twist.v_mps * math.sin(th_t))
+        th_t, v_t = target.theta_rad, target_twist.v_mps
+        target_vel = (v_t * math.cos(th_t), v_t * math.sin(th_t))
     return guidance.command(robot_theta_rad=robot.theta_rad, range_m=rng_m, psi_rad=psi,
                             target_vel_mps=target_vel, robot_x_m=robot.x_m,
                             robot_y_m=robot.y_m, robot_pos_cov_m2=pos_cov)
@@ -202,12 +226,11 @@ def _guide(scenario: Scenario, guidance: Guidance, estimator, step: BackendStep,
 
 def _observe(i: int, s: BackendStep, sensor: RangeBearingSensor, landmarks, estimator,
              rec: Recorder, hook) -> None:
-    """The sensor's observations at row i (target, then landmarks), into the filter.
+    """The sensor's observations at row i (target, then landmarks), into the filter; the
+    caller has checked that the sensor is due.
 
     Landmarks are measured with or without a filter, so the sensor's random stream is the
     same either way."""
-    if not sensor.due(i):
-        return
     obs = sensor.measure(s.robot, s.target.x_m, s.target.y_m)
     if obs is not None:
         if estimator is None:

@@ -103,14 +103,15 @@ class Guidance:
             ``reference = "initial"`` (it is theta_R(0)).
         """
         psi_u = self.unwrap(psi_rad)
-        if self._cfg.law == "pursuit":
+        cfg = self._cfg
+        if cfg.law == "pursuit":
             return psi_u
-        if self._cfg.reference == "initial":
+        if cfg.reference == "initial":
             if self._initial is None:
                 self._initial = (robot_theta_rad, psi_u)
             theta0, psi0 = self._initial
-            return theta0 + self._cfg.N * (psi_u - psi0) + self._cfg.c_rad
-        return self._cfg.N * psi_u + self._cfg.c_rad
+            return theta0 + cfg.N * (psi_u - psi0) + cfg.c_rad
+        return cfg.N * psi_u + cfg.c_rad
 
     def command(self, *, robot_theta_rad: float, range_m: float, psi_rad: float,
                 target_vel_mps: tuple[float, float], robot_x_m: float = 0.0,
@@ -131,12 +132,13 @@ class Guidance:
             xx, xy, yy = robot_pos_cov_m2
             lam = 0.5 * (xx + yy) + math.sqrt(0.25 * (xx - yy) ** 2 + xy * xy)
             self.grow_m = self._grow_m + self._ellipse_k * math.sqrt(max(lam, 0.0))
-        v, dt, w_max = self._v, self._dt, self._w_max
-        c_track = 0.0 if self._cfg.law == "pursuit" else self._cfg.c_rad
-        if self._cfg.law == "rate":
+        v, dt, w_max, cfg = self._v, self._dt, self._w_max, self._cfg
+        law = cfg.law
+        c_track = 0.0 if law == "pursuit" else cfg.c_rad
+        if law == "rate":
             self.unwrap(psi_rad)
             robot_vel = (v * math.cos(robot_theta_rad), v * math.sin(robot_theta_rad))
-            omega = self._cfg.N * los_rate(range_m, psi_rad, robot_vel, target_vel_mps)
+            omega = cfg.N * los_rate(range_m, psi_rad, robot_vel, target_vel_mps)
             omega = min(w_max, max(-w_max, omega))
             course = robot_theta_rad + omega * dt
         else:

@@ -76,7 +76,8 @@ class EncoderModel:
         travel, (k_left, k_right) = self._travel_m, self._k
         travel[0] += true_left_m + n_left * math.sqrt(k_left * abs(true_left_m))
         travel[1] += true_right_m + n_right * math.sqrt(k_right * abs(true_right_m))
-        return self.ticks()
+        per_tick = self._metres_per_tick  # :meth:`ticks`, written out (once a control step)
+        return round(travel[0] / per_tick), round(travel[1] / per_tick)
 
     def ticks(self) -> tuple[int, int]:
         return (round(self._travel_m[0] / self._metres_per_tick),

@@ -38,6 +38,7 @@ asked for (``tracker.core.runner.make_backend``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 
@@ -502,9 +503,25 @@ class MujocoBackend:
         self._dofs = tuple(w[1] for w in wheels)
         self._qpos_adr = tuple(w[2] for w in wheels)
         self._command_slot = tuple(w[3] for w in wheels)
+        # (actuator, qpos address, dof) per wheel; the command in actuator order is the
+        # command's own order when the slots are 0..3 (the models this module builds).
+        self._wheels = tuple((i, w[2], w[1]) for i, w in enumerate(wheels))
+        self._slots_in_order = self._command_slot == tuple(range(len(wheels)))
         self._kp, self._ki = gains.kp_Nms_per_rad, gains.ki_Nm_per_rad
         self._limit = gains.torque_limit_Nm
         self._period = float(m.opt.timestep)
+        # What a control step's Python reads, as tuples unpacked once a step: an
+        # attribute lookup (and a frozen dataclass's field) costs about as much as the
+        # arithmetic it feeds, and a control step has only ~20 us of Python beside
+        # ~80 us of MuJoCo to keep within issue 12's 0.8.
+        self._pi = (self._kp, self._ki, self._limit, self._kp / self._ki, self._period)
+        t = self._target
+        self._layout = (
+            r.qpos_root, r.dof_root, t.qpos_root, r.gyro, r.wheel_speed[0], r.wheel_speed[1],
+            r.hub_velocity[0], r.hub_velocity[1], r.actuators[0], r.actuators[1],
+            *self.true_wheel_radii_m)
+        self._encoder_layout = (*r.encoders, self.wheel_radius_m)
+        self._mj_step = functools.partial(mujoco.mj_step, m, d, self._n_sub)
         self._encoders = EncoderModel(
             wheel_radius_m=self.wheel_radius_m, ticks_per_rev=scenario.odometry.ticks_per_rev,
             k_left_m=scenario.odometry.k_left_m, k_right_m=scenario.odometry.k_right_m,
@@ -542,21 +559,20 @@ class MujocoBackend:
         return self._report(0, 0, 0, self._sensordata.tolist())
 
     def step(self, command: WheelCommand) -> BackendStep:
-        m, d = self.model, self.data
-        c = (command.robot.left_radps, command.robot.right_radps,
-             command.target.left_radps, command.target.right_radps)
-        reference = [c[k] for k in self._command_slot]
+        robot, target = command.robot, command.target
+        c = (robot.left_radps, robot.right_radps, target.left_radps, target.right_radps)
+        reference = c if self._slots_in_order else tuple(c[k] for k in self._command_slot)
         self._act[:], self._ctrl[:] = self._carry_integrals(reference)
-        mujoco.mj_step(m, d, self._n_sub)
+        self._mj_step()
         self._control_steps += 1
-        self._check()
+        if any(self._warnings.tolist()):
+            self._check()
         sensors = self._sensordata.tolist()
-        ids = self._robot
-        angle = (sensors[ids.encoders[0]], sensors[ids.encoders[1]])
-        r = self.wheel_radius_m
-        left, right = self._encoders.advance((angle[0] - self._wheel_angle[0]) * r,
-                                             (angle[1] - self._wheel_angle[1]) * r)
-        self._wheel_angle = list(angle)
+        enc_l, enc_r, r = self._encoder_layout
+        angle_l, angle_r = sensors[enc_l], sensors[enc_r]
+        last_l, last_r = self._wheel_angle
+        left, right = self._encoders.advance((angle_l - last_l) * r, (angle_r - last_r) * r)
+        self._wheel_angle = (angle_l, angle_r)
         return self._report(left, right, self._n_sub, sensors)
 
     # -- internals ------------------------------------------------------------------
@@ -583,18 +599,16 @@ class MujocoBackend:
           The four activations (rad) for ``data.act`` and rates (rad/s) for ``data.ctrl``.
         """
         q, v, act = self._qpos.tolist(), self._qvel.tolist(), self._act.tolist()
-        kp, ki, lim = self._kp, self._ki, self._limit
-        ratio = kp / ki
-        old, integral, period = self._reference, self._integral, self._period
+        kp, ki, lim, ratio, period = self._pi
+        old, integral = self._reference, self._integral
         out, rates = [], []
-        for i, (qa, dof, target) in enumerate(zip(self._qpos_adr, self._dofs, reference,
-                                                  strict=True)):
-            angle, speed = q[qa], v[dof]
+        for i, qa, dof in self._wheels:
+            angle, speed, target, before = q[qa], v[dof], reference[i], old[i]
             e = target - speed
             # The integral the state holds, with the last physics step's error
             # period * (old - w) taken under the new target, as the sampled PI
             # integrates the error of the step it computes.
-            candidate = act[i] - angle - ratio * old[i] + period * (target - old[i])
+            candidate = act[i] - angle - ratio * before + period * (target - before)
             u = kp * e + ki * candidate
             if (u > lim and e > 0.0) or (u < -lim and e < 0.0):
                 rates.append(speed)
@@ -610,6 +624,8 @@ class MujocoBackend:
 
         MuJoCo checks qpos, qvel and qacc itself (NaN, or beyond 1e10) and, when they
         are bad, warns and resets the state: so any warning means the run diverged.
+        :meth:`step` calls this only when a warning count is non-zero (one ``tolist``
+        of the eight counters a step; the message is built only then).
         """
         d = self.data
         if any(self._warnings.tolist()):
@@ -621,23 +637,17 @@ class MujocoBackend:
                 f"warned {', '.join(raised)}; timestep {self.model.opt.timestep} s, torque "
                 f"limit {self.pi_design.plant.torque_limit_Nm} N m")
 
-    @staticmethod
-    def _pose(q: list[float], ids: _RobotIds) -> Pose2D:
-        a = ids.qpos_root
-        return Pose2D(q[a], q[a + 1], yaw_from_quat(q[a + 3], q[a + 4], q[a + 5], q[a + 6]))
-
     def _report(self, left_ticks: int, right_ticks: int, n_steps: int,
                 sensors: list[float]) -> BackendStep:
         # Plain lists, read once a control step: indexing numpy arrays one scalar at a
         # time costs more than this. The step record is built once, positionally (a
         # frozen dataclass's keyword call costs more), with the collision flags in it.
         q, v, force = self._qpos.tolist(), self._qvel.tolist(), self._force.tolist()
-        ids = self._robot
-        r_left, r_right = self.true_wheel_radii_m
-        hub_l, hub_r = ids.hub_velocity
-        roll_rate = sensors[ids.gyro]  # chassis x, rad/s (the hub sites share its frame)
+        (a, dof, a_t, gyro, wheel_l, wheel_r, hub_l, hub_r, act_l, act_r, r_left,
+         r_right) = self._layout
+        roll_rate = sensors[gyro]  # chassis x, rad/s (the hub sites share its frame)
         # Sensor pairs of one instant: jointvel and the hub's velocimeter (body x, y).
-        speed_l, speed_r = sensors[ids.wheel_speed[0]], sensors[ids.wheel_speed[1]]
+        speed_l, speed_r = sensors[wheel_l], sensors[wheel_r]
         long_l, lat_l, long_r, lat_r = (sensors[hub_l], sensors[hub_l + 1], sensors[hub_r],
                                         sensors[hub_r + 1])
         rim = speed_l * r_left
@@ -650,16 +660,16 @@ class MujocoBackend:
         v_lat = 0.5 * (lat_l + lat_r)
         sideslip = (0.0 if math.hypot(v_long, v_lat) < SIDESLIP_SPEED_FLOOR_MPS
                     else math.atan2(v_lat, abs(v_long)))
-        a = ids.qpos_root
-        theta = yaw_from_quat(q[a + 3], q[a + 4], q[a + 5], q[a + 6])
-        vx, vy = v[ids.dof_root], v[ids.dof_root + 1]  # world frame
+        theta = yaw_from_quat(*q[a + 3:a + 7])
+        vx, vy = v[dof], v[dof + 1]  # world frame
         lateral = -vx * math.sin(theta) + vy * math.cos(theta)
         hits = (self._obstacle_contacts() if self._has_obstacles and n_steps
                 else (False, False))
         return BackendStep(
-            Pose2D(q[a], q[a + 1], theta), self._pose(q, self._target),
-            left_ticks, right_ticks, sensors[ids.gyro + 2],
+            Pose2D(q[a], q[a + 1], theta),
+            Pose2D(q[a_t], q[a_t + 1], yaw_from_quat(*q[a_t + 3:a_t + 7])),
+            left_ticks, right_ticks, sensors[gyro + 2],
             min(1.0, max(-1.0, slip_l)), min(1.0, max(-1.0, slip_r)),
-            force[ids.actuators[0]], force[ids.actuators[1]], speed_l, speed_r,
+            force[act_l], force[act_r], speed_l, speed_r,
             n_steps, self._qpos.copy(), lateral,
             lat_l + roll_rate * r_left, lat_r + roll_rate * r_right, sideslip, *hits)
