@@ -285,3 +285,20 @@ def test_a_track_restart_takes_the_sensor_alone():
     assert p[:3, :3] == pytest.approx(_covariance(3)[:3, :3])
     q = _body(e._f.x[2], e._f.x[3:5] - e._f.x[:2])
     assert q == pytest.approx([6.0 * math.cos(0.4), 6.0 * math.sin(0.4)], abs=1e-12)
+
+
+@pytest.mark.parametrize("frame", ["robot", "world"], ids=["aligned", "xi"])
+def test_the_covariance_history_drops_what_nothing_keeps_and_nothing_changes(frame, monkeypatch):
+    # The filter's covariance rows live in one buffer; as it fills, the rows nothing refers
+    # to (a predict's row an update superseded) are dropped and the rest renumbered. A
+    # run with a tiny initial buffer (many renumberings) gives the same table, bit for bit.
+    from tracker.estimation.invariant import RightInvariantEKF
+
+    sc = scenario.from_dict({"sensor": {"bearing_frame": frame, "rate_hz": 10.0},
+                             "duration_s": 12.0})
+    ref = run(sc)
+    monkeypatch.setattr(RightInvariantEKF, "_INITIAL_ROWS", 4)
+    res = run(sc)
+    for name, col in ref.table.items():
+        assert np.array_equal(col, res.table[name], equal_nan=True), name
+    assert res.metrics["nees_robot_mean"] == ref.metrics["nees_robot_mean"]

@@ -250,6 +250,7 @@ class AlignedEstimator(InvariantEstimator):
         self._finite = kernels.aligned_predict(f.x, f._buf, f._row, dst, self._cv_cfg, d_left_m,
                                        d_right_m, k_scale)
         f._row = f._prior_row = self._finite_row = dst
+        self._finite_buf = f._buf
         f._p_array = None
 
     def predict_numpy(self, d_left_m: float, d_right_m: float, k_scale: float = 1.0) -> None:
@@ -385,9 +386,9 @@ class AlignedEstimator(InvariantEstimator):
         if obs.landmark is not None:
             raise ValueError("the aligned chart has no landmarks")
         f = self._f
-        dst = f._next  # (taken only if the observation is accepted)
-        if dst == f._buf.shape[0]:
+        if f._next == f._buf.shape[0]:
             f._grow()
+        dst = f._next  # (taken only if the observation is accepted)
         ok, nis = kernels.aligned_update(f.x, f._buf, f._row, dst, self._update_cfg,
                                          obs.range_m, obs.bearing_rad)
         if ok:

@@ -165,6 +165,7 @@ class RightInvariantEKF(ExtendedKalmanFilter):
         self._next = 0  # the first unwritten row
         self._row = self._prior_row = self._post_row = -1
         self._p_array = None  # the view of row _row, once formed
+        self.kept: list[int] = []  # rows kept for the recorder (renumbered by _grow)
         self._n = dim_x
         super().__init__(dim_x=dim_x, dim_z=2)
         self.vectors = vectors
@@ -175,17 +176,31 @@ class RightInvariantEKF(ExtendedKalmanFilter):
         self._operator = se2.second_order_operator(dim_x, ROTATION, tuple(vectors))
 
     def _grow(self) -> None:
-        """Double ``_buf`` (views of the old rows keep the old buffer alive)."""
+        """Room for new rows: the rows nothing refers to any more (neither kept by
+        :attr:`kept` nor the current, prior or posterior one: a predict's row that an
+        update superseded) are dropped, into a buffer of the same size if the rest fills
+        at most half of it, of twice the size otherwise; every index is renumbered.
+        (Views of old rows keep the old buffer alive, unchanged.)"""
+        refs = (self._row, self._prior_row, self._post_row)
+        live = np.unique(np.array([*self.kept, *(i for i in refs if i >= 0)], dtype=np.int64))
         r = self._buf.shape[0]
-        grown = np.empty((2 * r, self._buf.shape[1]))
-        grown[:r] = self._buf
+        grown = np.empty((r if 2 * live.size <= r else 2 * r, self._buf.shape[1]))
+        grown[:live.size] = self._buf[live]
+        where = np.full(r, -1, dtype=np.int64)
+        where[live] = np.arange(live.size)
+        if self.kept:
+            self.kept = where[np.array(self.kept, dtype=np.int64)].tolist()
+        self._row, self._prior_row, self._post_row = (int(where[i]) if i >= 0 else -1
+                                                      for i in refs)
+        self._next = int(live.size)
         self._buf = grown
+        self._p_array = None
 
     def _new_row(self) -> int:
         """The index of a fresh row of ``_buf``."""
-        r = self._next
-        if r == self._buf.shape[0]:
+        if self._next == self._buf.shape[0]:
             self._grow()
+        r = self._next
         self._next = r + 1
         return r
 
@@ -240,9 +255,9 @@ class RightInvariantEKF(ExtendedKalmanFilter):
                    k_scale: float) -> bool:
         """The cv predict of mean and covariance (:func:`kernels.cv_predict`, whose
         docstring gives the algebra). Returns whether P is still finite."""
-        dst = self._next  # (_new_row, inline: this runs every control step)
-        if dst == self._buf.shape[0]:
+        if self._next == self._buf.shape[0]:  # (_new_row, inline: this runs every step)
             self._grow()
+        dst = self._next
         self._next = dst + 1
         finite = kernels.cv_predict(self.x, self._buf, self._row, dst, cfg, d_left_m,
                                     d_right_m, k_scale)
@@ -296,9 +311,9 @@ class RightInvariantEKF(ExtendedKalmanFilter):
           point_xy: a landmark's (x, y), or None for the target.
           range_m, bearing_rad: the observation.
         """
-        dst = self._next  # (taken only if the observation is accepted)
-        if dst == self._buf.shape[0]:
+        if self._next == self._buf.shape[0]:
             self._grow()
+        dst = self._next  # (taken only if the observation is accepted)
         if point_xy is None:
             ok, nis = kernels.update(self.x, self._buf, self._row, dst, ht, self._vector_index,
                                      self._heading_index, cfg, True, 0.0, 0.0, range_m,
@@ -368,7 +383,8 @@ class InvariantEstimator:
                                   *self._q_cv_entries]) if not self.ctrv else None)
         self._update_cfg = np.array([*self._r_diag, self.gate,
                                      1.0 if self._robot_frame else 0.0])
-        self._finite_row = -1  # the covariance row the last predict checked
+        self._finite_row = -1  # the covariance row the last predict checked (of _finite_buf:
+        self._finite_buf = None  # the filter renumbers its rows into a new buffer as it grows)
         self._finite = True
         self._f.x = x0
         self._f.R = self._R
@@ -382,7 +398,6 @@ class InvariantEstimator:
         self.n_reinitialised = 0
         self.n_landmark_accepted = 0
         self.n_landmark_rejected = 0
-        self._kept: list[int] = []  # covariance rows of the filter (keep_covariance_row)
 
     # -- coordinates ----------------------------------------------------------------
 
@@ -415,19 +430,21 @@ class InvariantEstimator:
 
     def covariance_finite(self) -> bool:
         f = self._f
-        if f._row == self._finite_row:  # (the cv predict checked it as it wrote it)
+        if f._row == self._finite_row and f._buf is self._finite_buf:  # (the cv predict
+            # checked it as it wrote it)
             return self._finite
         return f.covariance_row_finite()
 
     def keep_covariance_row(self) -> None:
         """Keep this instant's P for :meth:`covariance_rows`: the index of the filter's
         current covariance row (every predict, update and restart writes a new one)."""
-        self._kept.append(self._f._row)
+        f = self._f
+        f.kept.append(f._row)
 
     def covariance_rows(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """The kept covariances of rows ``start:stop`` (n, dim_x, dim_x), in the filter's
         error coordinates."""
-        kept = self._kept[start:stop]
+        kept = self._f.kept[start:stop]
         if not kept:
             return np.empty((0, self.dim_x, self.dim_x))
         return self._f.covariance_history(kept)
@@ -571,7 +588,7 @@ class InvariantEstimator:
         f = self._f
         if not self.ctrv:
             self._finite = f.predict_cv(self._cv_cfg, d_left_m, d_right_m, k_scale)
-            self._finite_row = f._row
+            self._finite_row, self._finite_buf = f._row, f._buf
             return
         x, dt, b = f.x, self._dt, self._b
         # mean: the midpoint odometry step and the target model (on floats: the same
