@@ -72,7 +72,13 @@ import numpy as np
 from tracker.core.state import Pose2D, wrap_angle
 from tracker.estimation import kernels
 from tracker.estimation.consistency import rotate_to_body
-from tracker.estimation.invariant import ROTATION, InvariantEstimator, RightInvariantEKF, _v_matrix
+from tracker.estimation.invariant import (
+    ROTATION,
+    InvariantEstimator,
+    RightInvariantEKF,
+    _v_matrix,
+    wheel_noise_columns,
+)
 from tracker.models import se2
 
 _ROBOT = (0, 1)
@@ -294,17 +300,8 @@ class AlignedEstimator(InvariantEstimator):
         g = R(th_hat') eps and gth = dth per unit noise, for the mean shift. ``xs`` is the
         predicted state."""
         b = self._b
-        ds = 0.5 * (d_right_m + d_left_m)
-        h = 0.5 * (d_right_m - d_left_m) / b
-        ch, sh = math.cos(h), math.sin(h)
-        a = ds / (2.0 * b)
-        tr0, tr1 = 0.5 * ch - a * sh, 0.5 * sh + a * ch
-        tl0, tl1 = 0.5 * ch + a * sh, 0.5 * sh - a * ch
-        c2, s2 = math.cos(2.0 * h), math.sin(2.0 * h)
-        wr = math.sqrt(self._k[1] * k_scale * abs(d_right_m))
-        wl = math.sqrt(self._k[0] * k_scale * abs(d_left_m))
-        g0r, g1r = (c2 * tr0 + s2 * tr1) * wr, (-s2 * tr0 + c2 * tr1) * wr
-        g0l, g1l = (c2 * tl0 + s2 * tl1) * wl, (-s2 * tl0 + c2 * tl1) * wl
+        g0r, g1r, g0l, g1l, wr, wl = wheel_noise_columns(d_left_m, d_right_m, b, self._k,
+                                                         k_scale)
         c, sn = math.cos(xs[2]), math.sin(xs[2])
         g = np.array([[c * g0r - sn * g1r, c * g0l - sn * g1l],
                       [sn * g0r + c * g1r, sn * g0l + c * g1l]])  # R(th_hat') eps
@@ -406,18 +403,6 @@ class AlignedEstimator(InvariantEstimator):
         extra = self._R + np.array([[e00, e01], [e01, e11]])
         ok, nis = self._f.update_aligned(y, self._ht.T, extra, self.gate)
         return self._count(ok, nis, obs)
-
-    def _count(self, ok: bool, nis: float, obs) -> tuple[bool, float]:
-        """The counters, and a track restart after too many rejections in a row."""
-        if ok:
-            self.n_accepted += 1
-            self._consecutive_rejections = 0
-        else:
-            self.n_rejected += 1
-            self._consecutive_rejections += 1
-            if 0 < self._reinit_after <= self._consecutive_rejections:
-                self.reinitialise_target(np.array([obs.range_m, obs.bearing_rad]))
-        return ok, nis
 
     def reinitialise_target(self, z: np.ndarray) -> None:
         """Restart the target from one observation: w_T's error is the sensor's alone

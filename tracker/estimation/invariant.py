@@ -129,6 +129,26 @@ def _v_matrix(th: float) -> tuple[float, float]:
     return math.sin(th) / th, (1.0 - math.cos(th)) / th
 
 
+def wheel_noise_columns(d_left_m: float, d_right_m: float, b: float,
+                        k: tuple[float, float], k_scale: float) -> tuple[float, ...]:
+    """The body-translation columns of one step's twist noise per wheel (the G of
+    :func:`tracker.models.se2.twist_noise`, each column times its wheel's sd), and the
+    sds: (g0r, g1r, g0l, g1l, wr, wl); ``k`` = (k_left, k_right). The heading's are
+    wr / b and -wl / b. (:func:`tracker.estimation.kernels.cv_predict` writes the same
+    expressions out compiled.)"""
+    ds = 0.5 * (d_right_m + d_left_m)
+    h = 0.5 * (d_right_m - d_left_m) / b
+    ch, sh = math.cos(h), math.sin(h)
+    a = ds / (2.0 * b)
+    tr0, tr1 = 0.5 * ch - a * sh, 0.5 * sh + a * ch
+    tl0, tl1 = 0.5 * ch + a * sh, 0.5 * sh - a * ch
+    c2, s2 = math.cos(2.0 * h), math.sin(2.0 * h)
+    wr = math.sqrt(k[1] * k_scale * abs(d_right_m))
+    wl = math.sqrt(k[0] * k_scale * abs(d_left_m))
+    return ((c2 * tr0 + s2 * tr1) * wr, (-s2 * tr0 + c2 * tr1) * wr,
+            (c2 * tl0 + s2 * tl1) * wl, (-s2 * tl0 + c2 * tl1) * wl, wr, wl)
+
+
 def _frozen_view(buf: np.ndarray, row: int, n: int) -> np.ndarray:
     """Row ``row`` of the covariance history as a read-only (n, n) view."""
     a = buf[row].reshape(n, n)
@@ -608,16 +628,8 @@ class InvariantEstimator:
         xs = x.tolist()
         s = np.dot(np.dot(fj, f.P), fj.T)
         # Z = Ad G sqrt(w): G the twist Jacobian of se2.twist_noise, columns (dR, dL)
-        h = 0.5 * (d_right_m - d_left_m) / b
-        ch, sh = math.cos(h), math.sin(h)
-        a = ds / (2.0 * b)
-        tr0, tr1 = 0.5 * ch - a * sh, 0.5 * sh + a * ch
-        tl0, tl1 = 0.5 * ch + a * sh, 0.5 * sh - a * ch
-        c2, s2 = math.cos(2.0 * h), math.sin(2.0 * h)
-        wr = math.sqrt(self._k[1] * k_scale * abs(d_right_m))
-        wl = math.sqrt(self._k[0] * k_scale * abs(d_left_m))
-        g0r, g1r = (c2 * tr0 + s2 * tr1) * wr, (-s2 * tr0 + c2 * tr1) * wr
-        g0l, g1l = (c2 * tl0 + s2 * tl1) * wl, (-s2 * tl0 + c2 * tl1) * wl
+        g0r, g1r, g0l, g1l, wr, wl = wheel_noise_columns(d_left_m, d_right_m, b, self._k,
+                                                         k_scale)
         gr, gl = wr / b, -wl / b
         c, sn = math.cos(xs[2]), math.sin(xs[2])
         x0, x1, x3, x4 = xs[0], xs[1], xs[3], xs[4]
@@ -735,6 +747,11 @@ class InvariantEstimator:
         point = None if obs.landmark is None else self._landmarks[obs.landmark]
         ok, nis = self._f.update_invariant(self._ht, self._update_cfg, point, obs.range_m,
                                            obs.bearing_rad)
+        return self._count(ok, nis, obs)
+
+    def _count(self, ok: bool, nis: float, obs: Observation) -> tuple[bool, float]:
+        """The counters after an observation, and a track restart after too many target
+        rejections in a row; returns (ok, nis)."""
         if obs.landmark is None:
             if ok:
                 self.n_accepted += 1
