@@ -27,13 +27,16 @@ not that of chi2(d) (non-Gaussian errors give 2.5-4x its variance). The test the
    of the components' taus: the slowest component is the NEES's memory, and on a series
    a few correlation times long the truncation lag of any estimate is noisy and biased
    short, so the largest is the guard against calling a random walk's excursion
-   significant. Measured on seeded runs of the invariant filter (share called honest):
-   robot-frame study 150 s 0.86, world-frame 0.98, landmarks 1.00, issue 14's 40 s case
-   1.00, against 0.79 / 0.88 / 0.95 / 0.99 with one tau from the joint ||C(k)||_F^2 and
-   0.15 on the landmark study with components normalised one at a time without joint
-   whitening (the invariant filter's position and heading errors are strongly
-   correlated). Without signed errors (NIS, nearly white for an honest filter) the
-   NEES-like series' own autocorrelation is used with the same truncation;
+   significant. Measured when it was chosen, on seeded runs of the invariant filter in xi
+   (share called honest): robot-frame study 150 s 0.86, world-frame 0.98, landmarks 1.00,
+   issue 14's 40 s case 1.00, against 0.79 / 0.88 / 0.95 / 0.99 with one tau from the
+   joint ||C(k)||_F^2 and 0.15 on the landmark study with components normalised one at a
+   time without joint whitening (the invariant filter's position and heading errors are
+   strongly correlated). (Today, 100 trials each: world frame 0.95, landmarks 0.99, and
+   0.68 on the robot-frame study, whose filter is now the aligned chart with its
+   heading/position split off: README, "The filter".) Without signed errors (NIS,
+   nearly white for an honest filter) the NEES-like series' own autocorrelation is used
+   with the same truncation;
 3. tests H0: E[NEES] = d with the spread the samples would have *at the honest level*:
    z = (m - d) / (CV d / sqrt(n_eff)), against Student's t whose degrees of freedom are
    those of the spread estimate, n / tau_spread - 1 with tau_spread = 1 + 2 sum_k
@@ -78,6 +81,18 @@ not taken, because they call too many honest runs inconsistent: tau and tau_spre
 the components' mean instead of their largest (0.905 optimistic, but 0.165 of the
 invariant filter's runs and 0.13 of honest dead reckoning not honest), and a test per
 whitened component with Bonferroni's correction (0.93, but 0.155 and 0.125).
+
+Tests built on the filter's own model of its errors (``bench/verdict_study.py``, which
+records each row's closed-loop error transition; 200 seeded runs per case) were measured
+and not taken either: the autocorrelation implied by the model under H0 is calibrated but
+weaker (0.615 optimistic: the plain EKF's model, too, leaves the translation unobserved,
+so its model memory is as long as the truth's, median n_eff 2.1); the whole error path
+whitened by its H0 covariance (the prediction-error decomposition) is exact where the
+model is first order (plain EKF with landmarks: median mean 2.985 of 3) but calls 0.785
+of the invariant filter's 40 s runs not honest (its excess is in the heading, the
+second-order noise a run carries only on average); projections on the H0 covariance's
+leading eigenvectors reach 0.94 with 0.09 false alarms on one time grid (0.2 s) and fail
+on the sensor's (0.125), a knob chosen after the fact.
 
 **Limits.** A run whose errors are a random walk has only 2-4 effective samples,
 whatever its length (the plain EKF's inconsistent runs: median n_eff 2.7); then even a
