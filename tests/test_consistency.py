@@ -195,18 +195,18 @@ def inconsistent_case(seed: int) -> scenario.Scenario:
 def test_the_plain_ekf_in_the_inconsistent_case_is_called_optimistic_never_pessimistic():
     calls = [run(inconsistent_case(seed)).metrics for seed in range(12)]
     robot = [m["consistency_robot"] for m in calls]
-    # Over 200 seeds (bench/verdicts.py) 70 % are called optimistic and none pessimistic
+    # Over 200 seeds (bench/verdicts.py) 83.5 % are called optimistic and none pessimistic
     # (the rest have too few effective samples in 40 s to be called anything). At that
-    # rate 12 runs give at least 6 optimistic with probability 0.96.
+    # rate 12 runs give at least 6 optimistic with probability 0.999.
     assert robot.count("pessimistic") == 0
     assert robot.count("optimistic") >= 6
     assert all(m["consistency_robot_p"] is not None for m in calls)
 
 
 def test_the_invariant_ekf_in_the_same_case_is_called_honest():
-    # The consistent filter on the same seeds: over 200 seeds (bench/verdicts.py) all
-    # of its runs are called honest (robot); at 0.955 honest 8 runs would still give at
-    # most one "not honest" with probability 0.95.
+    # The consistent filter on the same seeds (the aligned chart): over 200 seeds
+    # (bench/verdicts.py) 94 % of its runs are called honest (robot); at that rate 8 runs
+    # give at most one "not honest" with probability 0.92.
     calls = [run(scenario.with_overrides(inconsistent_case(seed),
                                          {"estimation.filter": "invariant_ekf"},
                                          source="test")).metrics for seed in range(8)]
