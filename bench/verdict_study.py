@@ -1,5 +1,5 @@
-"""Study of model-based single-run verdicts (not used by the tool; the figures of the
-verdict branch's report).
+"""Study of model-based single-run verdicts (not used by the tool; the figures the
+docstring of tracker/estimation/consistency.py quotes for the tests it did not take).
 
 Usage:
   /work/venv/bin/python bench/verdict_study.py cache CASE N [--stride S] [--out DIR]
@@ -138,6 +138,14 @@ def _install_recorders():
     return current
 
 
+def _chain(a: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """a[hi] ... a[lo + 1]: the error transition from row (or grid point) lo to hi."""
+    acc = np.eye(a.shape[1])
+    for r in range(lo + 1, hi + 1):
+        acc = a[r] @ acc
+    return acc
+
+
 def _cases():
     import verdicts as v
 
@@ -169,12 +177,8 @@ def cache(name: str, n: int, stride: int, out: Path) -> None:
         rows = len(t["nees_robot"])
         p, a = est.covariance_rows(0, rows), np.array(est._trans[:rows])
         grid = np.arange(0, rows, stride)
-        prod = [np.eye(p.shape[1])]
-        for j in range(1, grid.size):
-            acc = np.eye(p.shape[1])
-            for r in range(grid[j - 1] + 1, grid[j] + 1):
-                acc = a[r] @ acc
-            prod.append(acc)
+        prod = [np.eye(p.shape[1])] + [_chain(a, grid[j - 1], grid[j])
+                                       for j in range(1, grid.size)]
         nees.append(t["nees_robot"])
         w.append(v.robot_signed(t))
         ps.append(p[grid])
@@ -302,13 +306,8 @@ def evaluate(name: str, sub: int, runs: int | None, out: Path) -> None:
     calls.update({k: Counter() for k in VARIANTS})
     for i in range(n):
         p = ps[i][::sub]
-        a = [np.eye(p.shape[1])]
-        for j in range(1, p.shape[0]):
-            acc = np.eye(p.shape[1])
-            for r in range((j - 1) * sub + 1, j * sub + 1):
-                acc = trans[i][r] @ acc
-            a.append(acc)
-        a = np.array(a)
+        a = np.array([np.eye(p.shape[1])] + [_chain(trans[i], (j - 1) * sub, j * sub)
+                                             for j in range(1, p.shape[0])])
         c = whitened_lagged(p, a)
         wg = w[i][:, ::stride * sub]
         for k, f in VARIANTS.items():
