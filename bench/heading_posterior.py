@@ -1,4 +1,4 @@
-"""Is the aligned chart's heading excess the filter's, or the problem's? (README, "The filter")
+"""Is the aligned chart's heading excess the filter's, or the problem's? (docs/heading_split.md)
 
 Usage:
   /work/venv/bin/python bench/heading_posterior.py rbpf [--trials 40] [--particles 2000]
