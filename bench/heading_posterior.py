@@ -56,6 +56,7 @@ from tracker.cli import SCENARIO_DIR  # noqa: E402
 from tracker.core import runner, scenario  # noqa: E402
 from tracker.core.state import Pose2D  # noqa: E402
 from tracker.estimation import aligned  # noqa: E402
+from tracker.estimation.ekf import initial_estimate  # noqa: E402
 
 WINDOWS_S = ((0.0, 10.0), (10.0, 30.0), (30.0, 150.0))
 
@@ -102,9 +103,11 @@ def recorded_run(sc, prior_mean=None):
 
 
 def prior_sigmas(sc) -> np.ndarray:
-    e = sc.estimation
-    return np.array([e.init_robot_pos_sigma_m] * 2 + [e.init_robot_theta_sigma_rad]
-                    + [e.init_target_pos_sigma_m] * 2 + [e.init_target_vel_sigma_mps] * 2)
+    """The prior's sigmas the filter is built with (``initial_estimate``'s; its draw unused)."""
+    t = sc.target
+    return initial_estimate(sc, Pose2D(sc.robot.x_m, sc.robot.y_m, sc.robot.theta_rad),
+                            Pose2D(t.x_m, t.y_m, t.theta_rad), t.speed_mps,
+                            np.random.default_rng(0))[1]
 
 
 def replay_filter(sc, log, x0) -> tuple[np.ndarray, np.ndarray]:
@@ -250,11 +253,15 @@ def rbpf(sc, log, x0, n, rng, course=None) -> tuple[np.ndarray, np.ndarray, np.n
     return o[:, 0], o[:, 1], o[:, 2]
 
 
+def windowed(t_s, series) -> list[float]:
+    """``series`` averaged over each window's rows, then over the whole run."""
+    return [float(np.mean(series[(t_s >= a) & (t_s < b)])) for a, b in WINDOWS_S] + [
+        float(np.mean(series))]
+
+
 def window_nees(t_s, truth, mean, var) -> list[float]:
-    """Heading NEES averaged over each window's rows, then over the whole run."""
-    nees = np.angle(np.exp(1j * (truth - mean))) ** 2 / var
-    return [float(np.mean(nees[(t_s >= a) & (t_s < b)])) for a, b in WINDOWS_S] + [
-        float(np.mean(nees))]
+    """Heading NEES of (mean, var) against ``truth``, :func:`windowed`."""
+    return windowed(t_s, np.angle(np.exp(1j * (truth - mean))) ** 2 / var)
 
 
 def summary(label: str, rows: list[list[float]], whole: int = -1) -> None:
@@ -339,18 +346,17 @@ def sampling_trial(i: int, how: str) -> list[float]:
     xs, ps = replayed(sc, res, log, prior)
     t_s = np.asarray(res.table["t_s"])
     nees = block_nees(xs, ps, truth_rows(sc, res.table))
-    return ([float(np.mean(nees["heading"][(t_s >= a) & (t_s < b)])) for a, b in WINDOWS_S]
-            + [float(np.mean(nees[k])) for k in ("heading", "robot", "target")])
+    return windowed(t_s, nees["heading"]) + [float(np.mean(nees[k])) for k in ("robot", "target")]
 
 
 def rbpf_trial(i: int, how: str, particles: int) -> tuple[list[float], list[float], float]:
     """One trial of ``rbpf``: heading NEES per window and over the run for the filter and
     the particle filter, and the particles' smallest effective sample size."""
     sc, res, log, prior = sampled_run(i, how)
-    xs, _ps = replayed(sc, res, log, prior)
+    xs, ps = replayed(sc, res, log, prior)
     t_s, truth = np.asarray(res.table["t_s"]), np.asarray(res.table["robot_theta_rad"])
     mu, pv, ess = rbpf(sc, log, prior, particles, np.random.default_rng(i))
-    return (window_nees(t_s, truth, xs[:, 2], _ps[:, 2, 2]), window_nees(t_s, truth, mu, pv),
+    return (window_nees(t_s, truth, xs[:, 2], ps[:, 2, 2]), window_nees(t_s, truth, mu, pv),
             float(ess.min()))
 
 
