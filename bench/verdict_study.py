@@ -294,8 +294,35 @@ def v_kl_lam1(x, wg, c):
     return r.verdict if r else "none"
 
 
-VARIANTS = {"model_tau": v_model_tau, "bonf_model_tau": v_bonf_model_tau,
-            "gls_model": v_gls_model, "traj_whitened": v_traj_whitened, "kl_lam1": v_kl_lam1}
+def model_taus(c):
+    """(tau, tau_spread) on the grid from the H0 lagged correlation c (m, m, d, d): the
+    slowest whitened component's, as the tool's data-driven estimate takes."""
+    m = c.shape[0]
+    taus, spreads = [], []
+    for i in range(c.shape[2]):
+        r2 = c[:, :, i, i] ** 2
+        taus.append(r2.sum() / m)
+        spreads.append((r2 * r2).sum() / m)
+    return max(taus), max(spreads)
+
+
+def v_pess_model(x, wg, c, w_full=None, stride=1, both=False):
+    """The tool's test, but a mean below d (or any mean, ``both``) is judged with the
+    longer of the two memories (the data's and the model's under H0, per component,
+    slowest; the grid's tau carried to rows as 1 + stride (tau_grid - 1))."""
+    x = np.asarray(x, float)
+    keep = np.isfinite(x) & np.all(np.isfinite(w_full), axis=0)
+    x, wf = x[keep], w_full[:, keep]
+    m = x.mean()
+    tau, ts = cons.autocorrelation_times(x, wf)
+    if m < 3.0 or both:
+        tm, tsm = model_taus(c)
+        tau, ts = max(tau, 1 + (tm - 1) * stride), max(ts, 1 + (tsm - 1) * stride)
+    return _t_verdict(m, x.std(ddof=1) / m, x.size / tau, x.size / ts - 1, 3.0)
+
+
+VARIANTS = {"pess_model": v_pess_model, "max_model": v_pess_model, "model_tau": v_model_tau,
+            "bonf_model_tau": v_bonf_model_tau, "gls_model": v_gls_model, "traj_whitened": v_traj_whitened, "kl_lam1": v_kl_lam1}
 
 
 def evaluate(name: str, sub: int, runs: int | None, out: Path) -> None:
@@ -312,7 +339,12 @@ def evaluate(name: str, sub: int, runs: int | None, out: Path) -> None:
         wg = w[i][:, ::stride * sub]
         for k, f in VARIANTS.items():
             try:
-                v = f(nees[i], wg, c, p, a) if k == "traj_whitened" else f(nees[i], wg, c)
+                if k == "traj_whitened":
+                    v = f(nees[i], wg, c, p, a)
+                elif k in ("pess_model", "max_model"):
+                    v = f(nees[i], wg, c, w[i], stride * sub, k == "max_model")
+                else:
+                    v = f(nees[i], wg, c)
             except np.linalg.LinAlgError:
                 v = "failed"
             calls[k][v] += 1

@@ -194,8 +194,11 @@ def _nanmean_or_none(values: np.ndarray) -> float | None:
 
 def compute_metrics(scenario: Scenario, table: dict[str, np.ndarray], *,
                     captured_at: float | None, wall_time_s: float, n_physics_steps: int,
-                    chi2_95: float, extras: dict, has_estimate: bool) -> dict:
-    """metrics.json: the contract's keys, then extensions."""
+                    chi2_95: float, extras: dict, has_estimate: bool,
+                    memory: dict | None = None) -> dict:
+    """metrics.json: the contract's keys, then extensions. ``memory``: the filter's model
+    of its errors' memory for the verdicts
+    (:func:`tracker.estimation.consistency.run_consistency`)."""
     n_rows = table["t_s"].size
     rx, ry = table["robot_x_m"], table["robot_y_m"]
     path = float(np.sum(np.hypot(np.diff(rx), np.diff(ry)))) if n_rows > 1 else 0.0
@@ -253,7 +256,8 @@ def compute_metrics(scenario: Scenario, table: dict[str, np.ndarray], *,
         # package brings filterpy, which an ideal run without a filter never needs)
         from tracker.estimation.consistency import run_consistency
 
-        m.update(run_consistency(table, target_dof=scenario.estimation.target_state_dim))
+        m.update(run_consistency(table, target_dof=scenario.estimation.target_state_dim,
+                                 memory=memory))
     m.update(slip.slip_metrics(table))  # physics only: {} without slip columns
     m.update(extras)
     return m

@@ -156,7 +156,8 @@ def run(scenario: Scenario, backend: str | Backend = "ideal", *, odometry_hook=N
     extras = _counters(estimator, hook)
     metrics = compute_metrics(scenario, table, captured_at=captured_at, wall_time_s=wall,
                               n_physics_steps=n_physics, chi2_95=float(chi2.ppf(0.95, 2)),
-                              extras=extras, has_estimate=estimator is not None)
+                              extras=extras, has_estimate=estimator is not None,
+                              memory=_memory(estimator))
     metrics.update(outcome.outcome_metrics(scenario, table, captured_at=captured_at,
                                            failed=failure is not None, guidance=guidance))
     metrics.update(backend=world.name, failed=failure is not None, failure=failure)
@@ -254,6 +255,15 @@ def _capture_time(before: BackendStep, after: BackendStep, k: int, capture_radiu
     frac = kinematics.capture_fraction((g0.x_m - r0.x_m, g0.y_m - r0.y_m),
                                        (g1.x_m - r1.x_m, g1.y_m - r1.y_m), capture_radius_m)
     return None if frac is None else (k + frac) * dt
+
+
+def _memory(estimator) -> dict | None:
+    """The filter's model of its errors' memory, per block (tracker.estimation.memory)."""
+    mem = getattr(estimator, "memory", None)
+    if mem is None:
+        return None
+    return {"robot": mem.autocorrelation_times(slice(0, 3)),
+            "target": mem.autocorrelation_times(slice(3, estimator.dim_x))}
 
 
 def _counters(estimator, hook) -> dict:

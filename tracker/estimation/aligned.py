@@ -252,6 +252,7 @@ class AlignedEstimator(InvariantEstimator):
     def predict(self, d_left_m: float, d_right_m: float, k_scale: float = 1.0) -> None:
         """One step of wheel travel (:meth:`predict_numpy`, compiled: one call)."""
         f = self._f
+        self.memory.steps += 1
         dst = f._new_row()
         self._finite = kernels.aligned_predict(f.x, f._buf, f._row, dst, self._cv_cfg, d_left_m,
                                        d_right_m, k_scale)
@@ -264,6 +265,7 @@ class AlignedEstimator(InvariantEstimator):
         chart's mean shift and covariance (module docstring). The reference the compiled
         :meth:`predict` is checked against."""
         f = self._f
+        self.memory.steps += 1
         dt, b = self._dt, self._b
         ds = 0.5 * (d_right_m + d_left_m)
         dth = (d_right_m - d_left_m) / b
@@ -385,6 +387,7 @@ class AlignedEstimator(InvariantEstimator):
         f = self._f
         if f._next == f._buf.shape[0]:
             f._grow()
+        before, th0 = f.P, float(f.x[2])
         dst = f._next  # (taken only if the observation is accepted)
         ok, nis = kernels.aligned_update(f.x, f._buf, f._row, dst, self._update_cfg,
                                          obs.range_m, obs.bearing_rad)
@@ -392,7 +395,15 @@ class AlignedEstimator(InvariantEstimator):
             f._next = dst + 1
             f._row = f._post_row = dst
             f._p_array = None
-        return self._count(ok, nis, obs)
+        return self._count(ok, nis, obs, before, self._turn(th0) if ok else None)
+
+    def _turn(self, th0: float) -> np.ndarray:
+        """G: the retraction's turn of the target block by the heading correction since
+        ``th0`` (module docstring), for the error transition P+ G P-^-1."""
+        d = wrap_angle(float(self._f.x[2]) - th0)
+        g = np.eye(self.dim_x)
+        _turn_pairs(g, math.cos(d), math.sin(d))
+        return g
 
     def update_numpy(self, obs) -> tuple[bool, float]:
         """:meth:`update` in numpy (the reference the compiled one is checked against):
@@ -401,8 +412,9 @@ class AlignedEstimator(InvariantEstimator):
             None if obs.landmark is None else self._landmarks[obs.landmark])
         y = np.array([obs.range_m - (hx0 + m0), wrap_angle(obs.bearing_rad - (hx1 + m1))])
         extra = self._R + np.array([[e00, e01], [e01, e11]])
+        before, th0 = self._f.P, float(self._f.x[2])
         ok, nis = self._f.update_aligned(y, self._ht.T, extra, self.gate)
-        return self._count(ok, nis, obs)
+        return self._count(ok, nis, obs, before, self._turn(th0) if ok else None)
 
     def reinitialise_target(self, z: np.ndarray) -> None:
         """Restart the target from one observation: w_T's error is the sensor's alone

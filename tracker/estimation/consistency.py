@@ -286,7 +286,7 @@ class MeanTest:
                 "interval": list(self.interval), "dof": self.dof}
 
 
-def mean_test(values, expected: float, *, signed=None,
+def mean_test(values, expected: float, *, signed=None, model_taus=None,
               probability: float = PROBABILITY) -> MeanTest | None:
     """Single-run test of a NEES or NIS series against its dimension (module docstring).
 
@@ -296,6 +296,11 @@ def mean_test(values, expected: float, *, signed=None,
       signed: optional (k, n) signed errors of the same rows, whitened jointly (w =
         L^-1 e), whose autocorrelation gives the effective sample size
         (:func:`autocorrelation_time`).
+      model_taus: optional (tau, tau_spread) in rows that the filter's own model implies
+        (:meth:`tracker.estimation.memory.ErrorMemory.autocorrelation_times`); a mean
+        below ``expected`` is then tested with the longer of each and the data's (a run
+        sits low when its slow error happens to be small, which hides that error's
+        memory from the data: :mod:`tracker.estimation.memory`).
       probability: confidence; p < 1 - probability gives a verdict other than honest.
 
     Returns:
@@ -322,6 +327,8 @@ def mean_test(values, expected: float, *, signed=None,
         return None
     cv = float(x.std(ddof=1)) / m
     tau, tau_spread = autocorrelation_times(x, w)
+    if model_taus is not None and m < expected:
+        tau, tau_spread = max(tau, float(model_taus[0])), max(tau_spread, float(model_taus[1]))
     n_eff = x.size / tau
     dof = max(x.size / tau_spread - 1.0, 1.0)
     rel_se = max(cv, 1e-12) / math.sqrt(n_eff)  # sd of the mean over the level (scale family)
@@ -442,7 +449,8 @@ def relative_body_d2(table) -> np.ndarray | None:
                            t["est_rel_body_cov_xy_m2"], t["est_rel_body_cov_yy_m2"])
 
 
-def run_consistency(table, *, target_dof: int, probability: float = PROBABILITY) -> dict:
+def run_consistency(table, *, target_dof: int, memory: dict | None = None,
+                    probability: float = PROBABILITY) -> dict:
     """The consistency metrics of one run, from its trajectory table.
 
     Reads the truth, estimate and covariance columns (``est_*``, ``nees_*``, ``nis``,
@@ -453,8 +461,13 @@ def run_consistency(table, *, target_dof: int, probability: float = PROBABILITY)
     ``nees_target_position_mean`` (2 dof), ``nees_relative_mean`` (2 dof); and
     ``ellipse95_coverage_relative``; the same two for the offset in the robot's axes
     (``nees_relative_body_mean``, ``ellipse95_coverage_relative_body``).
+
+    ``memory``: the filter's own model of its errors' memory, {"robot": (tau,
+    tau_spread), "target": ...} in rows (:mod:`tracker.estimation.memory`), for the
+    test of a mean below the dimension (:func:`mean_test`'s ``model_taus``).
     """
     t = table
+    memory = memory or {}
     out: dict = {}
     ex = t["robot_x_m"] - t["est_robot_x_m"]
     ey = t["robot_y_m"] - t["est_robot_y_m"]
@@ -485,7 +498,8 @@ def run_consistency(table, *, target_dof: int, probability: float = PROBABILITY)
     for key, col, dof, w in (("robot", "nees_robot", 3, w_robot),
                              ("target", "nees_target", target_dof, w_target),
                              ("nis", "nis", 2, None)):
-        res = mean_test(t[col], dof, signed=w, probability=probability) if col in t else None
+        res = (mean_test(t[col], dof, signed=w, model_taus=memory.get(key),
+                         probability=probability) if col in t else None)
         out[f"consistency_{key}"] = res.verdict if res else None
         out[f"consistency_{key}_p"] = res.p_value if res else None
         out[f"consistency_{key}_n_eff"] = res.n_eff if res else None

@@ -44,6 +44,7 @@ from scipy.stats import chi2
 from tracker.core.scenario import Scenario
 from tracker.core.state import Pose2D, wrap_angle, wrap_angle_array
 from tracker.estimation.consistency import relative_body_covariance
+from tracker.estimation.memory import ErrorMemory
 from tracker.models import odometry
 from tracker.models.sensing import Observation
 
@@ -340,6 +341,9 @@ class JointEstimator:
         self.n_reinitialised = 0
         self.n_landmark_accepted = 0
         self.n_landmark_rejected = 0
+        # the error transitions, for the model's memory (tracker.estimation.memory)
+        self.memory = ErrorMemory(n, self._dt, cv=False)
+        self.memory.start(self._ekf.P)
 
     # -- state access ----------------------------------------------------------------
 
@@ -426,6 +430,7 @@ class JointEstimator:
             target = self._cv_noise[k] = cv_process_noise(k * self._dt, self._accel)
         q[3:, 3:] = target
         ekf.P = ekf.P_prior = np.dot(np.dot(phi, ekf.P), phi.T) + q
+        self.memory.carry(phi)
         self._pending, self._sum_a, self._sum_b = 0, 0.0, 0.0
         self._noise = (0.0,) * 6
 
@@ -540,6 +545,7 @@ class JointEstimator:
         ekf = self._ekf
         x = ekf.x
         b = self._b
+        self.memory.steps += 1
         ds = 0.5 * (d_right_m + d_left_m)
         dth = (d_right_m - d_left_m) / b
         f, q = self._F, self._Q
@@ -574,6 +580,7 @@ class JointEstimator:
         q[:3, :3] = ((xx, xy, xt), (xy, yy, yt), (xt, yt, tt))
         ekf.x = ekf.x_prior = x_new
         ekf.P = ekf.P_prior = np.dot(np.dot(f, ekf.P), f.T) + q
+        self.memory.carry(f)
 
     # -- update -------------------------------------------------------------------
 
@@ -690,6 +697,12 @@ class JointEstimator:
 
     def update(self, obs: Observation) -> tuple[bool, float]:
         """Gate and apply one observation; returns (accepted, NIS before the update)."""
+        before, restarts = self.P, self.n_reinitialised
+        ok, nis = self._observe(obs)
+        self.memory.observed(before, self._ekf.P, ok, self.n_reinitialised != restarts)
+        return ok, nis
+
+    def _observe(self, obs: Observation) -> tuple[bool, float]:
         if obs.landmark is None:
             ok, nis = self._update(obs.range_m, obs.bearing_rad, None)
             if ok:

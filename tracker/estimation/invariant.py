@@ -116,6 +116,7 @@ from tracker.estimation.ekf import (
     initial_estimate,
     measurement_noise,
 )
+from tracker.estimation.memory import ErrorMemory
 from tracker.models import se2
 from tracker.models.sensing import Observation
 
@@ -418,6 +419,10 @@ class InvariantEstimator:
         self.n_reinitialised = 0
         self.n_landmark_accepted = 0
         self.n_landmark_rejected = 0
+        # the error transitions, for the model's memory (tracker.estimation.memory): F is
+        # the identity on the robot's xi and the cv target's on a cv target
+        self.memory = ErrorMemory(n, self._dt, cv=not self.ctrv)
+        self.memory.start(self._f.P)
 
     # -- coordinates ----------------------------------------------------------------
 
@@ -606,6 +611,7 @@ class InvariantEstimator:
         finite); the ctrv one stays here, in numpy.
         """
         f = self._f
+        self.memory.steps += 1
         if not self.ctrv:
             self._finite = f.predict_cv(self._cv_cfg, d_left_m, d_right_m, k_scale)
             self._finite_row, self._finite_buf = f._row, f._buf
@@ -627,6 +633,7 @@ class InvariantEstimator:
         x[3:] = ctrv_step(x[3:], dt)
         xs = x.tolist()
         s = np.dot(np.dot(fj, f.P), fj.T)
+        self.memory.carry(fj)
         # Z = Ad G sqrt(w): G the twist Jacobian of se2.twist_noise, columns (dR, dL)
         g0r, g1r, g0l, g1l, wr, wl = wheel_noise_columns(d_left_m, d_right_m, b, self._k,
                                                          k_scale)
@@ -745,13 +752,17 @@ class InvariantEstimator:
     def update(self, obs: Observation) -> tuple[bool, float]:
         """Gate and apply one observation; returns (accepted, NIS before the update)."""
         point = None if obs.landmark is None else self._landmarks[obs.landmark]
+        before = self._f.P
         ok, nis = self._f.update_invariant(self._ht, self._update_cfg, point, obs.range_m,
                                            obs.bearing_rad)
-        return self._count(ok, nis, obs)
+        return self._count(ok, nis, obs, before)
 
-    def _count(self, ok: bool, nis: float, obs: Observation) -> tuple[bool, float]:
-        """The counters after an observation, and a track restart after too many target
-        rejections in a row; returns (ok, nis)."""
+    def _count(self, ok: bool, nis: float, obs: Observation, before=None,
+               turn=None) -> tuple[bool, float]:
+        """The counters after an observation, a track restart after too many target
+        rejections in a row, and the error transition (``before``: the covariance before
+        the update; ``turn``: the chart's reset G, if any); returns (ok, nis)."""
+        restarts = self.n_reinitialised
         if obs.landmark is None:
             if ok:
                 self.n_accepted += 1
@@ -765,4 +776,7 @@ class InvariantEstimator:
             self.n_landmark_accepted += 1
         else:
             self.n_landmark_rejected += 1
+        if before is not None:
+            self.memory.observed(before, self._f.P, ok, self.n_reinitialised != restarts,
+                                 turn)
         return ok, nis
