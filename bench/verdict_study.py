@@ -17,7 +17,11 @@ aligned chart's turn of the target block by the heading correction, I elsewhere)
 target restart zeroes the target rows. It stores the robot NEES, the jointly whitened
 signed errors, and on a grid of every S rows the covariances and the products of A.
 
-``eval`` compares, on the cached runs, the tool's verdict with
+``eval`` compares, on the cached runs, the tool's verdict (as cached: the data's memory
+alone, before tracker/estimation/memory.py) with
+  pess_model      the tool's rule today: a mean below d judged with the longer of the
+                  data's memory and the model's (this module's grid, 1 + S (tau - 1));
+  max_model       the longer memory on both sides;
   model_tau       tau and tau_spread from the model's lagged correlation (H0: Cov(e_s, e_t)
                   = Phi(s, t) P_t), spread (CV) from the series;
   bonf_model_tau  one such test per whitened component, Bonferroni;

@@ -17,7 +17,7 @@ from tracker.estimation import consistency as cons
 from tracker.estimation.aligned import AlignedEstimator, make_estimator
 from tracker.estimation.ekf import JointEstimator
 from tracker.estimation.invariant import InvariantEstimator
-from tracker.estimation.memory import ErrorMemory
+from tracker.estimation.memory import SPACING_S, ErrorMemory
 from tracker.models import odometry
 from tracker.models.sensing import Observation
 
@@ -40,7 +40,7 @@ def _kalman_memory(n_steps: int, *, measured: bool, dt: float, q=1e-4, r=0.1, p0
 def test_dead_reckoning_memory_is_the_random_walks_closed_form():
     # e_s = e_t + independent increments: C(s, t) = sqrt(P_t / P_s), so the rows' tau is
     # (1/n) sum_s sum_t min(P_s, P_t) / max(P_s, P_t), P_k = p0 + k q.
-    n, dt, q, p0 = 1000, 0.05, 1e-4, 1e-2
+    n, dt, q, p0 = 1000, SPACING_S / 10, 1e-4, 1e-2  # a grid of 10 rows
     tau, spread = _kalman_memory(n, measured=False, dt=dt, q=q, p0=p0).autocorrelation_times(
         slice(0, 1))
     pk = p0 + q * np.arange(n)
@@ -50,12 +50,12 @@ def test_dead_reckoning_memory_is_the_random_walks_closed_form():
     assert tau > 300  # a long memory: about 2 effective samples in 1000 rows
 
 
-@pytest.mark.parametrize("measured, dt", [(False, 0.05), (True, 0.25)])
+@pytest.mark.parametrize("measured, dt", [(False, SPACING_S / 10), (True, SPACING_S / 2)])
 def test_model_memory_predicts_the_spread_of_run_means_over_trials(measured, dt):
     # For Gaussian errors Var(mean of w^2 over n rows) = 2 tau / n: 2000 seeded trials of
     # the same filter give the spread the model's tau must predict (the sample variance's
     # relative sd is about 5 % here; 0.85-1.18 is beyond 3 of them). The observed filter's
-    # memory (about 30 rows) is resolved by a grid of 2 rows (dt 0.25 s).
+    # memory (about 30 rows) is resolved by a grid of 2 rows.
     n = 1000
     nees, _ = kalman_random_walk(2000, n, 1, measured=measured, seed=7)
     tau, _ = _kalman_memory(n, measured=measured, dt=dt).autocorrelation_times(slice(0, 1))
@@ -68,7 +68,8 @@ def test_a_memory_the_grid_does_not_resolve_comes_out_short_never_long():
     # (then the data's memory, the longer, decides), not longer than it.
     n = 1000
     nees, _ = kalman_random_walk(2000, n, 1, measured=True, seed=7)
-    tau, _ = _kalman_memory(n, measured=True, dt=0.05).autocorrelation_times(slice(0, 1))
+    tau, _ = _kalman_memory(n, measured=True, dt=SPACING_S / 10).autocorrelation_times(
+        slice(0, 1))
     truth = float(np.var(nees.mean(axis=1), ddof=1)) * n / 2.0
     assert 0.6 * truth < tau < truth
 

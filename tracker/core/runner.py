@@ -258,12 +258,14 @@ def _capture_time(before: BackendStep, after: BackendStep, k: int, capture_radiu
 
 
 def _memory(estimator) -> dict | None:
-    """The filter's model of its errors' memory, per block (tracker.estimation.memory)."""
+    """The filter's model of its errors' memory, per block (tracker.estimation.memory), as
+    callables: the verdicts form it only for a mean below the dimension."""
     mem = getattr(estimator, "memory", None)
     if mem is None:
         return None
-    return {"robot": mem.autocorrelation_times(slice(0, 3)),
-            "target": mem.autocorrelation_times(slice(3, estimator.dim_x))}
+    n = estimator.dim_x
+    return {"robot": lambda: mem.autocorrelation_times(slice(0, 3)),
+            "target": lambda: mem.autocorrelation_times(slice(3, n))}
 
 
 def _counters(estimator, hook) -> dict:

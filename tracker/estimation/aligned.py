@@ -387,7 +387,7 @@ class AlignedEstimator(InvariantEstimator):
         f = self._f
         if f._next == f._buf.shape[0]:
             f._grow()
-        before, th0 = f.P, float(f.x[2])
+        before, th0 = f._buf[f._row], f.x.item(2)
         dst = f._next  # (taken only if the observation is accepted)
         ok, nis = kernels.aligned_update(f.x, f._buf, f._row, dst, self._update_cfg,
                                          obs.range_m, obs.bearing_rad)
@@ -397,13 +397,10 @@ class AlignedEstimator(InvariantEstimator):
             f._p_array = None
         return self._count(ok, nis, obs, before, self._turn(th0) if ok else None)
 
-    def _turn(self, th0: float) -> np.ndarray:
-        """G: the retraction's turn of the target block by the heading correction since
-        ``th0`` (module docstring), for the error transition P+ G P-^-1."""
-        d = wrap_angle(float(self._f.x[2]) - th0)
-        g = np.eye(self.dim_x)
-        _turn_pairs(g, math.cos(d), math.sin(d))
-        return g
+    def _turn(self, th0: float) -> float:
+        """The retraction's turn of the target block (module docstring): the heading
+        correction since ``th0``, for the error transition P+ G P-^-1."""
+        return wrap_angle(float(self._f.x[2]) - th0)
 
     def update_numpy(self, obs) -> tuple[bool, float]:
         """:meth:`update` in numpy (the reference the compiled one is checked against):
@@ -412,7 +409,7 @@ class AlignedEstimator(InvariantEstimator):
             None if obs.landmark is None else self._landmarks[obs.landmark])
         y = np.array([obs.range_m - (hx0 + m0), wrap_angle(obs.bearing_rad - (hx1 + m1))])
         extra = self._R + np.array([[e00, e01], [e01, e11]])
-        before, th0 = self._f.P, float(self._f.x[2])
+        before, th0 = self._f._buf[self._f._row], self._f.x.item(2)
         ok, nis = self._f.update_aligned(y, self._ht.T, extra, self.gate)
         return self._count(ok, nis, obs, before, self._turn(th0) if ok else None)
 

@@ -32,9 +32,9 @@ not that of chi2(d) (non-Gaussian errors give 2.5-4x its variance). The test the
    issue 14's 40 s case 1.00, against 0.79 / 0.88 / 0.95 / 0.99 with one tau from the
    joint ||C(k)||_F^2 and 0.15 on the landmark study with components normalised one at a
    time without joint whitening (the invariant filter's position and heading errors are
-   strongly correlated). (Today, 100 trials each: world frame 0.95, landmarks 0.99, and
-   0.68 on the robot-frame study, whose filter is now the aligned chart with its
-   heading/position split off: README, "The filter".) Without signed errors (NIS,
+   strongly correlated). (Today, 100 trials each: world frame 0.98, landmarks 0.99, and
+   0.91 on the robot-frame study, whose filter is now the aligned chart, with item 4
+   below; 0.95, 0.99 and 0.68 without it.) Without signed errors (NIS,
    nearly white for an honest filter) the NEES-like series' own autocorrelation is used
    with the same truncation;
 3. tests H0: E[NEES] = d with the spread the samples would have *at the honest level*:
@@ -54,6 +54,18 @@ not that of chi2(d) (non-Gaussian errors give 2.5-4x its variance). The test the
    gets a small spread and a confident "pessimistic", an optimistic run a large one and
    no verdict: on pure dead reckoning it called 17.5 % of honest runs pessimistic, and
    1.5 % of the plain EKF's inconsistent runs optimistic.
+
+4. for a mean *below* d, takes tau and tau_spread as the longer of the data's and the
+   filter's own model's (:mod:`tracker.estimation.memory`: the whitened errors' lagged
+   covariance L_s^-1 Phi(s, t) P_t L_t^-T under H0, from the error transitions the filter
+   records). A run sits low when its slow error happens to be small, and then the data
+   cannot see that error's memory: with robot-frame bearings and no landmark, the fast
+   corrections each observation makes are all such a run shows, its n_eff came out in the
+   hundreds, and 20 of 100 ``consistency_robot_frame`` trials were called pessimistic (p
+   below 1e-6 in the worst) while the filter's robot NEES averages 2.87 of 3 over trials.
+   A run that sits high shows its slow error in full, and the data's memory alone keeps
+   the test's power against an optimistic filter (the longer memory on both sides: the
+   plain EKF's inconsistent runs called optimistic 0.545 of the time instead of 0.835).
 
 Verdict: "honest" when p >= 1 - probability, else "optimistic" (NEES above d: the
 covariance is too small) or "pessimistic". The assumption, in one sentence, is
@@ -124,8 +136,10 @@ MIN_SAMPLES = 20
 ASSUMPTION = ("Single-run verdict: the run's mean NEES (or NIS) is tested against its "
               "dimension with a spread estimated from the run itself (its coefficient of "
               "variation) and an effective sample size from the autocorrelation of the "
-              "jointly whitened errors, the slowest component's (Student's t with the "
-              "spread's degrees of freedom; p < 0.05 gives optimistic or pessimistic); "
+              "jointly whitened errors, the slowest component's (for a mean below the "
+              "dimension, the longer of that and the memory the filter's own model "
+              "implies; Student's t with the spread's degrees of freedom; p < 0.05 gives "
+              "optimistic or pessimistic); "
               "it assumes zero-mean errors whose dependence over time is roughly "
               "Gaussian, not that the values are chi-square distributed.")
 
@@ -297,7 +311,8 @@ def mean_test(values, expected: float, *, signed=None, model_taus=None,
         L^-1 e), whose autocorrelation gives the effective sample size
         (:func:`autocorrelation_time`).
       model_taus: optional (tau, tau_spread) in rows that the filter's own model implies
-        (:meth:`tracker.estimation.memory.ErrorMemory.autocorrelation_times`); a mean
+        (:meth:`tracker.estimation.memory.ErrorMemory.autocorrelation_times`), or a
+        callable giving them or None (formed only when it is needed); a mean
         below ``expected`` is then tested with the longer of each and the data's (a run
         sits low when its slow error happens to be small, which hides that error's
         memory from the data: :mod:`tracker.estimation.memory`).
@@ -328,7 +343,9 @@ def mean_test(values, expected: float, *, signed=None, model_taus=None,
     cv = float(x.std(ddof=1)) / m
     tau, tau_spread = autocorrelation_times(x, w)
     if model_taus is not None and m < expected:
-        tau, tau_spread = max(tau, float(model_taus[0])), max(tau_spread, float(model_taus[1]))
+        mt = model_taus() if callable(model_taus) else model_taus
+        if mt is not None:
+            tau, tau_spread = max(tau, float(mt[0])), max(tau_spread, float(mt[1]))
     n_eff = x.size / tau
     dof = max(x.size / tau_spread - 1.0, 1.0)
     rel_se = max(cv, 1e-12) / math.sqrt(n_eff)  # sd of the mean over the level (scale family)

@@ -430,7 +430,7 @@ class JointEstimator:
             target = self._cv_noise[k] = cv_process_noise(k * self._dt, self._accel)
         q[3:, 3:] = target
         ekf.P = ekf.P_prior = np.dot(np.dot(phi, ekf.P), phi.T) + q
-        self.memory.carry(phi)
+        self.memory.carry(phi.copy())
         self._pending, self._sum_a, self._sum_b = 0, 0.0, 0.0
         self._noise = (0.0,) * 6
 
@@ -580,7 +580,7 @@ class JointEstimator:
         q[:3, :3] = ((xx, xy, xt), (xy, yy, yt), (xt, yt, tt))
         ekf.x = ekf.x_prior = x_new
         ekf.P = ekf.P_prior = np.dot(np.dot(f, ekf.P), f.T) + q
-        self.memory.carry(f)
+        self.memory.carry(f.copy())
 
     # -- update -------------------------------------------------------------------
 

@@ -752,16 +752,18 @@ class InvariantEstimator:
     def update(self, obs: Observation) -> tuple[bool, float]:
         """Gate and apply one observation; returns (accepted, NIS before the update)."""
         point = None if obs.landmark is None else self._landmarks[obs.landmark]
-        before = self._f.P
-        ok, nis = self._f.update_invariant(self._ht, self._update_cfg, point, obs.range_m,
+        f = self._f
+        before = f._buf[f._row]  # (the history's rows never change: a flat view will do)
+        ok, nis = f.update_invariant(self._ht, self._update_cfg, point, obs.range_m,
                                            obs.bearing_rad)
         return self._count(ok, nis, obs, before)
 
     def _count(self, ok: bool, nis: float, obs: Observation, before=None,
-               turn=None) -> tuple[bool, float]:
+               turn_rad: float | None = None) -> tuple[bool, float]:
         """The counters after an observation, a track restart after too many target
         rejections in a row, and the error transition (``before``: the covariance before
-        the update; ``turn``: the chart's reset G, if any); returns (ok, nis)."""
+        the update; ``turn_rad``: the aligned chart's turn of its target block, if any);
+        returns (ok, nis)."""
         restarts = self.n_reinitialised
         if obs.landmark is None:
             if ok:
@@ -777,6 +779,7 @@ class InvariantEstimator:
         else:
             self.n_landmark_rejected += 1
         if before is not None:
-            self.memory.observed(before, self._f.P, ok, self.n_reinitialised != restarts,
-                                 turn)
+            f = self._f
+            self.memory.observed(before, f._buf[f._row], ok, self.n_reinitialised != restarts,
+                                 turn_rad)
         return ok, nis

@@ -46,35 +46,44 @@ grid's mean spacing in rows (the sum over lags of a correlation that is slow on 
 scales with the spacing; one that is fast on it gives tau_grid near 1 and so a time of
 about one row, below the data's, which then decides).
 
-Measured with ``bench/verdict_study.py`` (200 seeded runs per case, share called honest):
-robot-frame study 150 s 0.72 -> 0.925 (pessimistic 0.205 -> 0), issue 14's invariant case
-0.94 -> 0.96, plain EKF with landmarks 0.985 -> 0.985, and the plain EKF's inconsistent
-runs called optimistic 0.835 as before.
+Measured (share of runs called honest, robot NEES): ``tracker sweep
+consistency_robot_frame --vary estimation.filter=ekf,invariant_ekf --trials 100`` 0.68 ->
+0.91 (pessimistic 0.23 -> 0), ``consistency_world`` 0.95 -> 0.98, ``consistency_landmarks``
+0.99 -> 0.99; ``bench/verdicts.py --trials 200``: issue 14's invariant case 0.94 -> 0.96,
+the plain EKF with landmarks 0.985 -> 0.985, and the plain EKF's inconsistent runs called
+optimistic 0.835 as before. ``bench/verdict_study.py`` (variants ``pess_model``, this
+rule on a 0.5 s grid, and ``max_model``, the longer memory on both sides) gives the same
+on its cached runs.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 #: Grid spacing of the model's memory, seconds of simulated time.
-SPACING_S = 0.5
+SPACING_S = 1.0
 #: At most this many grid points (the cost is quadratic in them).
 MAX_MARKS = 600
 
 
 class ErrorMemory:
-    """The error transitions of one filter, recorded on a grid (module docstring).
+    """The error transitions of one filter, logged as it runs and chained on a grid at the
+    end (module docstring).
 
-    The filter calls :meth:`step` every predict (and :meth:`carry` with the step's F where
-    F is not the cv target's, or a composed Phi), :meth:`observed` after every
-    observation; :meth:`autocorrelation_times` gives the model's memory of a block.
+    The filter calls :meth:`start` with its prior, counts its predicts in :attr:`steps`,
+    calls :meth:`carry` with each transition that is not the cv target's step (a composed
+    Phi, a ctrv step's F) and :meth:`observed` after every observation; nothing is
+    multiplied while it runs (the log holds references to covariances the filter never
+    changes in place). :meth:`autocorrelation_times` gives the model's memory of a block.
 
     Args:
       dim_x: the filter's error dimension.
       dt_s: the control step.
-      cv: whether the pending steps' F is the cv target's with the identity elsewhere
-        (the invariant charts: :meth:`flush` applies it); otherwise the filter carries
-        its own F.
+      cv: whether the steps between two carries have F = I + dt on the target's
+        (position, velocity) pairs (the invariant charts' cv target); otherwise the
+        filter carries its own F.
     """
 
     def __init__(self, dim_x: int, dt_s: float, *, cv: bool):
@@ -82,57 +91,88 @@ class ErrorMemory:
         self._dt = dt_s
         self._cv = cv
         self.steps = 0  # predicts so far (the row index)
-        self._carried = 0  # predicts whose transition is in _acc
-        self._acc = np.eye(dim_x)
+        self._carried = 0  # predicts whose transition is in the log
         self._spacing = max(1, round(SPACING_S / dt_s))
-        self._p: list[np.ndarray] = []
-        self._a: list[np.ndarray] = []
-        self._rows: list[int] = []
+        self._last_mark = -1
+        # (kind, a, b, c): ("F", matrix), ("cv", k), ("update", P-, P+, turn or None),
+        # ("restart",), ("mark", row, P)
+        self._log: list[tuple] = []
+        self._grid = None  # (log length, grid()) once formed
 
     def start(self, p) -> None:
         """The first grid point: the prior's covariance at row 0."""
-        self._p, self._a, self._rows = [np.array(p, dtype=float)], [np.eye(self._n)], [0]
+        self._log.append(("mark", 0, np.array(p, dtype=float)))
+        self._last_mark = 0
 
     def carry(self, a) -> None:
-        """Left-multiply the transition since the last grid point by ``a`` (the steps
-        predicted so far are in it)."""
-        self._acc = np.dot(a, self._acc)
-        self._carried = self.steps
-
-    def flush(self) -> None:
-        """The cv steps predicted since the last carry: F = I + k dt on the target's
-        (position, velocity) pairs."""
-        k = self.steps - self._carried
-        if self._cv and k:
-            h = k * self._dt
-            acc = self._acc
-            acc[3] += h * acc[5]
-            acc[4] += h * acc[6]
+        """The transition ``a`` (not changed afterwards: pass a copy of a reused buffer)
+        covers the steps predicted so far."""
+        self._log.append(("F", a))
         self._carried = self.steps
 
     def observed(self, p_before, p_after, accepted: bool, restarted: bool,
-                 turn: np.ndarray | None = None) -> None:
-        """After one observation: an accepted update's P+ G P-^-1, a restart's zeroed
-        target rows; a grid point when the last one is :data:`SPACING_S` behind."""
-        self.flush()
+                 turn_rad: float | None = None) -> None:
+        """After one observation: an accepted update (P+ G P-^-1, G the aligned chart's
+        turn of the target's (3, 4) and (5, 6) pairs by ``turn_rad``), a restart (the
+        target's rows zero); a grid point when the last one is :data:`SPACING_S` behind.
+        The covariances (n, n), or flat (n * n,), are kept by reference."""
+        k = self.steps - self._carried
+        if k and self._cv:
+            self._log.append(("cv", k))
+        self._carried = self.steps
         if accepted:
-            pa = np.asarray(p_after, dtype=float)
-            if turn is not None:
-                pa = pa @ turn
-            # P+ G P-^-1 = (P-^-1 (P+ G)^T)^T, P- symmetric
-            self._acc = np.linalg.solve(np.asarray(p_before, dtype=float), pa.T).T @ self._acc
+            self._log.append(("update", p_before, p_after, turn_rad))
         if restarted:
-            self._acc[3:, :] = 0.0
-        if self._rows and self.steps - self._rows[-1] >= self._spacing:
-            self._p.append(np.array(p_after, dtype=float))
-            self._a.append(self._acc)
-            self._rows.append(self.steps)
-            self._acc = np.eye(self._n)
+            self._log.append(("restart",))
+        if self._last_mark >= 0 and self.steps - self._last_mark >= self._spacing:
+            self._log.append(("mark", self.steps, p_after))
+            self._last_mark = self.steps
+
+    def _replay(self) -> tuple[list[int], list[np.ndarray], list[np.ndarray]]:
+        """The log chained into grid points: rows, P and the transition from the last."""
+        n = self._n
+        log = self._log
+        ups = [ev for ev in log if ev[0] == "update"]
+        factors = iter(())
+        if ups:
+            before = np.array([ev[1] for ev in ups], dtype=float).reshape(-1, n, n)
+            after = np.array([ev[2] for ev in ups], dtype=float).reshape(-1, n, n)
+            for j, ev in enumerate(ups):
+                if ev[3] is not None:  # P+ G: G turns the target pairs' columns
+                    c, s = math.cos(ev[3]), math.sin(ev[3])
+                    for ix in (3, 5):
+                        x, y = after[j, :, ix].copy(), after[j, :, ix + 1].copy()
+                        after[j, :, ix] = c * x + s * y
+                        after[j, :, ix + 1] = -s * x + c * y
+            # P+ G P-^-1 = (P-^-1 (P+ G)^T)^T, P- symmetric: one batched solve
+            factors = iter(np.swapaxes(np.linalg.solve(before, np.swapaxes(after, 1, 2)), 1, 2))
+        rows, ps, a_list = [], [], []
+        acc = np.eye(n)
+        for ev in log:
+            kind = ev[0]
+            if kind == "F":
+                acc = np.dot(ev[1], acc)
+            elif kind == "cv":
+                h = ev[1] * self._dt
+                acc[3] += h * acc[5]
+                acc[4] += h * acc[6]
+            elif kind == "update":
+                acc = np.dot(next(factors), acc)
+            elif kind == "restart":
+                acc[3:, :] = 0.0
+            else:  # mark
+                rows.append(ev[1])
+                ps.append(np.array(ev[2], dtype=float).reshape(n, n))
+                a_list.append(acc if rows[1:] else np.eye(n))
+                acc = np.eye(n)
+        return rows, ps, a_list
 
     def grid(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows (m,), P (m, n, n), A (m, n, n)): A[j] the transition from grid point j - 1
         to j (A[0] = I), thinned to at most :data:`MAX_MARKS` points."""
-        rows, p, a = np.array(self._rows), np.array(self._p), np.array(self._a)
+        if self._grid is not None and self._grid[0] == len(self._log):
+            return self._grid[1]
+        rows, p, a = (np.array(v) for v in self._replay())
         m = rows.size
         k = -(-m // MAX_MARKS)  # ceil
         if k > 1:
@@ -144,6 +184,7 @@ class ErrorMemory:
                     acc = a[r] @ acc
                 chained.append(acc)
             rows, p, a = rows[keep], p[keep], np.array(chained)
+        self._grid = (len(self._log), (rows, p, a))
         return rows, p, a
 
     def autocorrelation_times(self, block: slice) -> tuple[float, float] | None:
@@ -161,17 +202,19 @@ class ErrorMemory:
         except np.linalg.LinAlgError:
             return None
         q = p[:, :, idx] @ np.swapaxes(li, 1, 2)  # P_t L_t^-T, (m, n, d)
-        stack = np.empty((m, self._n, d))
-        stack[0] = q[0]
+        # columns t * d + j: Phi(s, t) P_t L_t^-T for t <= s, carried one grid step a time
+        stack = np.empty((self._n, m * d))
+        stack[:, :d] = q[0]
         sq = np.full(d, float(m))  # the diagonal s = t: C_ii = 1
         quad = np.full(d, float(m))
         for s in range(1, m):
-            stack[:s] = a[s] @ stack[:s]  # Phi(s, t) P_t L_t^-T for t < s
-            c = li[s] @ stack[:s, idx, :]  # C(s, t), (s, d, d)
-            dg = np.diagonal(c, axis1=1, axis2=2) ** 2
+            w = s * d
+            stack[:, :w] = a[s] @ stack[:, :w]
+            c = (li[s] @ stack[idx, :w]).reshape(d, s, d)  # C(s, t)[i, j] at [i, t, j]
+            dg = np.einsum("iti->ti", c) ** 2
             sq += 2.0 * dg.sum(axis=0)
             quad += 2.0 * (dg * dg).sum(axis=0)
-            stack[s] = q[s]
+            stack[:, w:w + d] = q[s]
         if not (np.all(np.isfinite(sq)) and np.all(np.isfinite(quad))):
             return None
         spacing = (rows[-1] - rows[0]) / (m - 1)
