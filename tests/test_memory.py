@@ -33,7 +33,7 @@ def _kalman_memory(n_steps: int, *, measured: bool, dt: float, q=1e-4, r=0.1, p0
         mem.carry([[1.0]])
         prior = p + q
         p = prior * (1.0 - prior / (prior + r)) if measured else prior
-        mem.observed([[prior]], [[p]], measured, False)
+        mem.observed([[prior]], [[p]], measured)
     return mem
 
 
@@ -184,3 +184,29 @@ def test_the_robot_frame_run_its_slow_error_hides_in_is_not_called_pessimistic()
     assert m["nees_robot_mean"] < 1.2
     assert m["consistency_robot"] == "honest"
     assert m["consistency_robot_n_eff"] < 5.0
+
+
+@pytest.mark.parametrize("kind", ["ekf_robot", "invariant", "aligned", "ekf_landmarks"])
+def test_a_restart_keeps_what_the_new_target_inherits_from_the_robot(kind):
+    # Restarted from an exact observation, the target's new position error is the
+    # restart's transition times the old error (its robot columns), to first order.
+    sc, est = _filter(kind)
+    b = sc.robot.wheelbase_m
+    robot = ROBOT0.as_array()
+    for _ in range(40):
+        robot = odometry.step_pose(robot, 0.02, 0.021, b)
+        est.predict(0.02, 0.021)
+    truth = _truth(40, sc, robot)
+    tv = est.target_truth_vector
+    target = Pose2D(truth[3], truth[4], TARGET0.theta_rad)
+    before = est.errors(Pose2D(*robot), tv(target, SPEED, 0.0))
+    dx, dy = truth[3] - robot[0], truth[4] - robot[1]
+    bearing = math.atan2(dy, dx) - (robot[2] if sc.sensor.bearing_frame == "robot" else 0.0)
+    est.reinitialise_target(np.array([math.hypot(dx, dy), bearing]))
+    kind_, a = est.memory._log[-1]
+    assert kind_ == "F" and not np.any(a[5:])  # the velocity: a fresh draw
+    after = est.errors(Pose2D(*robot), tv(target, SPEED, 0.0))
+    np.testing.assert_allclose(after[:3], before[:3], atol=1e-12)  # the robot: unchanged
+    # (second order: the range times the heading error squared, 0.5 % of the errors here;
+    # the first-order heading term r e_th is 0.07 m, a wrong sign or a missing one fails)
+    np.testing.assert_allclose(after[3:5], a[3:5] @ before, atol=1e-2 * np.abs(before).max())

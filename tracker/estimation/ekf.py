@@ -692,14 +692,18 @@ class JointEstimator:
             new_p[5, 5] = new_p[6, 6] = sv**2
         ekf.x = x
         ekf.P = new_p
+        a = np.eye(n)  # the restart's error transition (tracker.estimation.memory)
+        a[3:, :] = 0.0
+        a[3:5, :3] = j_robot
+        self.memory.restarted(a)
         self._consecutive_rejections = 0
         self.n_reinitialised += 1
 
     def update(self, obs: Observation) -> tuple[bool, float]:
         """Gate and apply one observation; returns (accepted, NIS before the update)."""
-        before, restarts = self.P, self.n_reinitialised
+        before = self.P
         ok, nis = self._observe(obs)
-        self.memory.observed(before, self._ekf.P, ok, self.n_reinitialised != restarts)
+        self.memory.observed(before, self._ekf.P, ok)
         return ok, nis
 
     def _observe(self, obs: Observation) -> tuple[bool, float]:

@@ -746,6 +746,12 @@ class InvariantEstimator:
             x[5] = x[6] = 0.0
             new_p[5, 5] = new_p[6, 6] = sv**2
         f.P = 0.5 * (new_p + new_p.T)
+        a = np.eye(n)  # the restart's error transition (tracker.estimation.memory)
+        a[3:, :] = 0.0
+        a[3:5, :3] = lin[3:5]
+        if self.ctrv:
+            a[5, :3] = lin_h
+        self.memory.restarted(a)
         self._consecutive_rejections = 0
         self.n_reinitialised += 1
 
@@ -764,7 +770,6 @@ class InvariantEstimator:
         rejections in a row, and the error transition (``before``: the covariance before
         the update; ``turn_rad``: the aligned chart's turn of its target block, if any);
         returns (ok, nis)."""
-        restarts = self.n_reinitialised
         if obs.landmark is None:
             if ok:
                 self.n_accepted += 1
@@ -780,6 +785,5 @@ class InvariantEstimator:
             self.n_landmark_rejected += 1
         if before is not None:
             f = self._f
-            self.memory.observed(before, f._buf[f._row], ok, self.n_reinitialised != restarts,
-                                 turn_rad)
+            self.memory.observed(before, f._buf[f._row], ok, turn_rad)
         return ok, nis

@@ -29,8 +29,10 @@ Phi(s, t) e_t + (noise after t), Phi the product of the steps' error transitions
 predict's error-state Jacobian F and an accepted update's I - K H, which for the gain K =
 P H^T S^-1 is P+ P-^-1 whatever S holds (P - K S K^T = (I - K H) P), times the chart's
 reset G where an update turns the coordinates (the aligned chart turns the target block
-by the heading correction: G (I - K H) = P+ G P-^-1); a track restart makes the target's
-error independent of its past (its rows of Phi zero). So Cov(e_s, e_t) = Phi(s, t) P_t and
+by the heading correction: G (I - K H) = P+ G P-^-1); a track restart keeps of the
+target's past only what its new position inherits from the robot's error (the robot's
+position, and the heading times the range with world-frame bearings or in the plain
+EKF; nothing in the aligned chart), its velocity a fresh draw. So Cov(e_s, e_t) = Phi(s, t) P_t and
 the whitened errors' lagged covariance is
 
     C(s, t) = L_s^-1 Phi(s, t) P_t L_t^-T,    C(t, t) = I.
@@ -95,7 +97,7 @@ class ErrorMemory:
         self._spacing = max(1, round(SPACING_S / dt_s))
         self._last_mark = -1
         # (kind, a, b, c): ("F", matrix), ("cv", k), ("update", P-, P+, turn or None),
-        # ("restart",), ("mark", row, P)
+        # ("mark", row, P)
         self._log: list[tuple] = []
         self._grid = None  # (log length, grid()) once formed
 
@@ -110,20 +112,28 @@ class ErrorMemory:
         self._log.append(("F", a))
         self._carried = self.steps
 
-    def observed(self, p_before, p_after, accepted: bool, restarted: bool,
+    def restarted(self, a) -> None:
+        """A track restart: the new error is ``a`` times the old plus an independent part
+        (the target's rows of ``a`` hold its dependence on the robot's error, the
+        velocity's are zero)."""
+        k = self.steps - self._carried
+        if k and self._cv:
+            self._log.append(("cv", k))
+        self._log.append(("F", a))
+        self._carried = self.steps
+
+    def observed(self, p_before, p_after, accepted: bool,
                  turn_rad: float | None = None) -> None:
         """After one observation: an accepted update (P+ G P-^-1, G the aligned chart's
-        turn of the target's (3, 4) and (5, 6) pairs by ``turn_rad``), a restart (the
-        target's rows zero); a grid point when the last one is :data:`SPACING_S` behind.
-        The covariances (n, n), or flat (n * n,), are kept by reference."""
+        turn of the target's (3, 4) and (5, 6) pairs by ``turn_rad``); a grid point when
+        the last one is :data:`SPACING_S` behind. The covariances (n, n), or flat
+        (n * n,), are kept by reference."""
         k = self.steps - self._carried
         if k and self._cv:
             self._log.append(("cv", k))
         self._carried = self.steps
         if accepted:
             self._log.append(("update", p_before, p_after, turn_rad))
-        if restarted:
-            self._log.append(("restart",))
         if self._last_mark >= 0 and self.steps - self._last_mark >= self._spacing:
             self._log.append(("mark", self.steps, p_after))
             self._last_mark = self.steps
@@ -158,8 +168,6 @@ class ErrorMemory:
                 acc[4] += h * acc[6]
             elif kind == "update":
                 acc = np.dot(next(factors), acc)
-            elif kind == "restart":
-                acc[3:, :] = 0.0
             else:  # mark
                 rows.append(ev[1])
                 ps.append(np.array(ev[2], dtype=float).reshape(n, n))
