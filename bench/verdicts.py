@@ -17,8 +17,11 @@ For N seeded runs (default 200) of each of
 it prints the share of runs each test calls honest / optimistic / pessimistic (robot
 NEES; for the EKF cases also target NEES and NIS with the verdict):
   verdict        consistency.mean_test (spread at the honest level, n_eff from the
-                 signed errors, Student's t with the spread's degrees of freedom): what
-                 the tool reports;
+                 signed errors, Student's t with the spread's degrees of freedom, and for
+                 a mean below the dimension the longer of that memory and the filter's
+                 own model's: tracker.estimation.memory; for the Kalman cases an
+                 ErrorMemory driven by their filter): what the tool reports;
+  data_memory    the same with the data's memory alone (the tool before the model's);
   own_spread_t   the same n_eff and degrees of freedom, but the run's own spread
                  (the plain t-test);
   batch_means_B  Student's t on B batch means of the NEES (B = 4, 10);
@@ -44,9 +47,10 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 from test_consistency import inconsistent_case, kalman_random_walk  # noqa: E402
 
 from tracker.cli import SCENARIO_DIR  # noqa: E402
-from tracker.core import scenario  # noqa: E402
+from tracker.core import runner, scenario  # noqa: E402
 from tracker.core.runner import run  # noqa: E402
 from tracker.estimation import consistency as cons  # noqa: E402
+from tracker.estimation.memory import SPACING_S, ErrorMemory  # noqa: E402
 
 
 def call(p: float, above: bool) -> str:
@@ -75,18 +79,34 @@ def chi2_band(x, dof):
 
 
 TESTS = {
-    "verdict": lambda x, d, w: cons.mean_test(x, d, signed=w).verdict,
-    "own_spread_t": own_spread_t,
-    "batch_means_4": lambda x, d, w: batch_means(x, d, 4),
-    "batch_means_10": lambda x, d, w: batch_means(x, d, 10),
-    "chi2_band": lambda x, d, w: chi2_band(x, d),
+    "verdict": lambda x, d, w, mt: cons.mean_test(x, d, signed=w, model_taus=mt).verdict,
+    "data_memory": lambda x, d, w, mt: cons.mean_test(x, d, signed=w).verdict,
+    "own_spread_t": lambda x, d, w, mt: own_spread_t(x, d, w),
+    "batch_means_4": lambda x, d, w, mt: batch_means(x, d, 4),
+    "batch_means_10": lambda x, d, w, mt: batch_means(x, d, 10),
+    "chi2_band": lambda x, d, w, mt: chi2_band(x, d),
 }
+
+
+def kalman_memory(n_steps: int, *, measured: bool, q=1e-4, r=0.1, p0=1e-2):
+    """The model's memory of kalman_random_walk's filter (one axis stands for each: they
+    are alike), its rows on a grid of 5 (tracker.estimation.memory)."""
+    mem = ErrorMemory(1, SPACING_S / 5, cv=False)
+    mem.start([[p0]])
+    p = p0
+    for _ in range(n_steps - 1):
+        mem.steps += 1
+        mem.carry([[1.0]])
+        prior = p + q
+        p = prior * (1.0 - prior / (prior + r)) if measured else prior
+        mem.observed([[prior]], [[p]], measured)
+    return mem.autocorrelation_times(slice(0, 1))
 
 
 def shares(series, dof):
     out = {}
     for name, test in TESTS.items():
-        calls = [test(x, dof, w) for x, w in series]
+        calls = [test(x, dof, w, mt) for x, w, mt in series]
         out[name] = tuple(calls.count(v) / len(calls) for v in cons.VERDICTS)
     return out
 
@@ -116,11 +136,22 @@ def invariant_case(seed: int) -> scenario.Scenario:
 
 
 def ekf_case(make, n):
-    series, metrics = [], []
-    for seed in range(n):
-        res = run(make(seed))
-        series.append((res.table["nees_robot"], robot_signed(res.table)))
-        metrics.append(res.metrics)
+    series, metrics, memory = [], [], {}
+    model = runner._memory
+
+    def keep(estimator):
+        memory["m"] = model(estimator)
+        return memory["m"]
+
+    runner._memory = keep  # the run's model memory, for the tests beside the tool's
+    try:
+        for seed in range(n):
+            res = run(make(seed))
+            series.append((res.table["nees_robot"], robot_signed(res.table),
+                           memory["m"]["robot"]))
+            metrics.append(res.metrics)
+    finally:
+        runner._memory = model
     return series, metrics
 
 
@@ -148,7 +179,8 @@ def main() -> None:
     t0 = time.perf_counter()
     for name, measured, seed in (("kf_dead_reckoning", False, 1), ("kf_observed", True, 2)):
         nees, signed = kalman_random_walk(n, 1000, 3, measured=measured, seed=seed)
-        report(name, list(zip(nees, signed, strict=True)), 3)
+        mt = kalman_memory(1000, measured=measured)
+        report(name, [(x, w, mt) for x, w in zip(nees, signed, strict=True)], 3)
     for name, make in (("ekf_landmarks", landmarks_case),
                        ("invariant_inconsistent_case", invariant_case),
                        ("ekf_inconsistent", inconsistent_case)):

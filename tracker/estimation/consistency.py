@@ -77,10 +77,10 @@ on 200 seeded runs each (share of runs *not* called honest):
 =========================  =======  ============  =============  =====  =========
 honest runs                verdict  own-spread t  batch means 4  ... 10  chi2 band
 =========================  =======  ============  =============  =====  =========
-Kalman, dead reckoning     0.05     0.175         0.345          0.555  0.95
+Kalman, dead reckoning     0.035    0.175         0.345          0.555  0.95
 Kalman, observed           0.025    0.05          0.065          0.08   0.71
 plain EKF, landmarks       0.015    0.04          0.28           0.47   0.94
-invariant EKF, issue 14    0.06     0.215         0.375          0.63   0.98
+invariant EKF, issue 14    0.04     0.215         0.375          0.63   0.98
 =========================  =======  ============  =============  =====  =========
 
 (the last: issue 14's inconsistent configuration, robot-frame bearings, no landmarks,
