@@ -55,10 +55,12 @@ not that of chi2(d) (non-Gaussian errors give 2.5-4x its variance). The test the
    no verdict: on pure dead reckoning it called 17.5 % of honest runs pessimistic, and
    1.5 % of the plain EKF's inconsistent runs optimistic.
 
-4. for a mean *below* d, takes tau and tau_spread as the longer of the data's and the
-   filter's own model's (:mod:`tracker.estimation.memory`: the whitened errors' lagged
-   covariance L_s^-1 Phi(s, t) P_t L_t^-T under H0, from the error transitions the filter
-   records). A run sits low when its slow error happens to be small, and then the data
+4. for a mean *below* d that the data's memory calls pessimistic, takes tau and
+   tau_spread as the longer of the data's and the filter's own model's
+   (:mod:`tracker.estimation.memory`: the whitened errors' lagged covariance
+   L_s^-1 Phi(s, t) P_t L_t^-T under H0, from the error transitions the filter records).
+   A longer memory only raises p, so the verdict is the one the longer memory gives every
+   mean below d; p and n_eff reported are those of the test that decided. A run sits low when its slow error happens to be small, and then the data
    cannot see that error's memory: with robot-frame bearings and no landmark, the fast
    corrections each observation makes are all such a run shows, its n_eff came out in the
    hundreds, and 20 of 100 ``consistency_robot_frame`` trials were called pessimistic (p
@@ -300,6 +302,15 @@ class MeanTest:
                 "interval": list(self.interval), "dof": self.dof}
 
 
+def _t_test(m: float, expected: float, cv: float, n: int, tau: float, tau_spread: float):
+    """(n_eff, dof, rel_se, p) of the scale-family t-test (module docstring, step 3)."""
+    n_eff = n / tau
+    dof = max(n / tau_spread - 1.0, 1.0)
+    rel_se = max(cv, 1e-12) / math.sqrt(n_eff)  # sd of the mean over the level (scale family)
+    z = (m - expected) / (expected * rel_se)
+    return n_eff, dof, rel_se, float(min(1.0, 2.0 * student_t.sf(abs(z), dof)))
+
+
 def mean_test(values, expected: float, *, signed=None, model_taus=None,
               probability: float = PROBABILITY) -> MeanTest | None:
     """Single-run test of a NEES or NIS series against its dimension (module docstring).
@@ -312,10 +323,13 @@ def mean_test(values, expected: float, *, signed=None, model_taus=None,
         (:func:`autocorrelation_time`).
       model_taus: optional (tau, tau_spread) in rows that the filter's own model implies
         (:meth:`tracker.estimation.memory.ErrorMemory.autocorrelation_times`), or a
-        callable giving them or None (formed only when it is needed); a mean
-        below ``expected`` is then tested with the longer of each and the data's (a run
-        sits low when its slow error happens to be small, which hides that error's
-        memory from the data: :mod:`tracker.estimation.memory`).
+        callable giving them or None (formed only when it is needed); a mean below
+        ``expected`` that the data's memory calls pessimistic is then tested with the
+        longer of each and the data's (a run sits low when its slow error happens to be
+        small, which hides that error's memory from the data:
+        :mod:`tracker.estimation.memory`), and the result (p, n_eff, interval) is that
+        test's. A longer memory only raises p, so the verdict is the one the longer
+        memory gives to every mean below ``expected``.
       probability: confidence; p < 1 - probability gives a verdict other than honest.
 
     Returns:
@@ -342,15 +356,14 @@ def mean_test(values, expected: float, *, signed=None, model_taus=None,
         return None
     cv = float(x.std(ddof=1)) / m
     tau, tau_spread = autocorrelation_times(x, w)
-    if model_taus is not None and m < expected:
+    n_eff, dof, rel_se, p = _t_test(m, expected, cv, x.size, tau, tau_spread)
+    if model_taus is not None and m < expected and p < 1.0 - probability:
+        # pessimistic on the data's memory: consult the model's (a longer memory only
+        # raises p, so a run the data calls honest stays honest without it)
         mt = model_taus() if callable(model_taus) else model_taus
-        if mt is not None:
+        if mt is not None and (mt[0] > tau or mt[1] > tau_spread):
             tau, tau_spread = max(tau, float(mt[0])), max(tau_spread, float(mt[1]))
-    n_eff = x.size / tau
-    dof = max(x.size / tau_spread - 1.0, 1.0)
-    rel_se = max(cv, 1e-12) / math.sqrt(n_eff)  # sd of the mean over the level (scale family)
-    z = (m - expected) / (expected * rel_se)
-    p = float(min(1.0, 2.0 * student_t.sf(abs(z), dof)))
+            n_eff, dof, rel_se, p = _t_test(m, expected, cv, x.size, tau, tau_spread)
     c = float(student_t.ppf(0.5 + 0.5 * probability, dof)) * rel_se
     # {mu : |m - mu| <= c mu}: the values of E[value] the test would not reject
     interval = (m / (1.0 + c), m / (1.0 - c) if c < 1.0 else math.inf)

@@ -15,9 +15,11 @@ the fast part is all the data shows, the estimated memory is a fraction of a sec
 1e-6 although, over trials, the filter's robot NEES averages 2.87 of 3: 20.5 % of 200
 such runs were called pessimistic (``bench/verdict_study.py``). The bias is one-sided: a
 run sits low *because* its slow part is small, and a run that sits high has its slow part
-in full view. So a mean below the dimension is tested with the longer of the data's
-memory and the model's (:func:`tracker.estimation.consistency.mean_test`, argument
-``model_taus``), a mean above it with the data's alone, whose power against an
+in full view. So a mean below the dimension that the data's memory calls pessimistic is
+tested again with the longer of the data's memory and the model's
+(:func:`tracker.estimation.consistency.mean_test`, argument ``model_taus``; a longer
+memory only raises p, so no other run's verdict could change, and the model's memory is
+formed only then), a mean above it with the data's alone, whose power against an
 optimistic filter it keeps (the model of an optimistic filter need not know how long its
 errors last; judged by the longer memory on both sides, the plain EKF's inconsistent runs
 are called optimistic 0.545 of the time instead of 0.835).
