@@ -326,7 +326,8 @@ def v_pess_model(x, wg, c, w_full=None, stride=1, both=False):
 
 
 VARIANTS = {"pess_model": v_pess_model, "max_model": v_pess_model, "model_tau": v_model_tau,
-            "bonf_model_tau": v_bonf_model_tau, "gls_model": v_gls_model, "traj_whitened": v_traj_whitened, "kl_lam1": v_kl_lam1}
+            "bonf_model_tau": v_bonf_model_tau, "gls_model": v_gls_model,
+            "traj_whitened": v_traj_whitened, "kl_lam1": v_kl_lam1}
 
 
 def evaluate(name: str, sub: int, runs: int | None, out: Path) -> None:

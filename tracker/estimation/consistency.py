@@ -60,8 +60,9 @@ not that of chi2(d) (non-Gaussian errors give 2.5-4x its variance). The test the
    (:mod:`tracker.estimation.memory`: the whitened errors' lagged covariance
    L_s^-1 Phi(s, t) P_t L_t^-T under H0, from the error transitions the filter records).
    A longer memory only raises p, so the verdict is the one the longer memory gives every
-   mean below d; p and n_eff reported are those of the test that decided. A run sits low when its slow error happens to be small, and then the data
-   cannot see that error's memory: with robot-frame bearings and no landmark, the fast
+   mean below d; p and n_eff reported are those of the test that decided. A run sits low
+   when its slow error happens to be small, and then the data cannot see that error's
+   memory: with robot-frame bearings and no landmark, the fast
    corrections each observation makes are all such a run shows, its n_eff came out in the
    hundreds, and 20 of 100 ``consistency_robot_frame`` trials were called pessimistic (p
    below 1e-6 in the worst) while the filter's robot NEES averages 2.87 of 3 over trials.

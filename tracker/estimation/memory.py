@@ -140,49 +140,72 @@ class ErrorMemory:
             self._log.append(("mark", self.steps, p_after))
             self._last_mark = self.steps
 
-    def _replay(self) -> tuple[list[int], list[np.ndarray], list[np.ndarray]]:
-        """The log chained into grid points: rows, P and the transition from the last."""
-        n = self._n
-        log = self._log
-        ups = [ev for ev in log if ev[0] == "update"]
-        factors = iter(())
+    def _replay(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The log chained into grid points: rows (m,), P (m, n, n) and A (m, n, n), A[j]
+        the transition from grid point j - 1 to j (A[0] = I). Every event becomes a
+        matrix (the updates' P+ G P-^-1 in one batched solve) and each interval's product
+        is formed by pairwise products across all intervals at once."""
+        n, log = self._n, self._log
+        kinds = [ev[0] for ev in log]
+        marks = [i for i, k in enumerate(kinds) if k == "mark"]
+        rows = np.array([log[i][1] for i in marks], dtype=np.int64)
+        ps = np.array([np.asarray(log[i][2], dtype=float).reshape(n, n) for i in marks])
+        # each event's interval: the number of marks before it (events after the last
+        # mark belong to no grid point and are dropped)
+        interval = np.cumsum([k == "mark" for k in kinds])  # marks so far, inclusive
+        ev_idx = [i for i, k in enumerate(kinds) if k != "mark" and interval[i] < len(marks)]
+        m = len(marks)
+        a = np.broadcast_to(np.eye(n), (m, n, n)).copy()
+        if not ev_idx:
+            return rows, ps, a
+        mats = np.empty((len(ev_idx), n, n))
+        ups = [j for j, i in enumerate(ev_idx) if kinds[i] == "update"]
         if ups:
-            before = np.array([ev[1] for ev in ups], dtype=float).reshape(-1, n, n)
-            after = np.array([ev[2] for ev in ups], dtype=float).reshape(-1, n, n)
-            for j, ev in enumerate(ups):
-                if ev[3] is not None:  # P+ G: G turns the target pairs' columns
-                    c, s = math.cos(ev[3]), math.sin(ev[3])
+            before = np.array([log[ev_idx[j]][1] for j in ups], dtype=float).reshape(-1, n, n)
+            after = np.array([log[ev_idx[j]][2] for j in ups], dtype=float).reshape(-1, n, n)
+            for q, j in enumerate(ups):
+                turn = log[ev_idx[j]][3]
+                if turn is not None:  # P+ G: G turns the target pairs' columns
+                    c, s = math.cos(turn), math.sin(turn)
                     for ix in (3, 5):
-                        x, y = after[j, :, ix].copy(), after[j, :, ix + 1].copy()
-                        after[j, :, ix] = c * x + s * y
-                        after[j, :, ix + 1] = -s * x + c * y
-            # P+ G P-^-1 = (P-^-1 (P+ G)^T)^T, P- symmetric: one batched solve
-            factors = iter(np.swapaxes(np.linalg.solve(before, np.swapaxes(after, 1, 2)), 1, 2))
-        rows, ps, a_list = [], [], []
-        acc = np.eye(n)
-        for ev in log:
-            kind = ev[0]
-            if kind == "F":
-                acc = np.dot(ev[1], acc)
-            elif kind == "cv":
-                h = ev[1] * self._dt
-                acc[3] += h * acc[5]
-                acc[4] += h * acc[6]
-            elif kind == "update":
-                acc = np.dot(next(factors), acc)
-            else:  # mark
-                rows.append(ev[1])
-                ps.append(np.array(ev[2], dtype=float).reshape(n, n))
-                a_list.append(acc if rows[1:] else np.eye(n))
-                acc = np.eye(n)
-        return rows, ps, a_list
+                        x, y = after[q, :, ix].copy(), after[q, :, ix + 1].copy()
+                        after[q, :, ix] = c * x + s * y
+                        after[q, :, ix + 1] = -s * x + c * y
+            # P+ G P-^-1 = (P-^-1 (P+ G)^T)^T, P- symmetric
+            mats[ups] = np.swapaxes(np.linalg.solve(before, np.swapaxes(after, 1, 2)), 1, 2)
+        cv = [j for j, i in enumerate(ev_idx) if kinds[i] == "cv"]
+        if cv:
+            mats[cv] = np.eye(n)
+            h = np.array([log[ev_idx[j]][1] for j in cv], dtype=float) * self._dt
+            mats[cv, 3, 5] = mats[cv, 4, 6] = h
+        for j, i in enumerate(ev_idx):
+            if kinds[i] == "F":
+                mats[j] = log[i][1]
+        # pad each interval's events to one length with identities, then multiply pairs
+        # (later @ earlier) until one matrix per interval remains
+        which = interval[ev_idx]  # interval j >= 1 ends at mark j
+        counts = np.bincount(which, minlength=m)
+        length = int(counts.max())
+        stack = np.broadcast_to(np.eye(n), (m, length, n, n)).copy()
+        order = np.argsort(which, kind="stable")
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        pos = np.arange(len(ev_idx)) - starts[which[order]]
+        stack[which[order], pos] = mats[order]
+        while stack.shape[1] > 1:
+            if stack.shape[1] % 2:
+                stack = np.concatenate([stack, np.broadcast_to(np.eye(n), (m, 1, n, n))],
+                                       axis=1)
+            stack = stack[:, 1::2] @ stack[:, 0::2]
+        a = stack[:, 0]
+        a[0] = np.eye(n)  # (nothing comes before the first grid point)
+        return rows, ps, a
 
     def grid(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows (m,), P (m, n, n), A (m, n, n)): A[j] the transition from grid point j - 1
         to j (A[0] = I), thinned to at most :data:`MAX_MARKS` points."""
         if self._grid is not None and self._grid[0] == len(self._log):
             return self._grid[1]
-        rows, p, a = (np.array(v) for v in self._replay())
+        rows, p, a = self._replay()
         m = rows.size
         k = -(-m // MAX_MARKS)  # ceil
         if k > 1:
