@@ -203,8 +203,8 @@ def test_a_restart_keeps_what_the_new_target_inherits_from_the_robot(kind):
     dx, dy = truth[3] - robot[0], truth[4] - robot[1]
     bearing = math.atan2(dy, dx) - (robot[2] if sc.sensor.bearing_frame == "robot" else 0.0)
     est.reinitialise_target(np.array([math.hypot(dx, dy), bearing]))
-    kind_, a = est.memory._log[-1]
-    assert kind_ == "F" and not np.any(a[5:])  # the velocity: a fresh draw
+    kind_, _, a = est.memory._log[-1]
+    assert kind_ == "restart" and not np.any(a[5:])  # the velocity: a fresh draw
     after = est.errors(Pose2D(*robot), tv(target, SPEED, 0.0))
     np.testing.assert_allclose(after[:3], before[:3], atol=1e-12)  # the robot: unchanged
     # (second order: the range times the heading error squared, 0.5 % of the errors here;

@@ -761,7 +761,7 @@ class InvariantEstimator:
         f = self._f
         before = f._buf[f._row]  # (the history's rows never change: a flat view will do)
         ok, nis = f.update_invariant(self._ht, self._update_cfg, point, obs.range_m,
-                                           obs.bearing_rad)
+                                     obs.bearing_rad)
         return self._count(ok, nis, obs, before)
 
     def _count(self, ok: bool, nis: float, obs: Observation, before=None,

@@ -95,34 +95,27 @@ class ErrorMemory:
         self._dt = dt_s
         self._cv = cv
         self.steps = 0  # predicts so far (the row index)
-        self._carried = 0  # predicts whose transition is in the log
         self._spacing = max(1, round(SPACING_S / dt_s))
-        self._last_mark = -1
-        # (kind, a, b, c): ("F", matrix), ("cv", k), ("update", P-, P+, turn or None),
-        # ("mark", row, P)
+        self._p0 = None
+        # the raw log, in order (the hot path only appends; :meth:`_events` reads it):
+        # ("carry", step, F), ("restart", step, A), ("obs", step, P-, P+, accepted, turn)
         self._log: list[tuple] = []
         self._grid = None  # (log length, grid()) once formed
 
     def start(self, p) -> None:
         """The first grid point: the prior's covariance at row 0."""
-        self._log.append(("mark", 0, np.array(p, dtype=float)))
-        self._last_mark = 0
+        self._p0 = np.array(p, dtype=float)
 
     def carry(self, a) -> None:
         """The transition ``a`` (not changed afterwards: pass a copy of a reused buffer)
         covers the steps predicted so far."""
-        self._log.append(("F", a))
-        self._carried = self.steps
+        self._log.append(("carry", self.steps, a))
 
     def restarted(self, a) -> None:
         """A track restart: the new error is ``a`` times the old plus an independent part
         (the target's rows of ``a`` hold its dependence on the robot's error, the
         velocity's are zero)."""
-        k = self.steps - self._carried
-        if k and self._cv:
-            self._log.append(("cv", k))
-        self._log.append(("F", a))
-        self._carried = self.steps
+        self._log.append(("restart", self.steps, a))
 
     def observed(self, p_before, p_after, accepted: bool,
                  turn_rad: float | None = None) -> None:
@@ -130,22 +123,47 @@ class ErrorMemory:
         turn of the target's (3, 4) and (5, 6) pairs by ``turn_rad``); a grid point when
         the last one is :data:`SPACING_S` behind. The covariances (n, n), or flat
         (n * n,), are kept by reference."""
-        k = self.steps - self._carried
-        if k and self._cv:
-            self._log.append(("cv", k))
-        self._carried = self.steps
-        if accepted:
-            self._log.append(("update", p_before, p_after, turn_rad))
-        if self._last_mark >= 0 and self.steps - self._last_mark >= self._spacing:
-            self._log.append(("mark", self.steps, p_after))
-            self._last_mark = self.steps
+        self._log.append(("obs", self.steps, p_before, p_after, accepted, turn_rad))
+
+    def _events(self) -> list[tuple]:
+        """The raw log as transitions and grid points: ("F", matrix), ("cv", k) (k cv
+        steps), ("update", P-, P+, turn), ("mark", row, P); updates at one instant
+        without a turn merged ((P2 P1^-1)(P1 P0^-1) = P2 P0^-1)."""
+        if self._p0 is None:
+            return []
+        out: list[tuple] = [("mark", 0, self._p0)]
+        carried, last_mark, cv = 0, 0, self._cv
+        for rec in self._log:
+            kind, step = rec[0], rec[1]
+            k = step - carried
+            if kind == "carry":
+                out.append(("F", rec[2]))
+                carried = step
+                continue
+            if k and cv:
+                out.append(("cv", k))
+            carried = step
+            if kind == "restart":
+                out.append(("F", rec[2]))
+                continue
+            _, _, before, after, accepted, turn = rec
+            if accepted:
+                last = out[-1]
+                if k == 0 and last[0] == "update" and last[3] is None and turn is None:
+                    out[-1] = ("update", last[1], after, None)
+                else:
+                    out.append(("update", before, after, turn))
+            if step - last_mark >= self._spacing:
+                out.append(("mark", step, after))
+                last_mark = step
+        return out
 
     def _replay(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The log chained into grid points: rows (m,), P (m, n, n) and A (m, n, n), A[j]
         the transition from grid point j - 1 to j (A[0] = I). Every event becomes a
         matrix (the updates' P+ G P-^-1 in one batched solve) and each interval's product
         is formed by pairwise products across all intervals at once."""
-        n, log = self._n, self._log
+        n, log = self._n, self._events()
         kinds = [ev[0] for ev in log]
         marks = [i for i, k in enumerate(kinds) if k == "mark"]
         rows = np.array([log[i][1] for i in marks], dtype=np.int64)
