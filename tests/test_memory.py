@@ -210,3 +210,20 @@ def test_a_restart_keeps_what_the_new_target_inherits_from_the_robot(kind):
     # (second order: the range times the heading error squared, 0.5 % of the errors here;
     # the first-order heading term r e_th is 0.07 m, a wrong sign or a missing one fails)
     np.testing.assert_allclose(after[3:5], a[3:5] @ before, atol=1e-2 * np.abs(before).max())
+
+
+def test_a_covariance_the_chain_cannot_use_leaves_the_data_memory():
+    # a singular covariance before an update, or a non-finite one: no model memory (None),
+    # and the test falls back on the data's
+    for bad in (np.zeros((1, 1)), np.full((1, 1), np.nan)):
+        mem = ErrorMemory(1, SPACING_S / 10, cv=False)
+        mem.start([[1e-2]])
+        for _ in range(40):
+            mem.steps += 1
+            mem.observed(bad, [[1e-2]], True)
+        assert mem.autocorrelation_times(slice(0, 1)) is None
+    rng = np.random.default_rng(4)
+    w = 0.5 * rng.standard_normal((3, 500))
+    nees = (w * w).sum(axis=0)
+    assert (cons.mean_test(nees, 3, signed=w, model_taus=lambda: None).n_eff
+            == cons.mean_test(nees, 3, signed=w).n_eff)

@@ -241,8 +241,15 @@ class ErrorMemory:
     def autocorrelation_times(self, block: slice) -> tuple[float, float] | None:
         """(tau, tau_spread) in rows of the jointly whitened errors of ``block`` under the
         model, the slowest component's (module docstring); None with fewer than three
-        grid points or a block whose covariance is not positive definite."""
-        rows, p, a = self.grid()
+        grid points, a covariance that is not finite, or one the chain cannot invert
+        (a verdict then rests on the data's memory alone)."""
+        try:
+            with np.errstate(all="ignore"):
+                rows, p, a = self.grid()
+        except (np.linalg.LinAlgError, ValueError):
+            return None
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(a))):
+            return None
         m = rows.size
         if m < 3:
             return None
