@@ -91,7 +91,7 @@ def nees_trial(i: int):
         err = np.einsum("ti,ti->t", g, e)
         var = np.einsum("ti,tij,tj->t", g, p, g)
         out[k] = (err * err / var, var, err * err)
-    return t["t_s"], out
+    return t["t_s"], out, res.metrics
 
 
 def nees(n: int, workers: int) -> None:
