@@ -44,13 +44,17 @@ from scipy.stats import t as student_t
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
-from test_consistency import inconsistent_case, kalman_random_walk  # noqa: E402
+from test_consistency import (  # noqa: E402
+    inconsistent_case,
+    kalman_memory,
+    kalman_random_walk,
+)
 
 from tracker.cli import SCENARIO_DIR  # noqa: E402
 from tracker.core import runner, scenario  # noqa: E402
 from tracker.core.runner import run  # noqa: E402
 from tracker.estimation import consistency as cons  # noqa: E402
-from tracker.estimation.memory import SPACING_S, ErrorMemory  # noqa: E402
+from tracker.estimation.memory import SPACING_S  # noqa: E402
 
 
 def call(p: float, above: bool) -> str:
@@ -86,21 +90,6 @@ TESTS = {
     "batch_means_10": lambda x, d, w, mt: batch_means(x, d, 10),
     "chi2_band": lambda x, d, w, mt: chi2_band(x, d),
 }
-
-
-def kalman_memory(n_steps: int, *, measured: bool, q=1e-4, r=0.1, p0=1e-2):
-    """The model's memory of kalman_random_walk's filter (one axis stands for each: they
-    are alike), its rows on a grid of 5 (tracker.estimation.memory)."""
-    mem = ErrorMemory(1, SPACING_S / 5, cv=False)
-    mem.start([[p0]])
-    p = p0
-    for _ in range(n_steps - 1):
-        mem.steps += 1
-        mem.carry([[1.0]])
-        prior = p + q
-        p = prior * (1.0 - prior / (prior + r)) if measured else prior
-        mem.observed([[prior]], [[p]], measured)
-    return mem.autocorrelation_times(slice(0, 1))
 
 
 def shares(series, dof):
@@ -179,7 +168,9 @@ def main() -> None:
     t0 = time.perf_counter()
     for name, measured, seed in (("kf_dead_reckoning", False, 1), ("kf_observed", True, 2)):
         nees, signed = kalman_random_walk(n, 1000, 3, measured=measured, seed=seed)
-        mt = kalman_memory(1000, measured=measured)
+        # the model's memory on a grid of 5 rows
+        mt = kalman_memory(1000, measured=measured, dt=SPACING_S / 5).autocorrelation_times(
+            slice(0, 1))
         report(name, [(x, w, mt) for x, w in zip(nees, signed, strict=True)], 3)
     for name, make in (("ekf_landmarks", landmarks_case),
                        ("invariant_inconsistent_case", invariant_case),

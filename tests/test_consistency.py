@@ -16,6 +16,7 @@ from scipy.stats import binom
 from tracker.core import scenario
 from tracker.core.runner import run
 from tracker.estimation import consistency as cons
+from tracker.estimation.memory import ErrorMemory
 
 
 def kalman_random_walk(n_trials: int, n_steps: int, dim: int, *, measured: bool, seed: int,
@@ -49,6 +50,23 @@ def kalman_random_walk(n_trials: int, n_steps: int, dim: int, *, measured: bool,
             xh = xh + gain * (z - xh)
             p = (1.0 - gain) * p
     return nees, signed
+
+
+def kalman_memory(n_steps: int, *, measured: bool, dt: float, q: float = 1e-4,
+                  r: float = 0.1, p0: float = 1e-2) -> ErrorMemory:
+    """The model's memory (tracker.estimation.memory) of :func:`kalman_random_walk`'s
+    filter, driven as it runs: one axis stands for each (they are alike), the rows are its
+    posteriors, as that function records them; ``dt`` sets the grid's spacing in rows."""
+    mem = ErrorMemory(1, dt, cv=False)
+    mem.start([[p0]])
+    p = p0
+    for _ in range(n_steps - 1):
+        mem.steps += 1
+        mem.carry([[1.0]])
+        prior = p + q
+        p = prior * (1.0 - prior / (prior + r)) if measured else prior
+        mem.observed([[prior]], [[p]], measured)
+    return mem
 
 
 def verdicts(nees, signed, dof):

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from test_consistency import kalman_random_walk
+from test_consistency import kalman_memory, kalman_random_walk
 
 from tracker.cli import SCENARIO_DIR
 from tracker.core import scenario
@@ -22,26 +22,11 @@ from tracker.models import odometry
 from tracker.models.sensing import Observation
 
 
-def _kalman_memory(n_steps: int, *, measured: bool, dt: float, q=1e-4, r=0.1, p0=1e-2):
-    """ErrorMemory driven as kalman_random_walk's filter runs (one axis; rows are the
-    posteriors, as that function records them)."""
-    mem = ErrorMemory(1, dt, cv=False)
-    mem.start([[p0]])
-    p = p0
-    for _ in range(n_steps - 1):
-        mem.steps += 1
-        mem.carry([[1.0]])
-        prior = p + q
-        p = prior * (1.0 - prior / (prior + r)) if measured else prior
-        mem.observed([[prior]], [[p]], measured)
-    return mem
-
-
 def test_dead_reckoning_memory_is_the_random_walks_closed_form():
     # e_s = e_t + independent increments: C(s, t) = sqrt(P_t / P_s), so the rows' tau is
     # (1/n) sum_s sum_t min(P_s, P_t) / max(P_s, P_t), P_k = p0 + k q.
     n, dt, q, p0 = 1000, SPACING_S / 10, 1e-4, 1e-2  # a grid of 10 rows
-    tau, spread = _kalman_memory(n, measured=False, dt=dt, q=q, p0=p0).autocorrelation_times(
+    tau, spread = kalman_memory(n, measured=False, dt=dt, q=q, p0=p0).autocorrelation_times(
         slice(0, 1))
     pk = p0 + q * np.arange(n)
     ratio = np.minimum.outer(pk, pk) / np.maximum.outer(pk, pk)
@@ -58,7 +43,7 @@ def test_model_memory_predicts_the_spread_of_run_means_over_trials(measured, dt)
     # memory (about 30 rows) is resolved by a grid of 2 rows.
     n = 1000
     nees, _ = kalman_random_walk(2000, n, 1, measured=measured, seed=7)
-    tau, _ = _kalman_memory(n, measured=measured, dt=dt).autocorrelation_times(slice(0, 1))
+    tau, _ = kalman_memory(n, measured=measured, dt=dt).autocorrelation_times(slice(0, 1))
     ratio = float(np.var(nees.mean(axis=1), ddof=1)) / (2.0 * tau / n)
     assert 0.85 < ratio < 1.18, (tau, ratio)
 
@@ -68,7 +53,7 @@ def test_a_memory_the_grid_does_not_resolve_comes_out_short_never_long():
     # (then the data's memory, the longer, decides), not longer than it.
     n = 1000
     nees, _ = kalman_random_walk(2000, n, 1, measured=True, seed=7)
-    tau, _ = _kalman_memory(n, measured=True, dt=SPACING_S / 10).autocorrelation_times(
+    tau, _ = kalman_memory(n, measured=True, dt=SPACING_S / 10).autocorrelation_times(
         slice(0, 1))
     truth = float(np.var(nees.mean(axis=1), ddof=1)) * n / 2.0
     assert 0.6 * truth < tau < truth

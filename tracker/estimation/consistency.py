@@ -494,8 +494,9 @@ def run_consistency(table, *, target_dof: int, memory: dict | None = None,
     (``nees_relative_body_mean``, ``ellipse95_coverage_relative_body``).
 
     ``memory``: the filter's own model of its errors' memory, {"robot": (tau,
-    tau_spread), "target": ...} in rows (:mod:`tracker.estimation.memory`), for the
-    test of a mean below the dimension (:func:`mean_test`'s ``model_taus``).
+    tau_spread), "target": ...} in rows, or callables giving them or None
+    (:mod:`tracker.estimation.memory`), for the test of a mean below the dimension
+    (:func:`mean_test`'s ``model_taus``).
     """
     t = table
     memory = memory or {}

@@ -764,7 +764,7 @@ class InvariantEstimator:
                                      obs.bearing_rad)
         return self._count(ok, nis, obs, before)
 
-    def _count(self, ok: bool, nis: float, obs: Observation, before=None,
+    def _count(self, ok: bool, nis: float, obs: Observation, before,
                turn_rad: float | None = None) -> tuple[bool, float]:
         """The counters after an observation, a track restart after too many target
         rejections in a row, and the error transition (``before``: the covariance before
@@ -783,7 +783,6 @@ class InvariantEstimator:
             self.n_landmark_accepted += 1
         else:
             self.n_landmark_rejected += 1
-        if before is not None:
-            f = self._f
-            self.memory.observed(before, f._buf[f._row], ok, turn_rad)
+        f = self._f
+        self.memory.observed(before, f._buf[f._row], ok, turn_rad)
         return ok, nis
