@@ -5,7 +5,8 @@ Usage:
                                                         [--sampling tool|fixed|bayes]
   /work/venv/bin/python bench/heading_posterior.py sampling [--trials 200]
   /work/venv/bin/python bench/heading_posterior.py course [--trials 40] [--particles 2000]
-(``--workers 2`` processes for rbpf and sampling.)
+  /work/venv/bin/python bench/heading_posterior.py marginal [--trials 40] [--particles 4000]
+(``--workers 2`` processes for rbpf, sampling and marginal.)
 
 All run ``consistency_robot_frame`` (robot-frame bearings, no landmarks, a cv target,
 150 s; trial i has seed 1000 + i) with the default filter, record each run's filter
@@ -34,9 +35,20 @@ rbpf      Beside the filter, a Rao-Blackwellised particle filter of the same mod
           sample size is printed. Under "bayes" it is calibrated over 0-10 s and no
           longer over 10-30 s (1.25 +- 0.11 on 200 trials): a reference for 10 s.
 sampling  The filter under "fixed" and "bayes"; also the robot's and the target's NEES.
-course    The target's world course (the robot's heading plus the course in its axes),
-          which only the prior and the first seconds' dead reckoning tell: its sd and
-          NEES at 2, 5, 10, 20 and 30 s in the filter and in the particle filter.
+course    The target's world course (the robot's heading plus the course in its axes):
+          its sd and NEES at 2, 5, 10, 20 and 30 s in the filter and in the particle
+          filter.
+marginal  A reference that does not collapse: the target moves straight, so its path is
+          four static numbers (position at t = 0, velocity), and given them the robot is
+          a well-observed EKF (range and bearing to a known moving point) whose
+          innovations give the data's likelihood. The whole state at a time t is drawn
+          (``--particles`` samples a pass, three adaptive passes) in the filter's chart
+          and mapped to the world, weighted by prior x likelihood x the robot's
+          conditional; the posterior of the world course and the heading at 10, 30, 60
+          and 100 s against the filter's, with the truth drawn from the prior ("bayes"),
+          so that the reference's own calibration (its RMS error against its sd) is
+          printed beside. Its estimate is a function of the data alone: where its RMS
+          error is below the filter's, the data hold the information the filter lost.
 """
 
 from __future__ import annotations
@@ -360,9 +372,206 @@ def rbpf_trial(i: int, how: str, particles: int) -> tuple[list[float], list[floa
             float(ess.min()))
 
 
+MARGINAL_TIMES_S = (10.0, 30.0, 60.0, 100.0)
+
+
+def _robot_ekf_given_target(sc, log, x0, p0v, n_rows):
+    """Per sample of the target's static parameters ``p0v`` (n, 4: its position at t = 0 and
+    its velocity; the target moves straight), the robot's EKF given that target, over the
+    inputs of rows 0..n_rows (the updates of row n_rows included): the robot's mean (n, 3),
+    covariance (n, 3, 3) and the data's log-likelihood (n,)."""
+    b, dt = sc.robot.wheelbase_m, sc.sim.control_dt_s
+    kl, kr = sc.odometry.k_left_m, sc.odometry.k_right_m
+    r_cov = np.diag([sc.sensor.range_sigma_m ** 2, sc.sensor.bearing_sigma_rad ** 2])
+    sig = prior_sigmas(sc)[:3]
+    n = p0v.shape[0]
+    m = np.tile(np.asarray(x0[:3], float), (n, 1))
+    p = np.tile(np.diag(sig ** 2), (n, 1, 1))
+    loglik = np.zeros(n)
+    rows = 0
+    f = np.tile(np.eye(3), (n, 1, 1))
+    g = np.zeros((n, 3, 2))
+    for ev in log:
+        if ev[0] == "p":
+            if rows == n_rows:
+                break
+            rows += 1
+            _, dl, dr, k = ev
+            ds, dth = 0.5 * (dr + dl), (dr - dl) / b
+            thm = m[:, 2] + 0.5 * dth
+            c, s = np.cos(thm), np.sin(thm)
+            m[:, 0] += ds * c
+            m[:, 1] += ds * s
+            m[:, 2] += dth
+            f[:, 0, 2], f[:, 1, 2] = -ds * s, ds * c
+            h2b = 0.5 / b
+            g[:, 0, 0], g[:, 0, 1] = 0.5 * c - ds * s * h2b, 0.5 * c + ds * s * h2b
+            g[:, 1, 0], g[:, 1, 1] = 0.5 * s + ds * c * h2b, 0.5 * s - ds * c * h2b
+            g[:, 2, 0], g[:, 2, 1] = 1.0 / b, -1.0 / b
+            q = np.array([kr * k * abs(dr), kl * k * abs(dl)])
+            p = f @ p @ f.transpose(0, 2, 1) + (g * q) @ g.transpose(0, 2, 1)
+            continue
+        obs = ev[1]
+        t = rows * dt
+        dx = p0v[:, 0] + t * p0v[:, 2] - m[:, 0]
+        dy = p0v[:, 1] + t * p0v[:, 3] - m[:, 1]
+        r2 = dx * dx + dy * dy
+        r = np.sqrt(r2)
+        h = np.zeros((n, 2, 3))
+        h[:, 0, 0], h[:, 0, 1] = -dx / r, -dy / r
+        h[:, 1, 0], h[:, 1, 1], h[:, 1, 2] = dy / r2, -dx / r2, -1.0
+        y = np.stack([obs.range_m - r, np.angle(np.exp(1j * (
+            obs.bearing_rad - np.arctan2(dy, dx) + m[:, 2])))], axis=1)
+        s_ = h @ p @ h.transpose(0, 2, 1) + r_cov
+        si = np.linalg.inv(s_)
+        loglik += -0.5 * np.einsum("ni,nij,nj->n", y, si, y) - 0.5 * np.log(np.linalg.det(s_))
+        k_ = p @ h.transpose(0, 2, 1) @ si
+        m += np.einsum("nij,nj->ni", k_, y)
+        p = p - k_ @ s_ @ k_.transpose(0, 2, 1)
+        p = 0.5 * (p + p.transpose(0, 2, 1))
+    return m, p, loglik
+
+
+def marginal_reference(sc, log, x0, xs, ps, n_rows, n, rng, passes=3, nu=5.0):
+    """The posterior at row ``n_rows`` by importance sampling of the whole state there
+    (robot pose and target), drawn in the filter's chart and mapped to the world: the
+    target density is p(target) p(data | target) p(robot | data, target), the target's
+    four static parameters (its position at t = 0 and its velocity) entering through
+    the robot's EKF given them (:func:`_robot_ekf_given_target`: well observed, so near
+    exact). The chart's curvature (the target turned with the heading about the robot) is
+    the posterior's, so a Student t (``nu``) there fits it; the first pass is about the
+    filter's own estimate with twice its covariance, each later one about the previous
+    pass's weighted mean and covariance (1.5 times), so that the last does not lean on the
+    filter's covariance. Returns a dict: the world course's and the heading's posterior
+    (mean, variance), the last pass's effective sample size."""
+    from tracker.models import se2
+
+    dt = sc.sim.control_dt_s
+    t = n_rows * dt
+    xh = xs[n_rows]
+    mu, cov = np.zeros(7), 2.0 * ps[n_rows]
+    sig = prior_sigmas(sc)[3:7]
+    for k in range(passes):
+        ell = np.linalg.cholesky(cov)
+        z = rng.standard_normal((n, 7))
+        scale = np.sqrt(nu / rng.chisquare(nu, n))
+        dlt = mu + (z @ ell.T) * scale[:, None]
+        u = np.linalg.solve(ell, (dlt - mu).T).T
+        log_q = -0.5 * (nu + 7.0) * np.log1p(np.sum(u * u, axis=1) / nu)
+        # the chart's map: p = R(xi_th) p_hat + V(xi_th) xi_p, th = th_hat + xi_th,
+        # p_T = p + R(xi_th) (d_hat + w_T), v = R(xi_th) (v_hat + w_v)
+        xt = dlt[:, 2]
+        c, s = np.cos(xt), np.sin(xt)
+        a, b = se2._v_coeffs(xt)
+        px = c * xh[0] - s * xh[1] + a * dlt[:, 0] - b * dlt[:, 1]
+        py = s * xh[0] + c * xh[1] + b * dlt[:, 0] + a * dlt[:, 1]
+        rx, ry = xh[3] - xh[0] + dlt[:, 3], xh[4] - xh[1] + dlt[:, 4]
+        ux, uy = xh[5] + dlt[:, 5], xh[6] + dlt[:, 6]
+        vx, vy = c * ux - s * uy, s * ux + c * uy
+        target = np.stack([px + c * rx - s * ry - t * vx, py + s * rx + c * ry - t * vy,
+                           vx, vy], axis=1)
+        log_q -= np.log(a * a + b * b)  # |det| of the map (V(xi_th) on the robot's position)
+        log_prior = -0.5 * np.sum(((target - x0[3:7]) / sig) ** 2, axis=1)
+        m, p, loglik = _robot_ekf_given_target(sc, log, x0, target, n_rows)
+        e = np.stack([px - m[:, 0], py - m[:, 1],
+                      np.angle(np.exp(1j * (xh[2] + xt - m[:, 2])))], axis=1)
+        log_robot = (-0.5 * np.einsum("ni,nij,nj->n", e, np.linalg.inv(p), e)
+                     - 0.5 * np.log(np.linalg.det(p)))
+        logw = log_prior + loglik + log_robot - log_q
+        w = np.exp(logw - logw.max())
+        w /= w.sum()
+        if k < passes - 1:
+            # refit, keeping a twentieth of the last proposal so that a pass dominated by
+            # a few samples cannot collapse the next
+            mu = w @ dlt
+            d = dlt - mu
+            cov = 1.5 * (d.T * w) @ d + 0.05 * cov
+
+    def circular(angles, ref):
+        dev = np.angle(np.exp(1j * (angles - ref)))
+        mean = float(w @ dev)
+        return ref + mean, float(w @ (dev - mean) ** 2)
+
+    course = circular(np.arctan2(target[:, 3], target[:, 2]), math.atan2(xh[6], xh[5]))
+    heading = circular(xh[2] + xt, xh[2])
+    return {"course": course, "heading": heading, "ess": 1.0 / float(w @ w)}
+
+
+def marginal_trial(i: int, how: str, n: int) -> np.ndarray:
+    """One trial of ``marginal``: per time of MARGINAL_TIMES_S (rows), for the world
+    course and then the heading: filter variance, its squared error, reference variance,
+    its squared error, the two means' squared difference; then the reference's ESS."""
+    sc, res, log, prior = sampled_run(i, how)
+    xs, ps = replayed(sc, res, log, prior)
+    dt = sc.sim.control_dt_s
+    fc = filter_course(xs, ps)
+    truth_th = np.asarray(res.table["robot_theta_rad"])
+    rng = np.random.default_rng(9000 + i)
+    out = []
+    for t in MARGINAL_TIMES_S:
+        row = int(round(t / dt))
+        ref = marginal_reference(sc, log, prior, xs, ps, row, n, rng)
+        cells = []
+        for (fm, fv), (rm, rv), truth in (
+                (fc[row], ref["course"], sc.target.theta_rad),
+                ((xs[row, 2], ps[row, 2, 2]), ref["heading"], float(truth_th[row]))):
+            cells += [fv, _wrap(truth - fm) ** 2, rv, _wrap(truth - rm) ** 2,
+                      _wrap(fm - rm) ** 2]
+        out.append(cells + [ref["ess"]])
+    return np.array(out)
+
+
+def _marginal_job(args) -> np.ndarray:
+    return marginal_trial(*args)
+
+
+def _wrap(a: float) -> float:
+    return float(np.angle(np.exp(1j * a)))
+
+
+def marginal_study(n: int, how: str, samples: int, workers: int) -> None:
+    """``marginal``: filter against the importance-sampled posterior, per time."""
+    rows = []
+    with multiprocessing.Pool(workers) as pool:
+        for i, o in enumerate(pool.imap(_marginal_job, [(i, how, samples) for i in range(n)])):
+            rows.append(o)
+            print(f"trial {i}: course sd filter | reference " + "  ".join(
+                f"{math.sqrt(r[0]):.3f} | {math.sqrt(r[2]):.3f}" for r in o) + "   ESS "
+                + " ".join(f"{r[10]:.0f}" for r in o), flush=True)
+    out = np.array(rows)
+    np.save(Path("/tmp") / "marginal_out.npy", out)
+    marginal_summary(out, how, samples)
+
+
+#: A trial's reference at a time counts only with at least this effective sample size.
+MIN_ESS = 50
+
+
+def marginal_summary(out: np.ndarray, how: str, samples: int) -> None:
+    """Print ``marginal``'s table from the trials' rows (:func:`marginal_trial`)."""
+    n = out.shape[0]
+    print(f"{n} trials ({how} sampling), {samples} samples a pass; per time, over the "
+          f"trials whose reference has ESS >= {MIN_ESS}: the rms of the sd and the RMS "
+          "error, filter | reference, and the mean of (filter - reference mean)^2 / filter "
+          "variance")
+    ess = out[:, :, 10]
+    for j, part in ((0, "world course"), (5, "heading")):
+        print(part)
+        for k, t in enumerate(MARGINAL_TIMES_S):
+            ok = ess[:, k] >= MIN_ESS
+            o = out[ok, k, j:j + 5]
+            print(f"  {t:5.0f} s ({ok.sum():2d} trials)  filter sd {math.sqrt(o[:, 0].mean()):.3f}"
+                  f" RMS {math.sqrt(o[:, 1].mean()):.3f} | reference sd "
+                  f"{math.sqrt(o[:, 2].mean()):.3f} RMS {math.sqrt(o[:, 3].mean()):.3f}"
+                  f" | gap {np.mean(o[:, 4] / o[:, 0]):.2f}")
+    print("ESS median (min) per time: " + ", ".join(
+        f"{np.median(ess[:, k]):.0f} ({ess[:, k].min():.0f})"
+        for k in range(len(MARGINAL_TIMES_S))))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("mode", choices=("rbpf", "sampling", "course"))
+    ap.add_argument("mode", choices=("rbpf", "sampling", "course", "marginal"))
     ap.add_argument("--trials", type=int, default=None)
     ap.add_argument("--particles", type=int, default=2000)
     ap.add_argument("--samplings", default="fixed,bayes",
@@ -373,6 +582,10 @@ def main() -> None:
     args = ap.parse_args()
     head = ("heading NEES (of 1), windows " + ", ".join(f"{a:.0f}-{b:.0f} s" for a, b in WINDOWS_S)
             + ", whole run")
+    if args.mode == "marginal":
+        marginal_study(args.trials or 40, args.sampling if args.sampling != "tool" else "bayes",
+                       args.particles if args.particles != 2000 else 4000, args.workers)
+        return
     if args.mode == "course":
         course_study(args.trials or 40, args.particles, args.sampling)
         return

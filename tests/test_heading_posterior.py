@@ -69,3 +69,45 @@ def test_the_particle_filter_agrees_with_the_filter_early(bench, short_run):
     assert theirs.shape == ours.shape
     np.testing.assert_allclose(np.sqrt(theirs[:, 1]), np.sqrt(ours[:, 1]), rtol=0.15)
     assert np.max(np.abs(theirs[:, 0] - ours[:, 0]) / np.sqrt(ours[:, 1])) < 0.2
+
+
+def _target_params(sc):
+    t = sc.target
+    return np.array([t.x_m, t.y_m, t.speed_mps * np.cos(t.theta_rad),
+                     t.speed_mps * np.sin(t.theta_rad)])
+
+
+def test_the_robot_given_the_true_target_is_where_the_robot_is(bench, short_run):
+    # Given the target's true path the robot is well observed: its EKF's heading holds the
+    # truth within 3 sd at every row's end of the run, and the data's likelihood prefers the
+    # true path to the same path turned by 0.3 rad about the robot's start (a frame or sign
+    # slip in the observation model fails one of the two).
+    sc, res, log, x0 = short_run
+    rows = len(res.table["t_s"]) - 1
+    true = _target_params(sc)
+    c, s = np.cos(0.3), np.sin(0.3)
+    r = np.array([[c, -s], [s, c]])
+    start = np.array([sc.robot.x_m, sc.robot.y_m])
+    turned = np.concatenate([start + r @ (true[:2] - start), r @ true[2:]])
+    m, p, loglik = bench._robot_ekf_given_target(sc, log, x0, np.array([true, turned]), rows)
+    err = np.angle(np.exp(1j * (m[0, 2] - res.table["robot_theta_rad"][rows])))
+    assert abs(err) < 3.0 * np.sqrt(p[0, 2, 2])
+    assert loglik[0] > loglik[1] + 10.0
+
+
+def test_the_sampled_posterior_agrees_with_the_filter_early(bench, short_run):
+    # At 5 s the filter is near the exact posterior (the particle filter agrees with it,
+    # above): the importance-sampled reference (the state drawn in the filter's chart and
+    # mapped to the world) puts the heading's and the world course's means within a fifth
+    # of the filter's sd of it and their sd within 15 %. A slip in the chart's map (the
+    # target turned the wrong way with the heading) moves or widens both.
+    sc, _, log, x0 = short_run
+    xs, ps = bench.replay_filter(sc, log, x0)
+    row = 250
+    ref = bench.marginal_reference(sc, log, x0, xs, ps, row, 3000, np.random.default_rng(3))
+    fc = bench.filter_course(xs, ps)[row]
+    for (rm, rv), (fm, fv) in ((ref["heading"], (xs[row, 2], ps[row, 2, 2])),
+                               (ref["course"], fc)):
+        assert abs(np.angle(np.exp(1j * (rm - fm)))) < 0.2 * np.sqrt(fv)
+        assert 0.85 < np.sqrt(rv / fv) < 1.15
+    assert ref["ess"] > 500
