@@ -497,15 +497,50 @@ def marginal_reference(sc, log, x0, xs, ps, n_rows, n, rng, passes=3, nu=5.0):
     return {"course": course, "heading": heading, "ess": 1.0 / float(w @ w)}
 
 
+def replay_heading(sc, log, x0, cls) -> tuple[np.ndarray, np.ndarray]:
+    """Another filter (``cls``: the xi chart's InvariantEstimator or the plain
+    JointEstimator) from prior mean ``x0`` with the scenario's prior sigmas on the
+    recorded inputs: its heading and heading variance per row."""
+    from tracker.estimation.invariant import InvariantEstimator
+
+    t = sc.target
+    est = cls(sc, Pose2D(sc.robot.x_m, sc.robot.y_m, sc.robot.theta_rad),
+              Pose2D(t.x_m, t.y_m, t.theta_rad), t.speed_mps, np.random.default_rng(0))
+    f = est._f if hasattr(est, "_f") else est._ekf
+    f.x[:] = x0
+    p0 = np.diag(prior_sigmas(sc) ** 2)
+    if isinstance(est, InvariantEstimator):
+        tr = est._cartesian_to_xi(x0)
+        p0 = tr @ p0 @ tr.T
+    f.P = p0
+    hs, vs = [float(est.x[2])], [float(est.P[2, 2])]
+    for ev in log:
+        if ev[0] == "p":
+            est.predict(ev[1], ev[2], ev[3])
+            hs.append(float(est.x[2]))
+            vs.append(float(est.P[2, 2]))
+        else:
+            est.update(ev[1])
+            hs[-1], vs[-1] = float(est.x[2]), float(est.P[2, 2])
+    return np.array(hs), np.array(vs)
+
+
 def marginal_trial(i: int, how: str, n: int) -> np.ndarray:
     """One trial of ``marginal``: per time of MARGINAL_TIMES_S (rows), for the world
     course and then the heading: filter variance, its squared error, reference variance,
-    its squared error, the two means' squared difference; then the reference's ESS."""
+    its squared error, the two means' squared difference; then the reference's ESS; then
+    the heading's squared error and variance in the xi chart's filter and the plain EKF
+    on the same inputs."""
+    from tracker.estimation.ekf import JointEstimator
+    from tracker.estimation.invariant import InvariantEstimator
+
     sc, res, log, prior = sampled_run(i, how)
     xs, ps = replayed(sc, res, log, prior)
     dt = sc.sim.control_dt_s
     fc = filter_course(xs, ps)
     truth_th = np.asarray(res.table["robot_theta_rad"])
+    others = [replay_heading(sc, log, prior, cls) for cls in (InvariantEstimator,
+                                                               JointEstimator)]
     rng = np.random.default_rng(9000 + i)
     out = []
     for t in MARGINAL_TIMES_S:
@@ -517,7 +552,10 @@ def marginal_trial(i: int, how: str, n: int) -> np.ndarray:
                 ((xs[row, 2], ps[row, 2, 2]), ref["heading"], float(truth_th[row]))):
             cells += [fv, _wrap(truth - fm) ** 2, rv, _wrap(truth - rm) ** 2,
                       _wrap(fm - rm) ** 2]
-        out.append(cells + [ref["ess"]])
+        cells.append(ref["ess"])
+        for hs, vs in others:
+            cells += [_wrap(float(truth_th[row]) - hs[row]) ** 2, vs[row]]
+        out.append(cells)
     return np.array(out)
 
 
@@ -564,6 +602,11 @@ def marginal_summary(out: np.ndarray, how: str, samples: int) -> None:
                   f" RMS {math.sqrt(o[:, 1].mean()):.3f} | reference sd "
                   f"{math.sqrt(o[:, 2].mean()):.3f} RMS {math.sqrt(o[:, 3].mean()):.3f}"
                   f" | gap {np.mean(o[:, 4] / o[:, 0]):.2f}")
+    for j, name in ((11, "xi chart"), (13, "plain EKF")):
+        print(f"heading in the {name} (same runs and trials): sd / RMS " + ", ".join(
+            f"{math.sqrt(out[ess[:, k] >= MIN_ESS, k, j + 1].mean()):.3f} / "
+            f"{math.sqrt(out[ess[:, k] >= MIN_ESS, k, j].mean()):.3f}"
+            for k in range(len(MARGINAL_TIMES_S))))
     print("ESS median (min) per time: " + ", ".join(
         f"{np.median(ess[:, k]):.0f} ({ess[:, k].min():.0f})"
         for k in range(len(MARGINAL_TIMES_S))))
