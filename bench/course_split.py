@@ -10,8 +10,9 @@ trial seeds ``tracker sweep consistency_robot_frame --trials N`` uses. In the ch
 target's world velocity is v_T = R(xi_th) (v_hat + w_v), so to first order its world
 course error is xi_th + u^T w_v, u = J v_hat / |v_hat|^2: the robot's heading error plus
 the course error in the robot's axes. With robot-frame bearings the second is what the
-sensor sees; the first only the prior and the first seconds' dead reckoning tell (a
-rotation of the whole world, which nothing observes, moves it alone).
+sensor sees; the first moves alone under a rotation of the whole world about the robot
+(which no single observation sees; the whole run's geometry does:
+``heading_posterior.py marginal``).
 
 nees   NEES (of 1) of the heading xi_th, the world course xi_th + u^T w_v, the course in
        the robot's axes u^T w_v and the speed error along v_hat, per window (0-10, 10-30,
