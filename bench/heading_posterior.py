@@ -6,6 +6,7 @@ Usage:
   /work/venv/bin/python bench/heading_posterior.py sampling [--trials 200]
   /work/venv/bin/python bench/heading_posterior.py course [--trials 40] [--particles 2000]
   /work/venv/bin/python bench/heading_posterior.py marginal [--trials 40] [--particles 4000]
+                                                            [--drop-before S]
 (``--workers 2`` processes for rbpf, sampling and marginal.)
 
 All run ``consistency_robot_frame`` (robot-frame bearings, no landmarks, a cv target,
@@ -525,18 +526,36 @@ def replay_heading(sc, log, x0, cls) -> tuple[np.ndarray, np.ndarray]:
     return np.array(hs), np.array(vs)
 
 
-def marginal_trial(i: int, how: str, n: int) -> np.ndarray:
+def _drop_early(log, dt: float, before_s: float) -> list:
+    """The inputs without the observations made before ``before_s``."""
+    rows, kept = 0, []
+    for ev in log:
+        if ev[0] == "p":
+            rows += 1
+        elif rows * dt < before_s:
+            continue
+        kept.append(ev)
+    return kept
+
+
+def marginal_trial(i: int, how: str, n: int, drop_before_s: float = 0.0) -> np.ndarray:
     """One trial of ``marginal``: per time of MARGINAL_TIMES_S (rows), for the world
     course and then the heading: filter variance, its squared error, reference variance,
     its squared error, the two means' squared difference; then the reference's ESS; then
     the heading's squared error and variance in the xi chart's filter and the plain EKF
-    on the same inputs."""
+    on the same inputs. With ``drop_before_s`` every filter and the reference see the
+    run's inputs without the observations made before then (the controls stay the
+    run's)."""
     from tracker.estimation.ekf import JointEstimator
     from tracker.estimation.invariant import InvariantEstimator
 
     sc, res, log, prior = sampled_run(i, how)
-    xs, ps = replayed(sc, res, log, prior)
     dt = sc.sim.control_dt_s
+    if drop_before_s > 0.0:
+        log = _drop_early(log, dt, drop_before_s)
+        xs, ps = replay_filter(sc, log, prior)
+    else:
+        xs, ps = replayed(sc, res, log, prior)
     fc = filter_course(xs, ps)
     truth_th = np.asarray(res.table["robot_theta_rad"])
     others = [replay_heading(sc, log, prior, cls) for cls in (InvariantEstimator,
@@ -567,11 +586,16 @@ def _wrap(a: float) -> float:
     return float(np.angle(np.exp(1j * a)))
 
 
-def marginal_study(n: int, how: str, samples: int, workers: int) -> None:
+def marginal_study(n: int, how: str, samples: int, workers: int,
+                   drop_before_s: float = 0.0) -> None:
     """``marginal``: filter against the importance-sampled posterior, per time."""
     rows = []
+    if drop_before_s > 0.0:
+        print(f"(every filter and the reference without the observations before "
+              f"{drop_before_s:g} s)")
+    jobs = [(i, how, samples, drop_before_s) for i in range(n)]
     with multiprocessing.Pool(workers) as pool:
-        for i, o in enumerate(pool.imap(_marginal_job, [(i, how, samples) for i in range(n)])):
+        for i, o in enumerate(pool.imap(_marginal_job, jobs)):
             rows.append(o)
             print(f"trial {i}: course sd filter | reference " + "  ".join(
                 f"{math.sqrt(r[0]):.3f} | {math.sqrt(r[2]):.3f}" for r in o) + "   ESS "
@@ -622,12 +646,15 @@ def main() -> None:
     ap.add_argument("--sampling", default="tool", choices=("tool", "fixed", "bayes"),
                     help="rbpf, course: the sampling of truth and prior")
     ap.add_argument("--workers", type=int, default=2, help="rbpf, sampling: processes")
+    ap.add_argument("--drop-before", type=float, default=0.0,
+                    help="marginal: leave out the observations made before this time (s)")
     args = ap.parse_args()
     head = ("heading NEES (of 1), windows " + ", ".join(f"{a:.0f}-{b:.0f} s" for a, b in WINDOWS_S)
             + ", whole run")
     if args.mode == "marginal":
         marginal_study(args.trials or 40, args.sampling if args.sampling != "tool" else "bayes",
-                       args.particles if args.particles != 2000 else 4000, args.workers)
+                       args.particles if args.particles != 2000 else 4000, args.workers,
+                       args.drop_before)
         return
     if args.mode == "course":
         course_study(args.trials or 40, args.particles, args.sampling)
