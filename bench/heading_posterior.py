@@ -6,7 +6,7 @@ Usage:
   /work/venv/bin/python bench/heading_posterior.py sampling [--trials 200]
   /work/venv/bin/python bench/heading_posterior.py course [--trials 40] [--particles 2000]
   /work/venv/bin/python bench/heading_posterior.py marginal [--trials 40] [--particles 4000]
-                                                            [--drop-before S]
+                                                            [--drop-before S] [--save F]
 (``--workers 2`` processes for rbpf, sampling and marginal.)
 
 All run ``consistency_robot_frame`` (robot-frame bearings, no landmarks, a cv target,
@@ -151,7 +151,8 @@ def filter_course(xs: np.ndarray, ps: np.ndarray) -> np.ndarray:
     t = aligned.AlignedEstimator._to_cartesian(xs)
     cov = t @ ps @ t.transpose(0, 2, 1)
     vx, vy = xs[:, 5], xs[:, 6]
-    g = np.stack([-vy, vx], axis=1) / (vx * vx + vy * vy)[:, None]
+    with np.errstate(invalid="ignore", divide="ignore"):  # NaN where a restart zeroed v
+        g = np.stack([-vy, vx], axis=1) / (vx * vx + vy * vy)[:, None]
     return np.stack([np.arctan2(vy, vx), np.einsum("ni,nij,nj->n", g, cov[:, 5:7, 5:7], g)],
                     axis=1)
 
@@ -587,7 +588,7 @@ def _wrap(a: float) -> float:
 
 
 def marginal_study(n: int, how: str, samples: int, workers: int,
-                   drop_before_s: float = 0.0) -> None:
+                   drop_before_s: float = 0.0, save: str | None = None) -> None:
     """``marginal``: filter against the importance-sampled posterior, per time."""
     rows = []
     if drop_before_s > 0.0:
@@ -601,7 +602,10 @@ def marginal_study(n: int, how: str, samples: int, workers: int,
                 f"{math.sqrt(r[0]):.3f} | {math.sqrt(r[2]):.3f}" for r in o) + "   ESS "
                 + " ".join(f"{r[10]:.0f}" for r in o), flush=True)
     out = np.array(rows)
-    np.save(Path("/tmp") / "marginal_out.npy", out)
+    if save is not None:
+        np.save(save, out)
+        print(f"(the trials' rows saved to {save}: marginal_summary(np.load(...)) prints "
+              "the table again)")
     marginal_summary(out, how, samples)
 
 
@@ -648,13 +652,14 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2, help="rbpf, sampling: processes")
     ap.add_argument("--drop-before", type=float, default=0.0,
                     help="marginal: leave out the observations made before this time (s)")
+    ap.add_argument("--save", default=None, help="marginal: save the trials' rows (.npy)")
     args = ap.parse_args()
     head = ("heading NEES (of 1), windows " + ", ".join(f"{a:.0f}-{b:.0f} s" for a, b in WINDOWS_S)
             + ", whole run")
     if args.mode == "marginal":
         marginal_study(args.trials or 40, args.sampling if args.sampling != "tool" else "bayes",
                        args.particles if args.particles != 2000 else 4000, args.workers,
-                       args.drop_before)
+                       args.drop_before, args.save)
         return
     if args.mode == "course":
         course_study(args.trials or 40, args.particles, args.sampling)
