@@ -527,6 +527,37 @@ def replay_heading(sc, log, x0, cls) -> tuple[np.ndarray, np.ndarray]:
     return np.array(hs), np.array(vs)
 
 
+def map_heading(sc, log, x0, xs, n_rows) -> float:
+    """The heading at row ``n_rows`` of a batch estimate: the target's four static numbers
+    at the mode of prior x likelihood (BFGS from the filter's estimate, central-difference
+    gradients; the likelihood the robot's EKF given them, :func:`_robot_ekf_given_target`)
+    and the robot's heading given that target. A smoother's answer, for comparison with
+    the filter's and the posterior mean's accuracy."""
+    from scipy.optimize import minimize
+
+    t = n_rows * sc.sim.control_dt_s
+    a = np.eye(4)
+    a[0, 2] = a[1, 3] = -t
+    start = a @ xs[n_rows, 3:7]
+    scale = np.array([1.0, 1.0, 0.05, 0.05])
+    sig = prior_sigmas(sc)[3:7]
+
+    def negative_log_posterior(z):
+        pts = start + z * scale
+        m, _, loglik = _robot_ekf_given_target(sc, log, x0, pts, n_rows)
+        return -(loglik - 0.5 * np.sum(((pts - x0[3:7]) / sig) ** 2, axis=1)), m
+
+    def value_and_gradient(z, h=1e-3):
+        steps = np.vstack([z] + [z + h * e for e in np.eye(4)] + [z - h * e for e in np.eye(4)])
+        f, _ = negative_log_posterior(steps)
+        return f[0], (f[1:5] - f[5:9]) / (2.0 * h)
+
+    best = minimize(value_and_gradient, np.zeros(4), jac=True, method="BFGS",
+                    options={"gtol": 1e-4, "maxiter": 100})
+    _, m = negative_log_posterior(best.x[None, :])
+    return float(m[0, 2])
+
+
 def _drop_early(log, dt: float, before_s: float) -> list:
     """The inputs without the observations made before ``before_s``."""
     rows, kept = 0, []
@@ -544,7 +575,8 @@ def marginal_trial(i: int, how: str, n: int, drop_before_s: float = 0.0) -> np.n
     course and then the heading: filter variance, its squared error, reference variance,
     its squared error, the two means' squared difference; then the reference's ESS; then
     the heading's squared error and variance in the xi chart's filter and the plain EKF
-    on the same inputs. With ``drop_before_s`` every filter and the reference see the
+    on the same inputs; then the squared heading error of the batch estimate
+    (:func:`map_heading`). With ``drop_before_s`` every filter and the reference see the
     run's inputs without the observations made before then (the controls stay the
     run's)."""
     from tracker.estimation.ekf import JointEstimator
@@ -575,6 +607,7 @@ def marginal_trial(i: int, how: str, n: int, drop_before_s: float = 0.0) -> np.n
         cells.append(ref["ess"])
         for hs, vs in others:
             cells += [_wrap(float(truth_th[row]) - hs[row]) ** 2, vs[row]]
+        cells.append(_wrap(float(truth_th[row]) - map_heading(sc, log, prior, xs, row)) ** 2)
         out.append(cells)
     return np.array(out)
 
@@ -635,6 +668,10 @@ def marginal_summary(out: np.ndarray, how: str, samples: int) -> None:
             f"{math.sqrt(out[ess[:, k] >= MIN_ESS, k, j + 1].mean()):.3f} / "
             f"{math.sqrt(out[ess[:, k] >= MIN_ESS, k, j].mean()):.3f}"
             for k in range(len(MARGINAL_TIMES_S))))
+    print("heading of the batch estimate (the target's four numbers at the posterior's mode, "
+          "the robot given them): RMS " + ", ".join(
+              f"{math.sqrt(out[ess[:, k] >= MIN_ESS, k, 15].mean()):.3f}"
+              for k in range(len(MARGINAL_TIMES_S))))
     print("ESS median (min) per time: " + ", ".join(
         f"{np.median(ess[:, k]):.0f} ({ess[:, k].min():.0f})"
         for k in range(len(MARGINAL_TIMES_S))))
