@@ -117,14 +117,15 @@ def test_the_batch_estimate_agrees_with_the_filter_early(bench, short_run):
     # At 5 s the posterior is near Gaussian and the filter near it: the batch estimate (the
     # target's four numbers at the posterior's mode, the robot given them) puts the heading
     # within a third of the filter's sd of the filter's, and it is a mode, not the start:
-    # turning the start by 0.1 rad does not move the answer.
+    # starting BFGS with the target a metre off does not move the answer (without the
+    # search it moves it by 0.4-0.7 sd).
     sc, _, log, x0 = short_run
     xs, ps = bench.replay_filter(sc, log, x0)
     row = 250
     sd = np.sqrt(ps[row, 2, 2])
     h = bench.map_heading(sc, log, x0, xs, row)
     assert abs(np.angle(np.exp(1j * (h - xs[row, 2])))) < sd / 3.0
-    off = xs.copy()
-    c, s = np.cos(0.1), np.sin(0.1)
-    off[row, 5:7] = np.array([[c, -s], [s, c]]) @ xs[row, 5:7]
-    assert abs(bench.map_heading(sc, log, x0, off, row) - h) < 0.05 * sd
+    for shift in ((1.0, 0.0), (0.0, 1.0)):
+        off = xs.copy()
+        off[row, 3:5] += shift
+        assert abs(bench.map_heading(sc, log, x0, off, row) - h) < 0.02 * sd
