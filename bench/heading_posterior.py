@@ -7,6 +7,7 @@ Usage:
   /work/venv/bin/python bench/heading_posterior.py course [--trials 40] [--particles 2000]
   /work/venv/bin/python bench/heading_posterior.py marginal [--trials 40] [--particles 4000]
                                                             [--drop-before S] [--save F]
+  /work/venv/bin/python bench/heading_posterior.py batch [--trials 30]
 (``--workers 2`` processes for rbpf, sampling and marginal.)
 
 All run ``consistency_robot_frame`` (robot-frame bearings, no landmarks, a cv target,
@@ -50,6 +51,9 @@ marginal  A reference that does not collapse: the target moves straight, so its 
           so that the reference's own calibration (its RMS error against its sd) is
           printed beside. Its estimate is a function of the data alone: where its RMS
           error is below the filter's, the data hold the information the filter lost.
+          Beside it a batch estimate (the four numbers at the posterior's mode).
+batch     That batch estimate alone, with its Laplace variance: how accurate and how
+          honest a smoother's heading would be, against the filter's (fast: no sampling).
 """
 
 from __future__ import annotations
@@ -527,12 +531,15 @@ def replay_heading(sc, log, x0, cls) -> tuple[np.ndarray, np.ndarray]:
     return np.array(hs), np.array(vs)
 
 
-def map_heading(sc, log, x0, xs, n_rows) -> float:
+def batch_heading(sc, log, x0, xs, n_rows) -> tuple[float, float, bool]:
     """The heading at row ``n_rows`` of a batch estimate: the target's four static numbers
     at the mode of prior x likelihood (BFGS from the filter's estimate, central-difference
     gradients; the likelihood the robot's EKF given them, :func:`_robot_ekf_given_target`)
     and the robot's heading given that target. A smoother's answer, for comparison with
-    the filter's and the posterior mean's accuracy."""
+    the filter's and the posterior mean's. Returns (heading, its Laplace variance,
+    whether the Hessian there is positive definite): the variance is the robot's given the
+    mode plus g^T H^-1 g (H the negative log posterior's Hessian in the four numbers, g the
+    heading's gradient in them; finite differences)."""
     from scipy.optimize import minimize
 
     t = n_rows * sc.sim.control_dt_s
@@ -544,18 +551,69 @@ def map_heading(sc, log, x0, xs, n_rows) -> float:
 
     def negative_log_posterior(z):
         pts = start + z * scale
-        m, _, loglik = _robot_ekf_given_target(sc, log, x0, pts, n_rows)
-        return -(loglik - 0.5 * np.sum(((pts - x0[3:7]) / sig) ** 2, axis=1)), m
+        m, p, loglik = _robot_ekf_given_target(sc, log, x0, pts, n_rows)
+        return -(loglik - 0.5 * np.sum(((pts - x0[3:7]) / sig) ** 2, axis=1)), m, p
 
     def value_and_gradient(z, h=1e-3):
         steps = np.vstack([z] + [z + h * e for e in np.eye(4)] + [z - h * e for e in np.eye(4)])
-        f, _ = negative_log_posterior(steps)
+        f = negative_log_posterior(steps)[0]
         return f[0], (f[1:5] - f[5:9]) / (2.0 * h)
 
-    best = minimize(value_and_gradient, np.zeros(4), jac=True, method="BFGS",
-                    options={"gtol": 1e-4, "maxiter": 100})
-    _, m = negative_log_posterior(best.x[None, :])
-    return float(m[0, 2])
+    z0 = minimize(value_and_gradient, np.zeros(4), jac=True, method="BFGS",
+                  options={"gtol": 1e-4, "maxiter": 100}).x
+    h, e = 0.02, np.eye(4)
+    pairs = [(i, j) for i in range(4) for j in range(i + 1, 4)]
+    pts = ([z0] + [z0 + h * e[i] for i in range(4)] + [z0 - h * e[i] for i in range(4)]
+           + [z0 + h * (si * e[i] + sj * e[j]) for i, j in pairs
+              for si, sj in ((1, 1), (1, -1), (-1, 1), (-1, -1))])
+    f, m, p = negative_log_posterior(np.array(pts))
+    hess = np.diag((f[1:5] - 2.0 * f[0] + f[5:9]) / h ** 2)
+    for k, (i, j) in enumerate(pairs):
+        fpp, fpm, fmp, fmm = f[9 + 4 * k:13 + 4 * k]
+        hess[i, j] = hess[j, i] = (fpp - fpm - fmp + fmm) / (4.0 * h * h)
+    g = (m[1:5, 2] - m[5:9, 2]) / (2.0 * h)
+    definite = bool(np.all(np.linalg.eigvalsh(hess) > 0.0))
+    var = float(p[0, 2, 2] + g @ np.linalg.solve(hess, g)) if definite else math.nan
+    return float(m[0, 2]), var, definite
+
+
+def map_heading(sc, log, x0, xs, n_rows) -> float:
+    """The batch estimate's heading (:func:`batch_heading`)."""
+    return batch_heading(sc, log, x0, xs, n_rows)[0]
+
+
+BATCH_TIMES_S = (10.0, 30.0, 60.0, 100.0)
+
+
+def batch_trial(i: int) -> np.ndarray:
+    """One trial of ``batch`` ("bayes" sampling): per time of BATCH_TIMES_S, the batch
+    estimate's squared heading error, its Laplace variance, whether that is defined, and
+    the filter's squared error and variance."""
+    sc, res, log, prior = sampled_run(i, "bayes")
+    xs, ps = replayed(sc, res, log, prior)
+    truth = np.asarray(res.table["robot_theta_rad"])
+    out = []
+    for t in BATCH_TIMES_S:
+        row = int(round(t / sc.sim.control_dt_s))
+        h, var, definite = batch_heading(sc, log, prior, xs, row)
+        out.append([_wrap(truth[row] - h) ** 2, var, float(definite),
+                    _wrap(truth[row] - xs[row, 2]) ** 2, ps[row, 2, 2]])
+    return np.array(out)
+
+
+def batch_study(n: int, workers: int) -> None:
+    """``batch``: the batch estimate's heading, accuracy and honesty, against the filter's."""
+    with multiprocessing.Pool(workers) as pool:
+        out = np.array(pool.map(batch_trial, range(n)))
+    print(f"{n} trials (bayes sampling): heading sd / RMS / NEES (of 1) per time, batch "
+          "estimate (Laplace) | filter, over the trials whose Hessian is positive definite")
+    for k, t in enumerate(BATCH_TIMES_S):
+        ok = out[:, k, 2] > 0
+        o = out[ok, k]
+        print(f"  {t:5.0f} s ({ok.sum():2d} trials)  batch {math.sqrt(o[:, 1].mean()):.3f} / "
+              f"{math.sqrt(o[:, 0].mean()):.3f} / {np.mean(o[:, 0] / o[:, 1]):.2f} | filter "
+              f"{math.sqrt(o[:, 4].mean()):.3f} / {math.sqrt(o[:, 3].mean()):.3f} / "
+              f"{np.mean(o[:, 3] / o[:, 4]):.2f}")
 
 
 def _drop_early(log, dt: float, before_s: float) -> list:
@@ -679,7 +737,7 @@ def marginal_summary(out: np.ndarray, how: str, samples: int) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("mode", choices=("rbpf", "sampling", "course", "marginal"))
+    ap.add_argument("mode", choices=("rbpf", "sampling", "course", "marginal", "batch"))
     ap.add_argument("--trials", type=int, default=None)
     ap.add_argument("--particles", type=int, default=2000)
     ap.add_argument("--samplings", default="fixed,bayes",
@@ -693,6 +751,9 @@ def main() -> None:
     args = ap.parse_args()
     head = ("heading NEES (of 1), windows " + ", ".join(f"{a:.0f}-{b:.0f} s" for a, b in WINDOWS_S)
             + ", whole run")
+    if args.mode == "batch":
+        batch_study(args.trials or 30, args.workers)
+        return
     if args.mode == "marginal":
         marginal_study(args.trials or 40, args.sampling if args.sampling != "tool" else "bayes",
                        args.particles if args.particles != 2000 else 4000, args.workers,
