@@ -430,9 +430,7 @@ class AlignedEstimator(InvariantEstimator):
         x[3], x[4] = x[0] + r * c, x[1] + r * s
         x[5] = x[6] = 0.0
         f.P = 0.5 * (new_p + new_p.T)
-        a = np.eye(7)  # the restart's error transition: none of the target's past is kept
-        a[3:, :] = 0.0
-        self.memory.restarted(a)
+        self.memory.restarted()  # w_T's new error is the sensor's alone
         self._consecutive_rejections = 0
         self.n_reinitialised += 1
 

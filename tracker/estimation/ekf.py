@@ -692,10 +692,7 @@ class JointEstimator:
             new_p[5, 5] = new_p[6, 6] = sv**2
         ekf.x = x
         ekf.P = new_p
-        a = np.eye(n)  # the restart's error transition (tracker.estimation.memory)
-        a[3:, :] = 0.0
-        a[3:5, :3] = j_robot
-        self.memory.restarted(a)
+        self.memory.restarted(j_robot)
         self._consecutive_rejections = 0
         self.n_reinitialised += 1
 

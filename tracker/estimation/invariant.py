@@ -746,12 +746,7 @@ class InvariantEstimator:
             x[5] = x[6] = 0.0
             new_p[5, 5] = new_p[6, 6] = sv**2
         f.P = 0.5 * (new_p + new_p.T)
-        a = np.eye(n)  # the restart's error transition (tracker.estimation.memory)
-        a[3:, :] = 0.0
-        a[3:5, :3] = lin[3:5]
-        if self.ctrv:
-            a[5, :3] = lin_h
-        self.memory.restarted(a)
+        self.memory.restarted(np.vstack([lin[3:5], lin_h]) if self.ctrv else lin[3:5])
         self._consecutive_rejections = 0
         self.n_reinitialised += 1
 

@@ -111,10 +111,17 @@ class ErrorMemory:
         covers the steps predicted so far."""
         self._log.append(("carry", self.steps, a))
 
-    def restarted(self, a) -> None:
-        """A track restart: the new error is ``a`` times the old plus an independent part
-        (the target's rows of ``a`` hold its dependence on the robot's error, the
-        velocity's are zero)."""
+    def restarted(self, robot_rows=None) -> None:
+        """A track restart: the new error is A times the old plus an independent part, A
+        the identity on the robot's rows and on the target's ``robot_rows`` ((k, 3): the
+        first k target rows' dependence on the robot's error, the position's and, in the
+        ctrv chart, the course's; None where the new target inherits nothing of it) and
+        zero elsewhere: none of the target's own past is kept."""
+        a = np.eye(self._n)
+        a[3:, :] = 0.0
+        if robot_rows is not None:
+            r = np.asarray(robot_rows, dtype=float)
+            a[3:3 + r.shape[0], :3] = r
         self._log.append(("restart", self.steps, a))
 
     def observed(self, p_before, p_after, accepted: bool,
