@@ -79,11 +79,16 @@ WINDOWS_S = ((0.0, 10.0), (10.0, 30.0), (30.0, 150.0))
 
 
 def start_filter(est, sc, x0: np.ndarray) -> None:
-    """Put the aligned filter ``est`` at prior mean ``x0`` with the scenario's sigmas."""
-    f = est._f
+    """Put the filter ``est`` at prior mean ``x0`` with the scenario's sigmas, its
+    covariance in its own coordinates (the invariant charts' through their first-order
+    map, the plain EKF's Cartesian)."""
+    f = est._f if hasattr(est, "_f") else est._ekf
     f.x[:] = x0
-    tr = est._cartesian_to_xi(x0)
-    f.P = tr @ np.diag(prior_sigmas(sc) ** 2) @ tr.T
+    p0 = np.diag(prior_sigmas(sc) ** 2)
+    if hasattr(est, "_cartesian_to_xi"):
+        tr = est._cartesian_to_xi(x0)
+        p0 = tr @ p0 @ tr.T
+    f.P = p0
 
 
 def recorded_run(sc, prior_mean=None):
@@ -127,25 +132,25 @@ def prior_sigmas(sc) -> np.ndarray:
                             np.random.default_rng(0))[1]
 
 
-def replay_filter(sc, log, x0) -> tuple[np.ndarray, np.ndarray]:
-    """The default filter (aligned chart) from prior mean ``x0`` with the scenario's prior
-    sigmas, on the recorded inputs: its state (m, 7) and chart covariance (m, 7, 7) per
-    row (the heading is column 2 of both)."""
+def replay_filter(sc, log, x0, cls=None) -> tuple[np.ndarray, np.ndarray]:
+    """The default filter (aligned chart), or another (``cls``: the xi chart's
+    InvariantEstimator, the plain JointEstimator), from prior mean ``x0`` with the
+    scenario's prior sigmas, on the recorded inputs: its state (m, 7) and covariance in
+    its own coordinates (m, 7, 7) per row (the heading is column 2 of both)."""
     t = sc.target
-    est = aligned.make_estimator(sc, Pose2D(sc.robot.x_m, sc.robot.y_m, sc.robot.theta_rad),
-                                 Pose2D(t.x_m, t.y_m, t.theta_rad), t.speed_mps,
-                                 np.random.default_rng(0))
+    make = aligned.make_estimator if cls is None else cls
+    est = make(sc, Pose2D(sc.robot.x_m, sc.robot.y_m, sc.robot.theta_rad),
+               Pose2D(t.x_m, t.y_m, t.theta_rad), t.speed_mps, np.random.default_rng(0))
     start_filter(est, sc, x0)
-    f = est._f
-    xs, ps = [np.array(f.x)], [np.array(f.P)]
+    xs, ps = [np.array(est.x)], [np.array(est.P)]
     for ev in log:
         if ev[0] == "p":
             est.predict(ev[1], ev[2], ev[3])
-            xs.append(np.array(f.x))
-            ps.append(np.array(f.P))
+            xs.append(np.array(est.x))
+            ps.append(np.array(est.P))
         else:
             est.update(ev[1])
-            xs[-1], ps[-1] = np.array(f.x), np.array(f.P)
+            xs[-1], ps[-1] = np.array(est.x), np.array(est.P)
     return np.array(xs), np.array(ps)
 
 
@@ -503,41 +508,14 @@ def marginal_reference(sc, log, x0, xs, ps, n_rows, n, rng, passes=3, nu=5.0):
     return {"course": course, "heading": heading, "ess": 1.0 / float(w @ w)}
 
 
-def replay_heading(sc, log, x0, cls) -> tuple[np.ndarray, np.ndarray]:
-    """Another filter (``cls``: the xi chart's InvariantEstimator or the plain
-    JointEstimator) from prior mean ``x0`` with the scenario's prior sigmas on the
-    recorded inputs: its heading and heading variance per row."""
-    from tracker.estimation.invariant import InvariantEstimator
-
-    t = sc.target
-    est = cls(sc, Pose2D(sc.robot.x_m, sc.robot.y_m, sc.robot.theta_rad),
-              Pose2D(t.x_m, t.y_m, t.theta_rad), t.speed_mps, np.random.default_rng(0))
-    f = est._f if hasattr(est, "_f") else est._ekf
-    f.x[:] = x0
-    p0 = np.diag(prior_sigmas(sc) ** 2)
-    if isinstance(est, InvariantEstimator):
-        tr = est._cartesian_to_xi(x0)
-        p0 = tr @ p0 @ tr.T
-    f.P = p0
-    hs, vs = [float(est.x[2])], [float(est.P[2, 2])]
-    for ev in log:
-        if ev[0] == "p":
-            est.predict(ev[1], ev[2], ev[3])
-            hs.append(float(est.x[2]))
-            vs.append(float(est.P[2, 2]))
-        else:
-            est.update(ev[1])
-            hs[-1], vs[-1] = float(est.x[2]), float(est.P[2, 2])
-    return np.array(hs), np.array(vs)
-
-
-def batch_heading(sc, log, x0, xs, n_rows) -> tuple[float, float, bool]:
+def batch_heading(sc, log, x0, xs, n_rows, variance: bool = True) -> tuple[float, float, bool]:
     """The heading at row ``n_rows`` of a batch estimate: the target's four static numbers
     at the mode of prior x likelihood (BFGS from the filter's estimate, central-difference
     gradients; the likelihood the robot's EKF given them, :func:`_robot_ekf_given_target`)
     and the robot's heading given that target. A smoother's answer, for comparison with
     the filter's and the posterior mean's. Returns (heading, its Laplace variance,
-    whether the Hessian there is positive definite): the variance is the robot's given the
+    whether the Hessian there is positive definite; NaN and True without ``variance``):
+    the variance is the robot's given the
     mode plus g^T H^-1 g (H the negative log posterior's Hessian in the four numbers, g the
     heading's gradient in them; finite differences)."""
     from scipy.optimize import minimize
@@ -561,6 +539,8 @@ def batch_heading(sc, log, x0, xs, n_rows) -> tuple[float, float, bool]:
 
     z0 = minimize(value_and_gradient, np.zeros(4), jac=True, method="BFGS",
                   options={"gtol": 1e-4, "maxiter": 100}).x
+    if not variance:
+        return float(negative_log_posterior(z0[None, :])[1][0, 2]), math.nan, True
     h, e = 0.02, np.eye(4)
     pairs = [(i, j) for i in range(4) for j in range(i + 1, 4)]
     pts = ([z0] + [z0 + h * e[i] for i in range(4)] + [z0 - h * e[i] for i in range(4)]
@@ -575,11 +555,6 @@ def batch_heading(sc, log, x0, xs, n_rows) -> tuple[float, float, bool]:
     definite = bool(np.all(np.linalg.eigvalsh(hess) > 0.0))
     var = float(p[0, 2, 2] + g @ np.linalg.solve(hess, g)) if definite else math.nan
     return float(m[0, 2]), var, definite
-
-
-def map_heading(sc, log, x0, xs, n_rows) -> float:
-    """The batch estimate's heading (:func:`batch_heading`)."""
-    return batch_heading(sc, log, x0, xs, n_rows)[0]
 
 
 BATCH_TIMES_S = (10.0, 30.0, 60.0, 100.0)
@@ -634,7 +609,7 @@ def marginal_trial(i: int, how: str, n: int, drop_before_s: float = 0.0) -> np.n
     its squared error, the two means' squared difference; then the reference's ESS; then
     the heading's squared error and variance in the xi chart's filter and the plain EKF
     on the same inputs; then the squared heading error of the batch estimate
-    (:func:`map_heading`). With ``drop_before_s`` every filter and the reference see the
+    (:func:`batch_heading`). With ``drop_before_s`` every filter and the reference see the
     run's inputs without the observations made before then (the controls stay the
     run's)."""
     from tracker.estimation.ekf import JointEstimator
@@ -649,8 +624,8 @@ def marginal_trial(i: int, how: str, n: int, drop_before_s: float = 0.0) -> np.n
         xs, ps = replayed(sc, res, log, prior)
     fc = filter_course(xs, ps)
     truth_th = np.asarray(res.table["robot_theta_rad"])
-    others = [replay_heading(sc, log, prior, cls) for cls in (InvariantEstimator,
-                                                               JointEstimator)]
+    others = [replay_filter(sc, log, prior, cls) for cls in (InvariantEstimator,
+                                                              JointEstimator)]
     rng = np.random.default_rng(9000 + i)
     out = []
     for t in MARGINAL_TIMES_S:
@@ -663,9 +638,10 @@ def marginal_trial(i: int, how: str, n: int, drop_before_s: float = 0.0) -> np.n
             cells += [fv, _wrap(truth - fm) ** 2, rv, _wrap(truth - rm) ** 2,
                       _wrap(fm - rm) ** 2]
         cells.append(ref["ess"])
-        for hs, vs in others:
-            cells += [_wrap(float(truth_th[row]) - hs[row]) ** 2, vs[row]]
-        cells.append(_wrap(float(truth_th[row]) - map_heading(sc, log, prior, xs, row)) ** 2)
+        for oxs, ops in others:
+            cells += [_wrap(float(truth_th[row]) - oxs[row, 2]) ** 2, ops[row, 2, 2]]
+        batch = batch_heading(sc, log, prior, xs, row, variance=False)[0]
+        cells.append(_wrap(float(truth_th[row]) - batch) ** 2)
         out.append(cells)
     return np.array(out)
 

@@ -123,9 +123,9 @@ def test_the_batch_estimate_agrees_with_the_filter_early(bench, short_run):
     xs, ps = bench.replay_filter(sc, log, x0)
     row = 250
     sd = np.sqrt(ps[row, 2, 2])
-    h = bench.map_heading(sc, log, x0, xs, row)
+    h = bench.batch_heading(sc, log, x0, xs, row, variance=False)[0]
     assert abs(np.angle(np.exp(1j * (h - xs[row, 2])))) < sd / 3.0
     for shift in ((1.0, 0.0), (0.0, 1.0)):
         off = xs.copy()
         off[row, 3:5] += shift
-        assert abs(bench.map_heading(sc, log, x0, off, row) - h) < 0.02 * sd
+        assert abs(bench.batch_heading(sc, log, x0, off, row, variance=False)[0] - h) < 0.02 * sd
