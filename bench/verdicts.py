@@ -20,7 +20,11 @@ NEES; for the EKF cases also target NEES and NIS with the verdict):
                  signed errors, Student's t with the spread's degrees of freedom, and for
                  a mean below the dimension the longer of that memory and the filter's
                  own model's: tracker.estimation.memory; for the Kalman cases an
-                 ErrorMemory driven by their filter): what the tool reports;
+                 ErrorMemory driven by their filter; the whole run and its last half,
+                 quarter and eighth, Bonferroni's p): what the tool reports;
+  whole_run      the same on the whole run alone (the tool before the windows);
+  three_windows  the same on the whole run, its last half and quarter;
+  five_windows   the same down to the last sixteenth;
   data_memory    the same with the data's memory alone (the tool before the model's);
   own_spread_t   the same n_eff and degrees of freedom, but the run's own spread
                  (the plain t-test);
@@ -84,6 +88,12 @@ def chi2_band(x, dof):
 
 TESTS = {
     "verdict": lambda x, d, w, mt: cons.mean_test(x, d, signed=w, model_taus=mt).verdict,
+    "whole_run": lambda x, d, w, mt: cons.mean_test(x, d, signed=w, model_taus=mt,
+                                                    windows=(1.0,)).verdict,
+    "three_windows": lambda x, d, w, mt: cons.mean_test(x, d, signed=w, model_taus=mt,
+                                                        windows=(1.0, 0.5, 0.25)).verdict,
+    "five_windows": lambda x, d, w, mt: cons.mean_test(
+        x, d, signed=w, model_taus=mt, windows=(1.0, 0.5, 0.25, 0.125, 0.0625)).verdict,
     "data_memory": lambda x, d, w, mt: cons.mean_test(x, d, signed=w).verdict,
     "own_spread_t": lambda x, d, w, mt: own_spread_t(x, d, w),
     "batch_means_4": lambda x, d, w, mt: batch_means(x, d, 4),
@@ -169,8 +179,14 @@ def main() -> None:
     for name, measured, seed in (("kf_dead_reckoning", False, 1), ("kf_observed", True, 2)):
         nees, signed = kalman_random_walk(n, 1000, 3, measured=measured, seed=seed)
         # the model's memory on a grid of 5 rows
-        mt = kalman_memory(1000, measured=measured, dt=SPACING_S / 5).autocorrelation_times(
-            slice(0, 1))
+        km = kalman_memory(1000, measured=measured, dt=SPACING_S / 5)
+        times = {}  # one axis stands for each: the same memory for every run's window
+
+        def mt(first_row=0, km=km, times=times):
+            if first_row not in times:
+                times[first_row] = km.autocorrelation_times(slice(0, 1), first_row)
+            return times[first_row]
+
         report(name, [(x, w, mt) for x, w in zip(nees, signed, strict=True)], 3)
     for name, make in (("ekf_landmarks", landmarks_case),
                        ("invariant_inconsistent_case", invariant_case),

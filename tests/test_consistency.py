@@ -187,8 +187,12 @@ def test_mean_test_result_fields_and_edge_cases():
     assert np.median([c.dof for c in calls]) == pytest.approx(499, rel=0.2)
     wolf = sum(c.verdict != "honest" for c in calls)
     assert binom.ppf(0.005, 200, 0.05) <= wolf <= binom.isf(0.005, 200, 0.05)
-    # The interval holds exactly the values the test does not reject.
+    # The interval holds every value an honest verdict allows; on the whole run alone it
+    # holds exactly the values the test does not reject.
     for c in calls[:20]:
+        assert c.verdict != "honest" or c.interval[0] <= 3.0 <= c.interval[1]
+    for s in range(20):
+        c = cons.mean_test(np.random.default_rng(s).chisquare(3, 500), 3, windows=(1.0,))
         assert (c.interval[0] <= 3.0 <= c.interval[1]) == (c.verdict == "honest")
     rng = np.random.default_rng(3)
     assert cons.mean_test(np.full(10, 3.0), 3) is None  # too few samples
@@ -198,6 +202,50 @@ def test_mean_test_result_fields_and_edge_cases():
     assert cons.mean_test(values, 2).n == 66
     with pytest.raises(ValueError, match="columns"):
         cons.mean_test(values, 2, signed=np.zeros((2, 5)))
+    with pytest.raises(ValueError, match="windows"):
+        cons.mean_test(values, 2, windows=(1.0, 0.0))
+
+
+def test_the_windows_combine_by_bonferroni_and_skip_the_short_ones():
+    # p is the number of windows tested times the smallest window's own p, each window
+    # the run's last share; a window with fewer than MIN_SAMPLES values is left out.
+    rng = np.random.default_rng(5)
+    w = rng.standard_normal((3, 400)) * np.linspace(0.8, 1.6, 400)  # an excess growing late
+    nees = (w * w).sum(axis=0)
+    res = cons.mean_test(nees, 3, signed=w)
+    singles = {f: cons.mean_test(nees[400 - round(f * 400):], 3,
+                                 signed=w[:, 400 - round(f * 400):], windows=(1.0,))
+               for f in cons.WINDOWS}
+    best = min(singles, key=lambda f: singles[f].p_value)
+    assert res.windows == 4 and res.window == best < 1.0
+    assert res.p_value == pytest.approx(min(1.0, 4 * singles[best].p_value), rel=1e-12)
+    assert res.window_mean == pytest.approx(singles[best].mean, rel=1e-12)
+    assert res.mean == pytest.approx(nees.mean(), rel=1e-12)
+    assert res.n_eff == pytest.approx(singles[1.0].n_eff, rel=1e-12)
+    # 100 values: the last eighth (12) is too short, three windows are tested
+    assert cons.mean_test(nees[:100], 3, signed=w[:, :100]).windows == 3
+    assert cons.mean_test(nees[:38], 3, signed=w[:, :38]).windows == 1  # half: 19
+
+
+def test_an_excess_that_grows_with_time_is_found_by_the_later_windows():
+    # Dead reckoning whose reported covariance stops growing after the first quarter of
+    # the run (information gained where there is none, as the plain EKF's is): its NEES
+    # grows from 3 to about 11. The windows call it optimistic more often than a test of
+    # the whole run alone does, mostly on a later window.
+    n_trials, n_steps, q, p0 = 100, 1000, 1e-4, 1e-2
+    nees, signed = kalman_random_walk(n_trials, n_steps, 3, measured=False, seed=21, q=q,
+                                      p0=p0)
+    honest_p = p0 + q * np.arange(n_steps)
+    reported = np.minimum(honest_p, honest_p[n_steps // 4])
+    scale = honest_p / reported
+    nees, signed = nees * scale, signed * np.sqrt(scale)
+    windows = [cons.mean_test(nees[i], 3, signed=signed[i]) for i in range(n_trials)]
+    whole = [cons.mean_test(nees[i], 3, signed=signed[i], windows=(1.0,)).verdict
+             for i in range(n_trials)]
+    found = sum(r.verdict == "optimistic" for r in windows)
+    assert found >= whole.count("optimistic") + 10, (found, whole.count("optimistic"))
+    assert sum(r.window < 1.0 for r in windows if r.verdict == "optimistic") > found / 2
+    assert not any(r.verdict == "pessimistic" for r in windows)
 
 
 def inconsistent_case(seed: int) -> scenario.Scenario:
@@ -213,18 +261,19 @@ def inconsistent_case(seed: int) -> scenario.Scenario:
 def test_the_plain_ekf_in_the_inconsistent_case_is_called_optimistic_never_pessimistic():
     calls = [run(inconsistent_case(seed)).metrics for seed in range(12)]
     robot = [m["consistency_robot"] for m in calls]
-    # Over 200 seeds (bench/verdicts.py) 83.5 % are called optimistic and none pessimistic
-    # (the rest have too few effective samples in 40 s to be called anything). At that
-    # rate 12 runs give at least 6 optimistic with probability 0.999.
+    # Over 200 seeds (bench/verdicts.py) 92.5 % are called optimistic and none pessimistic
+    # (the rest have too few effective samples in 40 s to be called anything; 83.5 % on
+    # the whole run alone). At that rate 12 runs give at least 8 optimistic with
+    # probability 0.999.
     assert robot.count("pessimistic") == 0
-    assert robot.count("optimistic") >= 6
+    assert robot.count("optimistic") >= 8
     assert all(m["consistency_robot_p"] is not None for m in calls)
 
 
 def test_the_invariant_ekf_in_the_same_case_is_called_honest():
     # The consistent filter on the same seeds (the aligned chart): over 200 seeds
-    # (bench/verdicts.py) 94 % of its runs are called honest (robot); at that rate 8 runs
-    # give at most one "not honest" with probability 0.92.
+    # (bench/verdicts.py) 91.5 % of its runs are called honest (robot); at that rate 8 runs
+    # give at most one "not honest" with probability 0.86 (these eight give none).
     calls = [run(scenario.with_overrides(inconsistent_case(seed),
                                          {"estimation.filter": "invariant_ekf"},
                                          source="test")).metrics for seed in range(8)]

@@ -210,5 +210,5 @@ def test_a_covariance_the_chain_cannot_use_leaves_the_data_memory():
     rng = np.random.default_rng(4)
     w = 0.5 * rng.standard_normal((3, 500))
     nees = (w * w).sum(axis=0)
-    assert (cons.mean_test(nees, 3, signed=w, model_taus=lambda: None).n_eff
+    assert (cons.mean_test(nees, 3, signed=w, model_taus=lambda first_row: None).n_eff
             == cons.mean_test(nees, 3, signed=w).n_eff)

@@ -259,13 +259,14 @@ def _capture_time(before: BackendStep, after: BackendStep, k: int, capture_radiu
 
 def _memory(estimator) -> dict | None:
     """The filter's model of its errors' memory, per block (tracker.estimation.memory), as
-    callables: the verdicts form it only for a mean below the dimension."""
+    callables of a window's first row: the verdicts form it only for a mean below the
+    dimension."""
     mem = getattr(estimator, "memory", None)
     if mem is None:
         return None
     n = estimator.dim_x
-    return {"robot": lambda: mem.autocorrelation_times(slice(0, 3)),
-            "target": lambda: mem.autocorrelation_times(slice(3, n))}
+    return {"robot": lambda first_row=0: mem.autocorrelation_times(slice(0, 3), first_row),
+            "target": lambda first_row=0: mem.autocorrelation_times(slice(3, n), first_row)}
 
 
 def _counters(estimator, hook) -> dict:

@@ -70,25 +70,57 @@ not that of chi2(d) (non-Gaussian errors give 2.5-4x its variance). The test the
    the test's power against an optimistic filter (the longer memory on both sides: the
    plain EKF's inconsistent runs called optimistic 0.545 of the time instead of 0.835).
 
-Verdict: "honest" when p >= 1 - probability, else "optimistic" (NEES above d: the
-covariance is too small) or "pessimistic". The assumption, in one sentence, is
-:data:`ASSUMPTION`.
+5. tests the whole run and its later half, quarter and eighth (:data:`WINDOWS`; a
+   window with fewer than :data:`MIN_SAMPLES` values is left out), each with steps 1-4
+   on its own values (its memory from its own errors, the model's from its first row
+   on), and takes Bonferroni's p, the number of windows tested times the smallest
+   window's p: the family's level stays at most 1 - probability whatever the windows'
+   dependence. Why windows at the end: a filter that gains information where there is
+   none (the plain EKF without an absolute reference) has a covariance that keeps
+   shrinking while its error does not, so its excess grows with time, and a mean over
+   the whole run dilutes the part that shows it. Measured by ``bench/verdicts.py`` (200
+   seeded runs per case; share of runs not called honest, and for the plain EKF the
+   share called optimistic):
+
+   ==========================  ==========  =========  =========  =========
+   runs                        whole run   3 windows  4 windows  5 windows
+   ==========================  ==========  =========  =========  =========
+   Kalman, dead reckoning      0.035       0.035      0.065      0.07
+   Kalman, observed            0.025       0.015      0.005      0.0
+   plain EKF, landmarks        0.015       0.005      0.005      0.005
+   invariant EKF, issue 14     0.04        0.055      0.085      0.095
+   plain EKF, issue 14: opt.   0.835       0.895      0.925      0.935
+   ==========================  ==========  =========  =========  =========
+
+   (3 windows: down to the last quarter; 5: to the last sixteenth). Four is the fewest
+   that reaches the issue's 0.90 with every honest case at most 0.10, chosen after these
+   figures were seen; the price is the false-alarm rate on random-walk errors, above
+   the nominal 0.05 (0.065, 0.085): the short windows' own memory, estimated from a few
+   correlation times, comes out short, so each is somewhat liberal. On the 150 s studies
+   the windows change little or help (Bonferroni makes the whole run's part stricter):
+   the invariant filter's robot verdict is honest in 95 / 94 / 100 of 100 trials (world
+   frame, robot frame, landmarks; 98 / 91 / 99 on the whole run alone).
+
+Verdict: "honest" when p >= 1 - probability, else "optimistic" (the deciding window's
+NEES above d: the covariance is too small) or "pessimistic". The assumption, in one
+sentence, is :data:`ASSUMPTION`.
 
 Why not batch means (the alternative the issue names), measured by ``bench/verdicts.py``
-on 200 seeded runs each (share of runs *not* called honest):
+on 200 seeded runs each (share of runs *not* called honest; the first column is steps
+1-4 on the whole run, the test before its windows):
 
-=========================  =======  ============  =============  =====  =========
-honest runs                verdict  own-spread t  batch means 4  ... 10  chi2 band
-=========================  =======  ============  =============  =====  =========
-Kalman, dead reckoning     0.035    0.175         0.345          0.555  0.95
-Kalman, observed           0.025    0.05          0.065          0.08   0.71
-plain EKF, landmarks       0.015    0.04          0.28           0.47   0.94
-invariant EKF, issue 14    0.04     0.215         0.375          0.63   0.98
-=========================  =======  ============  =============  =====  =========
+=========================  =========  ============  =============  =====  =========
+honest runs                whole run  own-spread t  batch means 4  ... 10  chi2 band
+=========================  =========  ============  =============  =====  =========
+Kalman, dead reckoning     0.035      0.175         0.345          0.555  0.95
+Kalman, observed           0.025      0.05          0.065          0.08   0.71
+plain EKF, landmarks       0.015      0.04          0.28           0.47   0.94
+invariant EKF, issue 14    0.04       0.215         0.375          0.63   0.98
+=========================  =========  ============  =============  =====  =========
 
 (the last: issue 14's inconsistent configuration, robot-frame bearings, no landmarks,
 40 s, run with the consistent filter, in its aligned chart), and on the plain EKF in
-that configuration the share called optimistic is 0.835 (verdict; 0.70 with n_eff - 1
+that configuration the share called optimistic is 0.835 (whole run; 0.70 with n_eff - 1
 degrees of freedom), 0.015 (own-spread t), 0.065 and 0.69 (batch means). Adjacent batch means of a random
 walk's NEES stay correlated whatever the batch length, and few batches leave the spread
 itself too uncertain to reject anything. Two more powerful variants were measured and
@@ -111,14 +143,12 @@ on the sensor's (0.125), a knob chosen after the fact.
 
 **Limits.** A run whose errors are a random walk has only 2-4 effective samples,
 whatever its length (the plain EKF's inconsistent runs: median n_eff 2.7); then even a
-large excess of NEES is not always significant in one run: 16.5 % of those 40 s runs
-are called honest. Their run means of NEES (10-90 %: 6.4 to 107) sit mostly above the
-honest filter's (1.2 to 5.0), but 5 % of them are below 4.3, where no test can tell
-them from an honest run, and the rest carry too few effective samples for the spread
-the run shows. A threshold between the two would separate more of them, but placing it
-needs the distribution of an honest run's mean, which one run cannot supply without
-assuming it; Monte Carlo over trials (:func:`nees_bounds`, the sweep) is the test that
-can tell.
+large excess of NEES is not always significant in one run: 7.5 % of those 40 s runs are
+called honest (16.5 % on the whole run alone; of the 185 called optimistic, 76 were
+decided on the whole run, 16 / 26 / 67 on its last half / quarter / eighth). Their run
+means of NEES are 2.4 to 6.4, inside the honest filter's range (10-90 %: 1.2 to 5.0),
+where no test of the mean can tell them from an honest run. Monte Carlo over trials
+(:func:`nees_bounds`, the sweep) is the test that can tell.
 """
 
 from __future__ import annotations
@@ -133,16 +163,20 @@ from scipy.stats import t as student_t
 VERDICTS = ("honest", "optimistic", "pessimistic")
 #: Confidence of the single-run test (two-sided); a verdict other than "honest" has p < 0.05.
 PROBABILITY = 0.95
-#: Fewer finite samples than this give no verdict.
+#: Fewer finite samples than this give no verdict (and a window no test).
 MIN_SAMPLES = 20
+#: The windows the single-run test tests, as shares of the run at its end: the whole run,
+#: its later half, quarter and eighth (module docstring, step 5).
+WINDOWS = (1.0, 0.5, 0.25, 0.125)
 #: What the single-run test assumes, in one sentence (printed by every report).
-ASSUMPTION = ("Single-run verdict: the run's mean NEES (or NIS) is tested against its "
-              "dimension with a spread estimated from the run itself (its coefficient of "
-              "variation) and an effective sample size from the autocorrelation of the "
-              "jointly whitened errors, the slowest component's (for a mean below the "
-              "dimension, the longer of that and the memory the filter's own model "
-              "implies; Student's t with the spread's degrees of freedom; p < 0.05 gives "
-              "optimistic or pessimistic); "
+ASSUMPTION = ("Single-run verdict: the mean NEES (or NIS) of the whole run and of its last "
+              "half, quarter and eighth is tested against the dimension with a spread "
+              "estimated from the run itself (its coefficient of variation) and an "
+              "effective sample size from the autocorrelation of the jointly whitened "
+              "errors, the slowest component's (for a mean below the dimension, the "
+              "longer of that and the memory the filter's own model implies; Student's t "
+              "with the spread's degrees of freedom; Bonferroni's p over the windows, "
+              "p < 0.05 gives optimistic or pessimistic); "
               "it assumes zero-mean errors whose dependence over time is roughly "
               "Gaussian, not that the values are chi-square distributed.")
 
@@ -277,14 +311,20 @@ class MeanTest:
     """Result of :func:`mean_test`.
 
     Attributes:
-      verdict: "honest", "optimistic" (mean above ``expected``) or "pessimistic".
-      p_value: two-sided p-value of H0: E[value] = expected.
+      verdict: "honest", "optimistic" (the deciding window's mean above ``expected``)
+        or "pessimistic".
+      p_value: two-sided p-value of H0: E[value] = expected, Bonferroni's over the
+        windows tested (``windows`` times the smallest window's p, at most 1).
       mean: the run's mean; expected: the dimension it is tested against.
-      n: finite samples; n_eff: effective sample size of the mean, n / tau.
+      n: finite samples; n_eff: effective sample size of the run's mean, n / tau.
       cv: coefficient of variation of the samples (s / mean).
-      dof: the degrees of freedom of Student's t, n / tau_spread - 1 (those of the
-        spread: :func:`autocorrelation_times`).
-      interval: the ``probability`` confidence interval of E[value] (lo, hi).
+      dof: the degrees of freedom of Student's t for the whole run, n / tau_spread - 1
+        (those of the spread: :func:`autocorrelation_times`).
+      interval: the confidence interval of E[value] from the whole run, at the level
+        its part of the test has (1 - (1 - probability) / windows): it holds
+        ``expected`` whenever the verdict is honest.
+      window: the deciding window's share of the run (1: the whole run, 0.5: its later
+        half, ...); window_mean: that window's mean; windows: how many were tested.
     """
 
     verdict: str
@@ -296,11 +336,15 @@ class MeanTest:
     cv: float
     interval: tuple[float, float]
     dof: float
+    window: float = 1.0
+    window_mean: float | None = None
+    windows: int = 1
 
     def to_json(self) -> dict:
         return {"verdict": self.verdict, "p_value": self.p_value, "mean": self.mean,
                 "expected": self.expected, "n": self.n, "n_eff": self.n_eff, "cv": self.cv,
-                "interval": list(self.interval), "dof": self.dof}
+                "interval": list(self.interval), "dof": self.dof, "window": self.window,
+                "window_mean": self.window_mean, "windows": self.windows}
 
 
 def _t_test(m: float, expected: float, cv: float, n: int, tau: float, tau_spread: float):
@@ -312,8 +356,28 @@ def _t_test(m: float, expected: float, cv: float, n: int, tau: float, tau_spread
     return n_eff, dof, rel_se, float(min(1.0, 2.0 * student_t.sf(abs(z), dof)))
 
 
+def _window_test(x, w, expected, model_taus, first_row, probability):
+    """The scale-family t-test of one window's mean (module docstring, steps 1-4):
+    (p, mean, n_eff, dof, cv, rel_se), or None for a window that is identically zero."""
+    m = float(x.mean())
+    if not m > 0:
+        return None
+    cv = float(x.std(ddof=1)) / m
+    tau, tau_spread = autocorrelation_times(x, w)
+    n_eff, dof, rel_se, p = _t_test(m, expected, cv, x.size, tau, tau_spread)
+    if model_taus is not None and m < expected and p < 1.0 - probability:
+        # pessimistic on the data's memory: consult the model's (a longer memory only
+        # raises p, so a run the data calls honest stays honest without it)
+        mt = model_taus(first_row) if callable(model_taus) else model_taus
+        if mt is not None and (mt[0] > tau or mt[1] > tau_spread):
+            tau, tau_spread = max(tau, float(mt[0])), max(tau_spread, float(mt[1]))
+            n_eff, dof, rel_se, p = _t_test(m, expected, cv, x.size, tau, tau_spread)
+    return p, m, n_eff, dof, cv, rel_se
+
+
 def mean_test(values, expected: float, *, signed=None, model_taus=None,
-              probability: float = PROBABILITY) -> MeanTest | None:
+              probability: float = PROBABILITY,
+              windows: tuple[float, ...] = WINDOWS) -> MeanTest | None:
     """Single-run test of a NEES or NIS series against its dimension (module docstring).
 
     Args:
@@ -324,14 +388,17 @@ def mean_test(values, expected: float, *, signed=None, model_taus=None,
         (:func:`autocorrelation_time`).
       model_taus: optional (tau, tau_spread) in rows that the filter's own model implies
         (:meth:`tracker.estimation.memory.ErrorMemory.autocorrelation_times`), or a
-        callable giving them or None (formed only when it is needed); a mean below
-        ``expected`` that the data's memory calls pessimistic is then tested with the
-        longer of each and the data's (a run sits low when its slow error happens to be
-        small, which hides that error's memory from the data:
-        :mod:`tracker.estimation.memory`), and the result (p, n_eff, interval) is that
-        test's. A longer memory only raises p, so the verdict is the one the longer
-        memory gives to every mean below ``expected``.
+        callable of the window's first row (an index into ``values``) giving them or
+        None (formed only when it is needed); a window's mean below ``expected`` that
+        the data's memory calls pessimistic is then tested with the longer of each and
+        the data's (a run sits low when its slow error happens to be small, which hides
+        that error's memory from the data: :mod:`tracker.estimation.memory`). A longer
+        memory only raises p, so the verdict is the one the longer memory gives to every
+        mean below ``expected``.
       probability: confidence; p < 1 - probability gives a verdict other than honest.
+      windows: the shares of the run tested, each the run's last share of its finite
+        values (module docstring, step 5); windows with fewer than :data:`MIN_SAMPLES`
+        values are left out, and p is Bonferroni's over those tested.
 
     Returns:
       A :class:`MeanTest`, or None with fewer than :data:`MIN_SAMPLES` finite values or
@@ -340,6 +407,8 @@ def mean_test(values, expected: float, *, signed=None, model_taus=None,
     _check_probability(probability)
     if not expected > 0:
         raise ValueError(f"expected must be > 0, got {expected}")
+    if not windows or any(not 0.0 < f <= 1.0 for f in windows):
+        raise ValueError(f"windows must be shares in (0, 1], got {windows}")
     x = np.asarray(values, dtype=float)
     keep = np.isfinite(x)
     w = None
@@ -349,31 +418,47 @@ def mean_test(values, expected: float, *, signed=None, model_taus=None,
             raise ValueError(f"signed must have {x.size} columns, got shape {w.shape}")
         keep &= np.all(np.isfinite(w), axis=0)
         w = w[:, keep]
+    rows = np.flatnonzero(keep)
     x = x[keep]
-    if x.size < MIN_SAMPLES:
+    if x.size < MIN_SAMPLES or not float(x.mean()) > 0:
         return None
-    m = float(x.mean())
-    if not m > 0:
+    n = x.size
+    tested = []  # (share, p, mean, n_eff, dof, cv, rel_se), the whole run first
+    for share in sorted(set(windows), reverse=True):
+        lo = n - int(round(share * n))
+        if n - lo < MIN_SAMPLES:
+            continue
+        res = _window_test(x[lo:], None if w is None else w[:, lo:], expected, model_taus,
+                           int(rows[lo]), probability)
+        if res is not None:
+            tested.append((share, *res))
+    if not tested:
         return None
-    cv = float(x.std(ddof=1)) / m
-    tau, tau_spread = autocorrelation_times(x, w)
-    n_eff, dof, rel_se, p = _t_test(m, expected, cv, x.size, tau, tau_spread)
-    if model_taus is not None and m < expected and p < 1.0 - probability:
-        # pessimistic on the data's memory: consult the model's (a longer memory only
-        # raises p, so a run the data calls honest stays honest without it)
-        mt = model_taus() if callable(model_taus) else model_taus
-        if mt is not None and (mt[0] > tau or mt[1] > tau_spread):
-            tau, tau_spread = max(tau, float(mt[0])), max(tau_spread, float(mt[1]))
-            n_eff, dof, rel_se, p = _t_test(m, expected, cv, x.size, tau, tau_spread)
-    c = float(student_t.ppf(0.5 + 0.5 * probability, dof)) * rel_se
-    # {mu : |m - mu| <= c mu}: the values of E[value] the test would not reject
+    k = len(tested)
+    share, p_min, m_win = min(tested, key=lambda r: r[1])[:3]
+    p = float(min(1.0, k * p_min))
+    m, n_eff, dof, cv, rel_se = tested[0][2:]  # the longest window's (the whole run's)
+    # its interval, at the level its part of the test has (alpha / k)
+    c = float(student_t.ppf(1.0 - 0.5 * (1.0 - probability) / k, dof)) * rel_se
+    # {mu : |m - mu| <= c mu}: the values of E[value] that window's test would not reject
     interval = (m / (1.0 + c), m / (1.0 - c) if c < 1.0 else math.inf)
     if p >= 1.0 - probability:
         verdict = "honest"
     else:
-        verdict = "optimistic" if m > expected else "pessimistic"
-    return MeanTest(verdict=verdict, p_value=p, mean=m, expected=float(expected), n=int(x.size),
-                    n_eff=float(n_eff), cv=cv, interval=interval, dof=float(dof))
+        verdict = "optimistic" if m_win > expected else "pessimistic"
+    return MeanTest(verdict=verdict, p_value=p, mean=m, expected=float(expected), n=int(n),
+                    n_eff=float(n_eff), cv=cv, interval=interval, dof=float(dof),
+                    window=float(share), window_mean=float(m_win), windows=k)
+
+
+def window_phrase(share: float | None) -> str:
+    """How a report names the window that decided a verdict: "" for the whole run (or
+    None), else "decided on the last half of the run" and so on."""
+    if share is None or share >= 1.0:
+        return ""
+    names = {0.5: "half", 0.25: "quarter", 0.125: "eighth", 0.0625: "sixteenth"}
+    name = names.get(share, f"{100 * share:.3g} %")
+    return f"decided on the last {name} of the run"
 
 
 # ---- quadratic forms, relative covariance, coverage ------------------------------
@@ -487,7 +572,8 @@ def run_consistency(table, *, target_dof: int, memory: dict | None = None,
     Reads the truth, estimate and covariance columns (``est_*``, ``nees_*``, ``nis``,
     ``est_rel_cov_*`` when present) and returns ``consistency_robot``,
     ``consistency_target``, ``consistency_nis`` (verdicts, None without enough samples)
-    with ``*_p`` (p-values) and ``*_n_eff``; the per-component NEES means
+    with ``*_p`` (p-values), ``*_n_eff`` and ``*_window`` (the share of the run, at its
+    end, whose test decided: :func:`mean_test`); the per-component NEES means
     ``nees_robot_position_mean`` (2 dof), ``nees_robot_heading_mean`` (1 dof),
     ``nees_target_position_mean`` (2 dof), ``nees_relative_mean`` (2 dof); and
     ``ellipse95_coverage_relative``; the same two for the offset in the robot's axes
@@ -535,6 +621,7 @@ def run_consistency(table, *, target_dof: int, memory: dict | None = None,
         out[f"consistency_{key}"] = res.verdict if res else None
         out[f"consistency_{key}_p"] = res.p_value if res else None
         out[f"consistency_{key}_n_eff"] = res.n_eff if res else None
+        out[f"consistency_{key}_window"] = res.window if res else None
     out["nees_robot_position_mean"] = _finite_mean(position)
     out["nees_robot_heading_mean"] = _finite_mean(heading)
     out["nees_target_position_mean"] = _finite_mean(target_position)

@@ -22,7 +22,8 @@ memory only raises p, so no other run's verdict could change, and the model's me
 formed only then), a mean above it with the data's alone, whose power against an
 optimistic filter it keeps (the model of an optimistic filter need not know how long its
 errors last; judged by the longer memory on both sides, the plain EKF's inconsistent runs
-are called optimistic 0.545 of the time instead of 0.835).
+are called optimistic 0.545 of the time instead of 0.835, both on the whole run
+alone).
 
 The model's memory
 ------------------
@@ -50,7 +51,8 @@ grid's mean spacing in rows (the sum over lags of a correlation that is slow on 
 scales with the spacing; one that is fast on it gives tau_grid near 1 and so a time of
 about one row, below the data's, which then decides).
 
-Measured (share of runs called honest, robot NEES): ``tracker sweep
+Measured on the whole run alone (before the test's windows; share of runs called honest,
+robot NEES): ``tracker sweep
 consistency_robot_frame --vary estimation.filter=ekf,invariant_ekf --trials 100`` 0.68 ->
 0.91 (pessimistic 0.23 -> 0), ``consistency_world`` 0.95 -> 0.98, ``consistency_landmarks``
 0.99 -> 0.99; ``bench/verdicts.py --trials 200``: issue 14's invariant case 0.94 -> 0.96,
@@ -245,9 +247,11 @@ class ErrorMemory:
         self._grid = (len(self._log), (rows, p, a))
         return rows, p, a
 
-    def autocorrelation_times(self, block: slice) -> tuple[float, float] | None:
+    def autocorrelation_times(self, block: slice, first_row: int = 0
+                              ) -> tuple[float, float] | None:
         """(tau, tau_spread) in rows of the jointly whitened errors of ``block`` under the
-        model, the slowest component's (module docstring); None with fewer than three
+        model, the slowest component's (module docstring), over the grid points from row
+        ``first_row`` on (a window of the single-run test); None with fewer than three
         grid points, a covariance that is not finite, or one the chain cannot invert
         (a verdict then rests on the data's memory alone)."""
         try:
@@ -255,6 +259,9 @@ class ErrorMemory:
                 rows, p, a = self.grid()
         except (np.linalg.LinAlgError, ValueError):
             return None
+        if first_row > 0:  # a[j] carries j - 1 to j: the window's first point needs none
+            lo = int(np.searchsorted(rows, first_row))
+            rows, p, a = rows[lo:], p[lo:], a[lo:]
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(a))):
             return None
         m = rows.size

@@ -132,8 +132,11 @@ def consistency_checks(result: RunResult, probability: float = PROBABILITY) -> d
         if verdict is None:
             continue
         p, n_eff = m.get(f"{vkey}_p"), m.get(f"{vkey}_n_eff")
+        where = (consistency.window_phrase(m.get(f"{vkey}_window"))
+                 if verdict != "honest" else "")
         out[key] = Check(expected=float(dofs[key]), verdict=verdict, p_value=p,
-                         note=f"{dofs[key]} dof; p = {p:.2g}, {n_eff:.1f} effective samples")
+                         note=f"{dofs[key]} dof; p = {p:.2g}, {n_eff:.1f} effective samples"
+                              + (f"; {where}" if where else ""))
     pct = f"{100 * probability:.0f} %"
     for key in ("ellipse95_coverage_robot", "ellipse95_coverage_target",
                 "ellipse95_coverage_relative", "ellipse95_coverage_relative_body"):
@@ -491,15 +494,17 @@ def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window:
     share inside), the trailing mean over ``window`` samples, and the expected value
     ``dof``. The right-hand title gives the run's mean and the single-run verdict
     (:func:`tracker.estimation.consistency.mean_test`), which accounts for the
-    autocorrelation of the series.
+    autocorrelation of the series, with the window that decided a verdict other than
+    honest.
 
     Args:
       t, values: times (s) and NEES/NIS values (NaN where there is none), (n,).
       accepted: optional, 1/0 per sample (NIS: gate accepted/rejected); rejected
         samples are drawn as red crosses.
       window_label: how the window is named in the legend (default "N samples").
-      verdict: (verdict, p-value, n_eff) from the run's metrics; None: computed here
-        from the series alone.
+      verdict: (verdict, p-value, n_eff) from the run's metrics, optionally with the
+        deciding window's share as a fourth item; None: computed here from the series
+        alone.
 
     Returns:
       {"mean", "n", "inside_share", "bounds", "verdict", "p_value"} or None if no samples.
@@ -541,10 +546,14 @@ def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window:
     mean = float(np.mean(v))
     if verdict is None:
         res = consistency.mean_test(values, dof, probability=probability)
-        verdict = (res.verdict, res.p_value, res.n_eff) if res else None
+        verdict = (res.verdict, res.p_value, res.n_eff, res.window) if res else None
     if verdict is not None:
-        word, p, n_eff = verdict
-        head = f"mean {mean:.2f}: {word} (p = {p:.2g}, n_eff {n_eff:.3g})"
+        word, p, n_eff = verdict[:3]
+        where = (consistency.window_phrase(verdict[3] if len(verdict) > 3 else None)
+                 if word != "honest" else "")
+        where = where.replace("decided on the ", "").replace(" of the run", "")
+        head = (f"mean {mean:.2f}: {word}" + (f" on the {where}" if where else "")
+                + f" (p = {p:.2g}, n_eff {n_eff:.3g})")
     else:
         word, p, head = None, None, f"mean {mean:.2f}: too few values to test"
     ax.set_title(f"{head} · {100 * inside:.1f} % in one-value bounds",
@@ -911,7 +920,8 @@ def figure_consistency(result: RunResult) -> Figure:
 
     def verdict(key):
         v = m.get(key)
-        return None if v is None else (v, m[f"{key}_p"], m[f"{key}_n_eff"])
+        return None if v is None else (v, m[f"{key}_p"], m[f"{key}_n_eff"],
+                                       m.get(f"{key}_window"))
 
     plot_consistency(axes[0], t["t_s"], t["nees_robot"], ROBOT_DOF, window=w_nees,
                      title=f"Robot NEES ({ROBOT_DOF} dof: x, y, heading)",
@@ -1198,15 +1208,21 @@ METRICS = (
                "below 0.05: not honest"),
     MetricInfo("consistency_robot_n_eff", "Consistency", "Robot NEES, effective samples", "",
                "n / autocorrelation time: how many independent values the run is worth"),
+    MetricInfo("consistency_robot_window", "Consistency", "Robot verdict, deciding window", "",
+               "the share of the run, at its end, whose test gave the smallest p (1: the "
+               "whole run; the test also tries the last half, quarter and eighth)"),
     MetricInfo("consistency_target", "Consistency", "Target verdict", "",
                "the same test of the target NEES mean", "text"),
     MetricInfo("consistency_target_p", "Consistency", "Target verdict, p-value", "", ""),
     MetricInfo("consistency_target_n_eff", "Consistency", "Target NEES, effective samples", "",
                ""),
+    MetricInfo("consistency_target_window", "Consistency", "Target verdict, deciding window",
+               "", ""),
     MetricInfo("consistency_nis", "Consistency", "NIS verdict", "",
                "the same test of the NIS mean (needs no truth)", "text"),
     MetricInfo("consistency_nis_p", "Consistency", "NIS verdict, p-value", "", ""),
     MetricInfo("consistency_nis_n_eff", "Consistency", "NIS, effective samples", "", ""),
+    MetricInfo("consistency_nis_window", "Consistency", "NIS verdict, deciding window", "", ""),
     MetricInfo("nees_robot_position_mean", "Consistency", "Robot NEES, position", "",
                "eᵀP⁻¹e over the position block alone, in the filter's own error coordinates "
                "(those of the total); averages 2"),

@@ -269,6 +269,7 @@ def consistency_summary(result: RunResult) -> dict:
            "consistency_robot": m.get("consistency_robot"),
            "consistency_robot_p": m.get("consistency_robot_p"),
            "consistency_robot_n_eff": m.get("consistency_robot_n_eff"),
+           "consistency_robot_window": m.get("consistency_robot_window"),
            "ellipse95_coverage_relative": m.get("ellipse95_coverage_relative"),
            "ellipse95_coverage_relative_body": m.get("ellipse95_coverage_relative_body"),
            "n_target_rejected": m.get("n_target_rejected"),
@@ -814,6 +815,8 @@ def _pct(share) -> str:
 
 
 def slip_aware_table(data: dict) -> str:
+    from tracker.estimation import consistency
+
     rows = ["<tr><th>world</th><th>odometry</th><th>robot NEES mean</th><th>single-run verdict"
             "</th><th>steps inside one-sample bounds</th><th>95 % ellipse coverage</th>"
             "<th>relative 95 % ellipse coverage</th>"
@@ -827,7 +830,9 @@ def slip_aware_table(data: dict) -> str:
                      "</span>")
             bounds = ("—" if verdict is None else
                       f"p = {s['consistency_robot_p']:.2g}, "
-                      f"{s['consistency_robot_n_eff']:.1f} effective samples")
+                      f"{s['consistency_robot_n_eff']:.1f} effective samples"
+                      + (f"; {w}" if verdict != "honest" and (w := consistency.window_phrase(
+                          s.get("consistency_robot_window"))) else ""))
             share = s.get("share_steps_nees_inside_pointwise")
             infl = (f"{s.get('slip_aware_gyro_steps')} / {s.get('slip_aware_innovation_steps')}"
                     if which == "on" else "—")
