@@ -21,7 +21,7 @@ ALIASES = {"tracker.scenario", "tracker.odometry", "tracker.world"}
 LOOP = "tracker.core.runner"
 CORNERS = {
     "filterpy": {"tracker.estimation.ekf", "tracker.estimation.invariant"},
-    "numba": {"tracker.estimation.kernels"},
+    "numba": {"tracker.estimation.kernels", "tracker.estimation.smoother"},
     "rerun": {"tracker.sinks.rerun_sink"},
     "mujoco": {"tracker.worlds.physics", "tracker.sinks.render", "tracker.sinks.gl"},
 }

@@ -184,7 +184,12 @@ def _make_estimator(scenario: Scenario, s0: BackendStep, rng: np.random.Generato
         from tracker.estimation.ekf import JointEstimator as estimator_class
     else:
         from tracker.estimation.aligned import make_estimator as estimator_class
-    return estimator_class(scenario, s0.robot, s0.target, scenario.target.speed_mps, rng)
+    est = estimator_class(scenario, s0.robot, s0.target, scenario.target.speed_mps, rng)
+    if scenario.estimation.smoother == "map":
+        from tracker.estimation.smoother import SmoothingEstimator
+
+        est = SmoothingEstimator(est, scenario)
+    return est
 
 
 def _cartesian_cov(estimator) -> np.ndarray:
@@ -277,6 +282,9 @@ def _counters(estimator, hook) -> dict:
                n_target_reinitialised=estimator.n_reinitialised,
                n_landmark_accepted=estimator.n_landmark_accepted,
                n_landmark_rejected=estimator.n_landmark_rejected)
+    if getattr(estimator, "n_smoother_solves", None) is not None:
+        out.update(n_smoother_solves=estimator.n_smoother_solves,
+                   n_smoother_kept=estimator.n_smoother_kept)
     if hook is not None:
         out.update(hook.counters())
     return out

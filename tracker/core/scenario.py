@@ -285,6 +285,12 @@ class EstimationConfig:
         "and no landmarks its target errors are taken in the robot's axes: "
         "tracker.estimation.aligned); 'ekf': the plain joint EKF (the seed's kind, kept for "
         "side-by-side studies)", choices=("invariant_ekf", "ekf"))
+    smoother: str = _f(
+        "none",
+        "'map': re-anchor the filter every smoother_period_s at the maximum a posteriori "
+        "trajectory of the whole history (Gauss-Newton, tracker.estimation.smoother; cv "
+        "target only); 'none': the filter alone", choices=("none", "map"))
+    smoother_period_s: float = _f(2.0, "how often the smoother solves again", gt=0.0, le=1e6)
 
     #: State dimension of the robot block of the filter: x, y, theta.
     ROBOT_STATE_DIM = 3
@@ -678,6 +684,9 @@ def _check_cross(s: Scenario, source: str) -> None:
     if s.sim.integrator == "seed" and s.estimation.enabled and s.estimation.guidance_uses_estimate:
         _fail(source, ("sim", "integrator"), "seed",
               "the seed's integrator steers on truth: set estimation.guidance_uses_estimate = false")
+    if s.estimation.smoother != "none" and s.estimation.target_model != "cv":
+        _fail(source, ("estimation", "smoother"), s.estimation.smoother,
+              "needs estimation.target_model = 'cv' (the smoother has no ctrv model)")
     if s.estimation.guidance_uses_estimate and not s.estimation.enabled:
         _fail(source, ("estimation", "guidance_uses_estimate"), True,
               "needs estimation.enabled = true")

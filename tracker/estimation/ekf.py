@@ -696,6 +696,17 @@ class JointEstimator:
         self._consecutive_rejections = 0
         self.n_reinitialised += 1
 
+    def anchor(self, x: np.ndarray, p: np.ndarray) -> None:
+        """Put the filter at state ``x`` with covariance ``p`` (Cartesian): the whole-history
+        smoother's solution (:mod:`tracker.estimation.smoother`). The model's memory logs
+        it as an update (P+ P-^-1: the smoother's correction, to first order)."""
+        self._materialise()
+        ekf = self._ekf
+        before = np.array(ekf.P)
+        ekf.x = np.array(x, dtype=float)
+        ekf.P = np.array(p, dtype=float)
+        self.memory.observed(before, np.array(ekf.P), True)
+
     def update(self, obs: Observation) -> tuple[bool, float]:
         """Gate and apply one observation; returns (accepted, NIS before the update)."""
         before = self.P

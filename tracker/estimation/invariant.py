@@ -706,6 +706,20 @@ class InvariantEstimator:
                 self._robot_frame)
         return r, hx1, (m0, m1, e00, e01, e11)
 
+    def anchor(self, x: np.ndarray, p: np.ndarray) -> None:
+        """Put the filter at state ``x`` with Cartesian covariance ``p`` (mapped to this
+        chart to first order): the whole-history smoother's solution
+        (:mod:`tracker.estimation.smoother`). The model's memory logs it as an update
+        (P+ G P-^-1, G the chart's turn where it has one)."""
+        f = self._f
+        before, th0 = np.array(f.P), f.x.item(2)
+        x = np.array(x, dtype=float)
+        t = self._cartesian_to_xi(x)
+        f.x[:] = x
+        f.P = 0.5 * (t @ p @ t.T + (t @ p @ t.T).T)
+        turn = self._turn(th0) if hasattr(self, "_turn") else None
+        self.memory.observed(before, np.array(f.P), True, turn)
+
     def reinitialise_target(self, z: np.ndarray) -> None:
         """Restart a lost target track from one range/bearing observation.
 

@@ -1254,6 +1254,11 @@ METRICS = (
                "ranges/bearings to known beacons used to update", "int"),
     MetricInfo("n_landmark_rejected", "Gate counts", "Landmark observations rejected", "",
                "outside the χ² gate, ignored", "int"),
+    MetricInfo("n_smoother_solves", "Gate counts", "Smoother solves", "",
+               "estimation.smoother = \"map\": whole-history solutions computed", "int"),
+    MetricInfo("n_smoother_kept", "Gate counts", "Smoother solutions kept", "",
+               "those the filter was re-anchored at (the rest failed the line search or put "
+               "the filter's estimate outside its own 99.99 % region)", "int"),
     MetricInfo("slip_peak", "Slip and skid", "Peak slip ratio", "",
                "largest |rim − hub speed| / max of the two, along a wheel (1 = spinning in place)"),
     MetricInfo("slip_mean", "Slip and skid", "Mean slip ratio", "",
