@@ -49,7 +49,21 @@ a run where the batch has lost the target, as it can in a close pass, keeps the
 filter); ``n_smoother_solves`` and ``n_smoother_kept`` count them (metrics.json).
 
 Cost: about 3 us per history step per iteration compiled (numba), so a 150 s run
-re-solved every 2 s with 3 iterations costs a few seconds.
+re-solved every 2 s with 3 iterations costs a few seconds (4 s against the filter's 1 s
+on the 150 s studies).
+
+Where it is honest (100 trials each, ``tracker sweep <study> --vary
+estimation.smoother=none,map --trials 100``; README, "The filter"): with robot-frame
+bearings and no landmark, the configuration it is for, every part of the robot's NEES
+comes right (heading 1.15, position 1.99, robot 3.00, target 4.00) and the robot's RMSE
+halves; with landmarks it is as honest as the filter (3.00, 4.08). With world-frame
+bearings and no landmark it is *optimistic* (robot 4.60, position 3.42 of 2, target
+5.43; 82 % of the runs honest): its covariance is first order in the wheel noise and
+Cartesian, so the dead reckoning's curved region is taken as its tangent ellipse, and
+with world-frame bearings the robot's translation is what only the dead reckoning
+carries. (The invariant filter's own second-order recursion run along the solution's
+trajectory, tried in a scratch patch, went the other way, 0.87 of 2 for the position at
+60 s over 20 runs, at 7 to 25 times the filter's cost; not taken.)
 """
 
 from __future__ import annotations
