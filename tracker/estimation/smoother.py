@@ -62,9 +62,10 @@ bearings and no landmark it is *optimistic* (robot 4.60, position 3.42 of 2, tar
 Cartesian, so the dead reckoning's curved region is taken as its tangent ellipse, and
 with world-frame bearings the robot's translation is what only the dead reckoning
 carries (at 60 s the heading's sd is 0.13 rad, and the along-track shortening over the
-60 m driven, about 0.5 m, is of the order of the solution's position sd). (The invariant filter's own second-order recursion run along the solution's
-trajectory, tried in a scratch patch, went the other way, 0.87 of 2 for the position at
-60 s over 20 runs, at 7 to 25 times the filter's cost; not taken.) Around close passes
+60 m driven, about 0.5 m, is of the order of the solution's position sd). (The
+invariant filter's own second-order recursion run along the solution's trajectory,
+tried in a scratch patch, went the other way, 0.87 of 2 for the position at 60 s over
+20 runs, at 7 to 25 times the filter's cost; not taken.) Around close passes
 it is worse than the filter: in issue 14's 40 s case (a turning target, every run within
 2 m of it at some point) robot NEES 4.55 against the filter's 2.87 over 100 runs; the
 bearing's Gaussian linearisation fails near the target.
