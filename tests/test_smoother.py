@@ -210,3 +210,16 @@ def test_the_smoother_without_the_cv_model_is_refused_with_one_message():
                                      "estimation.target_model": "ctrv"}, source="test")
     with pytest.raises(ScenarioError, match="smoother"):
         scenario.with_overrides(sc, {"estimation.smoother": "rts"}, source="test")
+
+
+def test_without_observations_the_smoother_leaves_the_filter_alone():
+    # Dead reckoning only (the sensor off): nothing to re-read, so no solve and no
+    # re-anchoring (the filter's own covariance is second order, the solution's first).
+    plain = run(scenario.with_overrides(_short("consistency_robot_frame"),
+                                        {"sensor.enabled": False, "estimation.smoother": "none"},
+                                        source="test"))
+    res = run(_short("consistency_robot_frame", **{"sensor.enabled": False}))
+    assert res.metrics["n_smoother_solves"] == 0
+    np.testing.assert_array_equal(res.table["est_robot_x_m"], plain.table["est_robot_x_m"])
+    np.testing.assert_array_equal(res.table["est_robot_cov_xx_m2"],
+                                  plain.table["est_robot_cov_xx_m2"])

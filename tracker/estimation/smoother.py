@@ -321,6 +321,10 @@ class TrajectoryMAP:
     def n_steps(self) -> int:
         return len(self._steps)
 
+    @property
+    def n_observations(self) -> int:
+        return len(self._obs)
+
     def _arrays(self):
         steps = np.array(self._steps, dtype=float).reshape(-1, 4)
         obs = np.array(self._obs, dtype=float).reshape(-1, 6)
@@ -365,7 +369,7 @@ class TrajectoryMAP:
                                                   self._qw_t, self._r, self._b, self._dt,
                                                   self._lt, self._robot_frame)
         self._x0, self._w, self.cost = x0, w, c
-        return xs[-1].copy(), 0.5 * (p_last + p_last.T), progressed or len(self._obs) == 0
+        return xs[-1].copy(), 0.5 * (p_last + p_last.T), progressed
 
 
 class SmoothingEstimator:
@@ -417,6 +421,8 @@ class SmoothingEstimator:
         return ok, nis
 
     def _resolve(self) -> None:
+        if self._map.n_observations == 0:
+            return  # dead reckoning alone: nothing to re-read, and the filter's is second order
         x_map, p_map, progressed = self._map.solve()
         self.n_smoother_solves += 1
         x_f, p_f = self._cartesian()
