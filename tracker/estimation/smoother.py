@@ -393,6 +393,8 @@ class SmoothingEstimator:
         self._start_track()
 
     def __getattr__(self, name):
+        if name == "_inner":  # (before __init__ has set it: copy, pickle)
+            raise AttributeError(name)
         return getattr(self._inner, name)
 
     def _cartesian(self) -> tuple[np.ndarray, np.ndarray]:
