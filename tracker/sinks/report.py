@@ -1471,8 +1471,7 @@ def run_report_html(result: RunResult, plots: Mapping[str, Path | str], *,
         metrics_table({f"{result.backend} run": result.metrics},
                       checks={f"{result.backend} run": checks}, hide=hide)
         + f"<p class='sub'>Observations are gated at χ²(2) p = {sc.estimation.gate_probability:g}. "
-        + esc(consistency.ASSUMPTION) + " The interval beside a mean holds the values of its "
-        "expectation the test accepts.</p>"))
+        + esc(consistency.ASSUMPTION) + "</p>"))
     sections.append(("Resolved scenario", scenario_html(sc)))
     return html_page(f"{sc.name} — {result.backend} world", sections,
                      subtitle=sc.description or "", banner=status_banner(result))
