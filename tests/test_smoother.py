@@ -223,3 +223,20 @@ def test_without_observations_the_smoother_leaves_the_filter_alone():
     np.testing.assert_array_equal(res.table["est_robot_x_m"], plain.table["est_robot_x_m"])
     np.testing.assert_array_equal(res.table["est_robot_cov_xx_m2"],
                                   plain.table["est_robot_cov_xx_m2"])
+
+
+def test_near_the_target_the_filter_is_left_alone():
+    # Issue 14's 40 s case passes within 2 m of the target: target observations nearer
+    # than estimation.smoother_min_range_m stay the filter's, and a period with one is not
+    # solved nor re-anchored; with the rule off (0 m) more periods are (not all: a track
+    # restart starts the history, and its schedule, anew).
+    from test_consistency import inconsistent_case
+
+    sc = scenario.with_overrides(inconsistent_case(0), {"estimation.filter": "invariant_ekf",
+                                                        "estimation.smoother": "map"},
+                                 source="test")
+    ruled = run(sc).metrics
+    every = run(scenario.with_overrides(sc, {"estimation.smoother_min_range_m": 0.0},
+                                        source="test")).metrics
+    assert ruled["min_range_m"] < 2.0
+    assert ruled["n_smoother_solves"] < every["n_smoother_solves"]

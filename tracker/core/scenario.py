@@ -291,6 +291,10 @@ class EstimationConfig:
         "trajectory of the whole history (Gauss-Newton, tracker.estimation.smoother; cv "
         "target only); 'none': the filter alone", choices=("none", "map"))
     smoother_period_s: float = _f(2.0, "how often the smoother solves again", gt=0.0, le=1e6)
+    smoother_min_range_m: float = _f(
+        4.0, "target observations nearer than this are the filter's alone, and a period with "
+        "one is not re-anchored (near the target the bearing's Gaussian linearisation fails)",
+        ge=0.0, le=WORLD_M)
 
     #: State dimension of the robot block of the filter: x, y, theta.
     ROBOT_STATE_DIM = 3

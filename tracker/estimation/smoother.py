@@ -42,8 +42,13 @@ Online (:class:`SmoothingEstimator`): the filter runs as always; every
 ``estimation.smoother_period_s`` the smoother solves again over the whole history,
 warm-started at its last solution (new steps with zero noise), a few iterations, and
 the filter is re-anchored at the solution's last state and covariance (mapped to the
-filter's chart). The smoother uses the observations the filter accepted (its gate); a
-track restart starts the history anew from the filter's state. A solution is taken only
+filter's chart). The smoother uses the observations the filter accepted (its gate),
+except target observations nearer than ``estimation.smoother_min_range_m`` (4 m), which
+stay the filter's alone, and a period that had one is not re-anchored: near the target
+the bearing's Gaussian linearisation fails (issue 14's 40 s case, where every run passes
+within 2 m of the target: robot NEES 4.55 over 100 runs with every observation, 3.08
+with this rule in a scratch patch, the filter alone 2.87). A track restart starts the
+history anew from the filter's state. A solution is taken only
 if the line search made progress and it lies inside the filter's own 99.99 % region (so
 a run where the batch has lost the target, as it can in a close pass, keeps the
 filter); ``n_smoother_solves`` and ``n_smoother_kept`` count them (metrics.json).
@@ -65,10 +70,9 @@ carries (at 60 s the heading's sd is 0.13 rad, and the along-track shortening ov
 60 m driven, about 0.5 m, is of the order of the solution's position sd). (The
 invariant filter's own second-order recursion run along the solution's trajectory,
 tried in a scratch patch, went the other way, 0.87 of 2 for the position at 60 s over
-20 runs, at 7 to 25 times the filter's cost; not taken.) Around close passes
-it is worse than the filter: in issue 14's 40 s case (a turning target, every run within
-2 m of it at some point) robot NEES 4.55 against the filter's 2.87 over 100 runs; the
-bearing's Gaussian linearisation fails near the target.
+20 runs, at 7 to 25 times the filter's cost; not taken.) Around close passes it adds
+nothing: in issue 14's 40 s case the near-range rule above keeps it about where the
+filter is.
 """
 
 from __future__ import annotations
@@ -386,6 +390,8 @@ class SmoothingEstimator:
                                 for lm in scenario.estimation.landmarks)
         self._every = max(1, round(scenario.estimation.smoother_period_s
                                    / scenario.sim.control_dt_s))
+        self._min_range = scenario.estimation.smoother_min_range_m
+        self._near = False  # a target observation nearer than that since the last solve
         self._keep = float(chi2.ppf(KEEP_PROBABILITY, inner.dim_x))
         self.n_smoother_solves = 0
         self.n_smoother_kept = 0
@@ -417,12 +423,17 @@ class SmoothingEstimator:
         if self._inner.n_reinitialised != self._restarts:
             self._restarts = self._inner.n_reinitialised
             self._start_track()  # a new track: its history starts at the restart
+        elif obs.landmark is None and obs.range_m < self._min_range:
+            self._near = True  # the filter's alone; this period is not re-anchored
         elif ok:
             point = None if obs.landmark is None else self._landmarks[obs.landmark]
             self._map.add_observation(obs.range_m, obs.bearing_rad, point)
         return ok, nis
 
     def _resolve(self) -> None:
+        near, self._near = self._near, False
+        if near:
+            return  # near the target: the filter's (estimation.smoother_min_range_m)
         if self._map.n_observations == 0:
             return  # dead reckoning alone: nothing to re-read, and the filter's is second order
         x_map, p_map, progressed = self._map.solve()
