@@ -451,14 +451,13 @@ def mean_test(values, expected: float, *, signed=None, model_taus=None,
                     window=float(share), window_mean=float(m_win), windows=k)
 
 
-def window_phrase(share: float | None) -> str:
-    """How a report names the window that decided a verdict: "" for the whole run (or
-    None), else "decided on the last half of the run" and so on."""
-    if share is None or share >= 1.0:
+def deciding_window(verdict: str | None, share: float | None) -> str:
+    """How a report names the window that decided a verdict other than honest ("last
+    half", "last quarter", ...); "" for an honest verdict, none, or the whole run."""
+    if verdict in (None, "honest") or share is None or share >= 1.0:
         return ""
     names = {0.5: "half", 0.25: "quarter", 0.125: "eighth", 0.0625: "sixteenth"}
-    name = names.get(share, f"{100 * share:.3g} %")
-    return f"decided on the last {name} of the run"
+    return f"last {names.get(share, f'{100 * share:.3g} %')}"
 
 
 # ---- quadratic forms, relative covariance, coverage ------------------------------

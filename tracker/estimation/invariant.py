@@ -715,10 +715,15 @@ class InvariantEstimator:
         before, th0 = np.array(f.P), f.x.item(2)
         x = np.array(x, dtype=float)
         t = self._cartesian_to_xi(x)
+        q = t @ p @ t.T
         f.x[:] = x
-        f.P = 0.5 * (t @ p @ t.T + (t @ p @ t.T).T)
-        turn = self._turn(th0) if hasattr(self, "_turn") else None
-        self.memory.observed(before, np.array(f.P), True, turn)
+        f.P = 0.5 * (q + q.T)
+        self.memory.observed(before, np.array(f.P), True, self._turn(th0))
+
+    def _turn(self, th0: float) -> float | None:
+        """The chart's turn of the target block by a heading change since ``th0``, for
+        the error transition P+ G P-^-1: none in xi (the aligned chart has one)."""
+        return None
 
     def reinitialise_target(self, z: np.ndarray) -> None:
         """Restart a lost target track from one range/bearing observation.

@@ -84,6 +84,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from tracker.core.state import wrap_angle
+from tracker.estimation.ekf import cv_process_noise, measurement_noise
 
 #: Gauss-Newton iterations per re-solve (warm-started, so a few suffice).
 ITERATIONS = 3
@@ -296,12 +297,10 @@ class TrajectoryMAP:
         self._dt = scenario.sim.control_dt_s
         self._k = (scenario.odometry.k_left_m, scenario.odometry.k_right_m)
         self._robot_frame = scenario.sensor.bearing_frame == "robot"
-        sr, sb = scenario.sensor.range_sigma_m, scenario.sensor.bearing_sigma_rad
-        self._r = np.array([max(sr, 1e-6) ** 2, max(sb, 1e-6) ** 2])
+        self._r = np.diag(measurement_noise(scenario)).copy()  # (range, bearing) variances
         a = scenario.estimation.target_accel_sigma_mps2
-        dt = self._dt
         self._qw_t = 1.0 if a > 0.0 else 0.0
-        q = a * a * np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])
+        q = cv_process_noise(self._dt, a)[0::2, 0::2]  # one axis: (position, velocity)
         self._lt = np.linalg.cholesky(q) if a > 0.0 else np.zeros((2, 2))
         self._steps: list[tuple[float, float, float, float]] = []
         self._obs: list[tuple[float, ...]] = []
@@ -340,19 +339,18 @@ class TrajectoryMAP:
         """Gauss-Newton with a backtracking line search from the last solution.
 
         Returns:
-          (last state (7,), its covariance (7, 7), whether a step was taken or the
-          solution already stood), the state's heading unwrapped.
+          (last state (7,), its covariance (7, 7), whether a step was taken), the
+          state's heading unwrapped.
         """
         steps, obs, w = self._arrays()
         x0 = self._x0
-        args = (steps, obs, self.m0, self._p0i, self._qw_t, self._r, self._b, self._dt,
-                self._lt, self._robot_frame)
+        model = (self._qw_t, self._r, self._b, self._dt, self._lt, self._robot_frame)
+        args = (steps, obs, self.m0, self._p0i, *model)
         c, xs = _cost(x0, w, *args)
         progressed = False
         for _ in range(iterations):
             x0n, wn, _, _ = _gauss_newton_step(x0, w, xs, steps, obs, self.m0, self.p0,
-                                               self._qw_t, self._r, self._b, self._dt,
-                                               self._lt, self._robot_frame)
+                                               *model)
             dx0, dw = x0n - x0, wn - w
             alpha, accepted = 1.0, False
             while alpha >= 1e-3:
@@ -370,8 +368,7 @@ class TrajectoryMAP:
             if done:
                 break
         _, _, m_last, p_last = _gauss_newton_step(x0, w, xs, steps, obs, self.m0, self.p0,
-                                                  self._qw_t, self._r, self._b, self._dt,
-                                                  self._lt, self._robot_frame)
+                                                  *model)
         self._x0, self._w, self.cost = x0, w, c
         return xs[-1].copy(), 0.5 * (p_last + p_last.T), progressed
 
@@ -386,8 +383,6 @@ class SmoothingEstimator:
             raise ValueError("the smoother is for the cv target model")
         self._inner = inner
         self._scenario = scenario
-        self._landmarks = tuple((float(lm.x_m), float(lm.y_m))
-                                for lm in scenario.estimation.landmarks)
         self._every = max(1, round(scenario.estimation.smoother_period_s
                                    / scenario.sim.control_dt_s))
         self._min_range = scenario.estimation.smoother_min_range_m
@@ -426,7 +421,7 @@ class SmoothingEstimator:
         elif obs.landmark is None and obs.range_m < self._min_range:
             self._near = True  # the filter's alone; this period is not re-anchored
         elif ok:
-            point = None if obs.landmark is None else self._landmarks[obs.landmark]
+            point = None if obs.landmark is None else self._inner._landmarks[obs.landmark]
             self._map.add_observation(obs.range_m, obs.bearing_rad, point)
         return ok, nis
 
@@ -442,11 +437,9 @@ class SmoothingEstimator:
         d = x_f - x_map
         d[2] = wrap_angle(float(d[2]))
         try:
-            self.last_distance2 = float(d @ np.linalg.solve(p_f, d))
+            inside = float(d @ np.linalg.solve(p_f, d)) <= self._keep
         except np.linalg.LinAlgError:
-            self.last_distance2 = math.inf
-        self.last_progressed = progressed
-        inside = self.last_distance2 <= self._keep
+            inside = False
         if not (progressed and inside and np.all(np.isfinite(p_map))):
             return
         self.n_smoother_kept += 1

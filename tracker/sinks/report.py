@@ -132,11 +132,10 @@ def consistency_checks(result: RunResult, probability: float = PROBABILITY) -> d
         if verdict is None:
             continue
         p, n_eff = m.get(f"{vkey}_p"), m.get(f"{vkey}_n_eff")
-        where = (consistency.window_phrase(m.get(f"{vkey}_window"))
-                 if verdict != "honest" else "")
+        where = consistency.deciding_window(verdict, m.get(f"{vkey}_window"))
         out[key] = Check(expected=float(dofs[key]), verdict=verdict, p_value=p,
                          note=f"{dofs[key]} dof; p = {p:.2g}, {n_eff:.1f} effective samples"
-                              + (f"; {where}" if where else ""))
+                              + (f"; decided on the {where} of the run" if where else ""))
     pct = f"{100 * probability:.0f} %"
     for key in ("ellipse95_coverage_robot", "ellipse95_coverage_target",
                 "ellipse95_coverage_relative", "ellipse95_coverage_relative_body"):
@@ -549,9 +548,7 @@ def plot_consistency(ax, t: np.ndarray, values: np.ndarray, dof: int, *, window:
         verdict = (res.verdict, res.p_value, res.n_eff, res.window) if res else None
     if verdict is not None:
         word, p, n_eff = verdict[:3]
-        where = (consistency.window_phrase(verdict[3] if len(verdict) > 3 else None)
-                 if word != "honest" else "")
-        where = where.replace("decided on the ", "").replace(" of the run", "")
+        where = consistency.deciding_window(word, verdict[3] if len(verdict) > 3 else None)
         head = (f"mean {mean:.2f}: {word}" + (f" on the {where}" if where else "")
                 + f" (p = {p:.2g}, n_eff {n_eff:.3g})")
     else:

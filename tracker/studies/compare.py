@@ -831,8 +831,8 @@ def slip_aware_table(data: dict) -> str:
             bounds = ("—" if verdict is None else
                       f"p = {s['consistency_robot_p']:.2g}, "
                       f"{s['consistency_robot_n_eff']:.1f} effective samples"
-                      + (f"; {w}" if verdict != "honest" and (w := consistency.window_phrase(
-                          s.get("consistency_robot_window"))) else ""))
+                      + (f"; decided on the {w} of the run" if (w := consistency.deciding_window(
+                          verdict, s.get("consistency_robot_window"))) else ""))
             share = s.get("share_steps_nees_inside_pointwise")
             infl = (f"{s.get('slip_aware_gyro_steps')} / {s.get('slip_aware_innovation_steps')}"
                     if which == "on" else "—")
